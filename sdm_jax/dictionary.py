@@ -1,0 +1,163 @@
+"""The :class:`Dictionary` pytree: the two geometric priors of the SDM, saved as plain npz.
+
+A 3D pose is ``Y = sum_k cu[k] Bu[k] + sum_k cv[k] Bv[k]`` with ``Bu`` the global-structure
+dictionary (sparse codes) and ``Bv`` the deformation dictionary (dense codes). For the standard
+sparse-representation (SR) baseline ``Bv`` is ``None``.
+
+Atoms are stored as ``(K, 3, P)``: atom ``k`` is a 3 x P matrix whose columns are joints in the
+order of ``skeleton`` (see :mod:`sdm_jax.skeletons`). Atoms live in a canonical, scale-normalised
+body frame; ``metadata["normalisation"]`` records how training poses were brought there.
+"""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from importlib import resources
+from pathlib import Path
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+
+from sdm_jax._checks import as_array
+
+FORMAT = "sdm_jax.dictionary/1"
+
+
+class Dictionary(eqx.Module):
+    """Dual dictionary of the SDM (or a single one for SR).
+
+    Attributes:
+      Bu: ``(K, 3, P)`` float, global-structure atoms (sparse codes).
+      Bv: ``(Kv, 3, P)`` float or ``None``, deformation atoms (dense codes).
+      skeleton: name of the joint set (for example ``"cmu15"``, ``"h36m17"``).
+      metadata_json: JSON text of the metadata (static, so the pytree stays hashable under jit).
+    """
+
+    Bu: jnp.ndarray
+    Bv: jnp.ndarray | None
+    skeleton: str = eqx.field(static=True)
+    metadata_json: str = eqx.field(static=True, default="{}")
+
+    # -- construction -----------------------------------------------------------------------
+    @classmethod
+    def from_arrays(cls, Bu, Bv=None, *, skeleton: str = "unknown", metadata: dict | None = None,
+                    dtype=None) -> Dictionary:
+        """Validate and build a dictionary from array-likes of shape ``(K, 3, P)``."""
+        Bu = as_array(Bu, "Bu", ndim=3)
+        if Bu.shape[1] != 3 or Bu.shape[0] < 1:
+            raise ValueError(f"Bu must have shape (K, 3, P) with K >= 1, got {Bu.shape}")
+        if Bu.shape[2] < 3:
+            raise ValueError(f"Bu has P={Bu.shape[2]} joints; at least 3 are needed")
+        if Bv is not None:
+            Bv = as_array(Bv, "Bv", ndim=3)
+            if Bv.shape[1] != 3 or Bv.shape[0] < 1:
+                raise ValueError(f"Bv must have shape (K, 3, P) with K >= 1, got {Bv.shape}")
+            if Bv.shape[2] != Bu.shape[2]:
+                raise ValueError(
+                    f"Bu and Bv disagree on the number of joints: {Bu.shape[2]} vs {Bv.shape[2]}")
+        meta = dict(metadata or {})
+        try:
+            text = json.dumps(meta, sort_keys=True)
+        except TypeError as exc:
+            raise ValueError(f"metadata must be JSON-serialisable: {exc}") from None
+        if dtype is None:
+            dtype = jnp.result_type(float)  # float32, or float64 under jax_enable_x64
+        return cls(Bu=jnp.asarray(Bu, dtype), Bv=None if Bv is None else jnp.asarray(Bv, dtype),
+                   skeleton=str(skeleton), metadata_json=text)
+
+    # -- properties -------------------------------------------------------------------------
+    @property
+    def metadata(self) -> dict:
+        return json.loads(self.metadata_json)
+
+    @property
+    def num_joints(self) -> int:
+        return int(self.Bu.shape[2])
+
+    @property
+    def K(self) -> int:
+        """Number of sparse atoms."""
+        return int(self.Bu.shape[0])
+
+    @property
+    def Kv(self) -> int:
+        """Number of dense atoms (0 for an SR dictionary)."""
+        return 0 if self.Bv is None else int(self.Bv.shape[0])
+
+    @property
+    def method(self) -> str:
+        return "sr" if self.Bv is None else "sdm"
+
+    def astype(self, dtype) -> Dictionary:
+        return Dictionary(Bu=self.Bu.astype(dtype),
+                          Bv=None if self.Bv is None else self.Bv.astype(dtype),
+                          skeleton=self.skeleton, metadata_json=self.metadata_json)
+
+    def with_metadata(self, **updates) -> Dictionary:
+        meta = self.metadata
+        meta.update(updates)
+        return Dictionary(Bu=self.Bu, Bv=self.Bv, skeleton=self.skeleton,
+                          metadata_json=json.dumps(meta, sort_keys=True))
+
+    def __repr__(self) -> str:  # equinox's repr prints whole arrays
+        kv = "None" if self.Bv is None else f"{self.Kv}"
+        return (f"Dictionary(skeleton={self.skeleton!r}, K={self.K}, Kv={kv}, "
+                f"P={self.num_joints}, dtype={self.Bu.dtype})")
+
+    # -- files ------------------------------------------------------------------------------
+    def save(self, path) -> Path:
+        """Write a pickle-free ``.npz`` (atoms as float64 for exact round trips)."""
+        path = Path(path)
+        arrays = {"format": np.array(FORMAT), "Bu": np.asarray(self.Bu, np.float64),
+                  "skeleton": np.array(self.skeleton), "metadata": np.array(self.metadata_json)}
+        if self.Bv is not None:
+            arrays["Bv"] = np.asarray(self.Bv, np.float64)
+        with open(path, "wb") as fh:  # np.savez would append ".npz" to other suffixes
+            np.savez(fh, **arrays)
+        return path
+
+    @classmethod
+    def load(cls, path, *, dtype=None) -> Dictionary:
+        """Read a file written by :meth:`save`. Never unpickles; bad files raise ``ValueError``."""
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"dictionary file not found: {path}")
+        try:
+            with np.load(path, allow_pickle=False) as f:
+                keys = set(f.files)
+                if "Bu" not in keys:
+                    raise ValueError(f"{path}: not an sdm_jax dictionary (no 'Bu' array; "
+                                     f"keys: {sorted(keys)})")
+                Bu = f["Bu"]
+                Bv = f["Bv"] if "Bv" in keys else None
+                skeleton = str(f["skeleton"]) if "skeleton" in keys else "unknown"
+                meta_text = str(f["metadata"]) if "metadata" in keys else "{}"
+        except ValueError as exc:
+            if "allow_pickle" in str(exc) or "Object arrays" in str(exc):
+                raise ValueError(f"{path}: holds pickled objects; sdm_jax dictionaries are "
+                                 "plain arrays and pickles are never loaded") from None
+            if str(path) in str(exc):
+                raise
+            raise ValueError(f"{path}: unreadable dictionary file ({exc})") from None
+        except (zipfile.BadZipFile, OSError, EOFError) as exc:
+            raise ValueError(f"{path}: corrupt or truncated npz file ({exc})") from None
+        try:
+            meta = json.loads(meta_text)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{path}: metadata is not valid JSON ({exc})") from None
+        try:
+            return cls.from_arrays(Bu, Bv, skeleton=skeleton, metadata=meta, dtype=dtype)
+        except ValueError as exc:
+            raise ValueError(f"{path}: {exc}") from None
+
+    @classmethod
+    def default(cls, method: str = "sdm", *, dtype=None) -> Dictionary:
+        """The dictionary shipped in the package, learned on the CMU training split (cmu15)."""
+        if method not in ("sdm", "sr"):
+            raise ValueError(f"no shipped default dictionary for method={method!r}; "
+                             "choose 'sdm' or 'sr'")
+        ref = resources.files("sdm_jax") / "assets" / f"cmu15_{method}.npz"
+        with resources.as_file(ref) as p:
+            return cls.load(p, dtype=dtype)
