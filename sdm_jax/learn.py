@@ -1,0 +1,562 @@
+"""Joint dual-dictionary learning (the paper's Alg. 2): Optax steps on the atoms, exact codes.
+
+Objective, over training poses ``D_m`` (3 x P, prepared by :func:`prepare_training_poses`)::
+
+    F(Bu, Bv) = mean_m min_{cu, cv} 1/2 ||D_m - Bu cu - Bv cv||_F^2 + gamma ||cu||_1 + eta/2 ||cv||^2
+    subject to: every atom has zero mean over joints and ||atom||_F <= 1
+
+**eta/2, not eta.** The issue (and the paper's Eq. 4-4) writes ``eta ||Cv||^2``. Inference
+(docs/ALGORITHM.md) uses ``beta/2 ||cv||^2`` because that is what the paper's closed form
+``(Z^T Z + beta I)^-1 Z^T`` minimises. Learning uses the same convention, so a dictionary learned
+with ``eta`` and inference run with ``beta = eta`` optimise the same per-pose problem.
+
+**Codes.** With ``cv`` eliminated in closed form, ``cv = Bv^T (Bv Bv^T + eta I)^-1 r`` for the
+residual ``r = d - Bu cu``, the ``cu`` problem is a lasso with the metric
+``M = eta (Bv Bv^T + eta I)^-1`` (3P x 3P, flattened atoms as columns). ``M`` depends only on the
+dictionary, so it is factorised once per dictionary update (one 3P x 3P ``eigh``), as
+``M = C^T C``, and every pose in the minibatch is then a standard lasso ``1/2||C d - C Bu cu||^2``
+solved by FISTA, warm-started from that pose's previous code (codes persist across epochs, one
+``(N, K)`` float32 array: 300k poses x 258 atoms is 310 MB). For SR (no ``Bv``) ``M = I``.
+
+**Atoms.** Given the codes, the objective is smooth in ``(Bu, Bv)`` and, by the envelope theorem,
+its gradient with ``cv`` eliminated equals the partial gradient at the optimal ``cv``. An Optax
+optimiser (default Adam with a cosine-decayed step) takes one step on the minibatch loss, then
+every atom is projected onto {zero joint mean} ∩ {unit Frobenius ball}. Projecting onto the
+subspace first and then the ball is the exact projection onto the intersection, because the
+ball's radial shrink keeps a point in a subspace through the origin. The zero-mean part is
+needed because Adam's element-wise scaling does not keep a zero-mean gradient zero-mean, and a
+mean offset is invisible to inference (it profiles out translation) so it would waste the atom.
+Without the ball the problem is degenerate (atoms grow, codes and penalties shrink to zero).
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import time
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from sdm_jax._checks import as_array, nonneg_scalar, positive_int
+from sdm_jax.dictionary import Dictionary
+from sdm_jax.solvers.sparse import fista
+
+__all__ = [
+    "prepare_training_poses",
+    "align_to_reference",
+    "learn_dictionary",
+    "encode",
+    "reconstruction_error",
+    "objective",
+    "code_version",
+]
+
+_TINY = 1e-12
+
+
+def code_version() -> str:
+    """Installed version of sdm_jax, or the package attribute, or ``"unknown"``."""
+    try:
+        from importlib.metadata import PackageNotFoundError, version
+        try:
+            return version("sdm_jax")
+        except PackageNotFoundError:
+            pass
+    except ImportError:  # pragma: no cover
+        pass
+    try:
+        import sdm_jax
+        return str(getattr(sdm_jax, "__version__", "unknown"))
+    except Exception:  # pragma: no cover
+        return "unknown"
+
+
+# ---------------------------------------------------------------------------------------------
+# Training-pose preparation: centre, unit RMS, rotation-only generalised Procrustes
+# ---------------------------------------------------------------------------------------------
+def _centre_unit_rms(Y):
+    """One pose ``(3, P)`` -> zero joint mean, ``sqrt(||Y||_F^2 / (3P)) = 1``; also the scale ``()``."""
+    Y = Y - jnp.mean(Y, axis=1, keepdims=True)
+    s = jnp.sqrt(jnp.mean(Y * Y))
+    return Y / jnp.maximum(s, _TINY), s
+
+
+def _kabsch(Y, ref):
+    """Rotation ``Q (3, 3)``, det +1, minimising ``||Q Y - ref||_F`` for centred ``(3, P)`` poses."""
+    U, _, Vt = jnp.linalg.svd(ref @ Y.T)
+    # The sign fix makes it a rotation: without it a mirror image could be "aligned" by reflection.
+    d = jnp.sign(jnp.linalg.det(U @ Vt))
+    d = jnp.where(d == 0, 1.0, d)
+    return (U * jnp.stack([jnp.ones_like(d), jnp.ones_like(d), d])) @ Vt
+
+
+def _rotate_onto(Y, ref):
+    """``(3, P), (3, P) -> (3, P)``: ``Y`` rotated (no reflection) onto ``ref``."""
+    return _kabsch(Y, ref) @ Y
+
+
+def _canonical_rotation(mean_shape):
+    """Rotation ``(3, 3)`` taking a centred ``(3, P)`` shape to its principal axes.
+
+    Axes are sorted by decreasing variance; each axis is signed so that the third moment of the
+    shape along it is positive, except the axis with the least skew (a left-right symmetric
+    body has none), whose sign makes the determinant +1. This depends on the shape only up to
+    rotation, so a rotated copy of a training set lands in the same frame.
+    """
+    evals, evecs = jnp.linalg.eigh(mean_shape @ mean_shape.T)
+    E = evecs[:, ::-1]                       # columns: principal directions, largest first
+    Z = E.T @ mean_shape
+    skew = jnp.sum(Z ** 3, axis=1)
+    s = jnp.where(skew >= 0, 1.0, -1.0)
+    weakest = jnp.argmin(jnp.abs(skew))
+    Q = s[:, None] * E.T
+    fix = jnp.where(jnp.linalg.det(Q) < 0, -1.0, 1.0)
+    s = s.at[weakest].multiply(fix)
+    return s[:, None] * E.T
+
+
+def _gpa(poses, n_iter: int):
+    """Generalised Procrustes: ``(N, 3, P)`` centred unit-RMS poses -> (aligned, mean shape, change).
+
+    The reference starts at the first pose and is replaced by the (re-normalised) mean of the
+    aligned poses; finally the mean shape is rotated to its canonical frame and everything is
+    aligned onto it once more.
+    """
+    rotate_all = jax.vmap(_rotate_onto, in_axes=(0, None))
+
+    def body(_, carry):
+        ref, _ = carry
+        new = jnp.mean(rotate_all(poses, ref), axis=0)
+        new, _ = _centre_unit_rms(new)
+        return new, jnp.sqrt(jnp.mean((new - ref) ** 2))
+
+    ref0 = poses[0]
+    ref, change = jax.lax.fori_loop(0, n_iter, body, (ref0, jnp.zeros((), poses.dtype)))
+    ref = _canonical_rotation(ref) @ ref
+    return rotate_all(poses, ref), ref, change
+
+
+@jax.jit
+def _prepare_scale(poses):
+    return jax.vmap(_centre_unit_rms)(poses)
+
+
+_gpa_jit = jax.jit(_gpa, static_argnums=1)
+_align_jit = jax.jit(jax.vmap(_rotate_onto, in_axes=(0, None)))
+
+
+def _check_poses(poses, name="poses"):
+    arr = as_array(poses, name, ndim=3)
+    if arr.shape[1] != 3:
+        raise ValueError(f"{name} must have shape (N, 3, P) (coordinates before joints), "
+                         f"got {arr.shape}; transpose (N, P, 3) input with .transpose(0, 2, 1)")
+    if arr.shape[0] < 1 or arr.shape[2] < 3:
+        raise ValueError(f"{name} needs at least one pose of at least 3 joints, got {arr.shape}")
+    return arr
+
+
+def _check_scales(scales, name):
+    bad = np.flatnonzero(~(scales > 1e-9 * max(float(np.max(scales)), 1e-30)))
+    if bad.size:
+        raise ValueError(f"{name}: {bad.size} pose(s) have all joints at one point (zero size), "
+                         f"first at index {int(bad[0])}; drop them before learning")
+
+
+def prepare_training_poses(poses, *, n_align_iter: int = 5, reference=None):
+    """Centre, scale-normalise and rotation-align 3D poses for dictionary learning.
+
+    Args:
+      poses: ``(N, 3, P)`` float, any length unit.
+      n_align_iter: generalised-Procrustes iterations (the mean shape converges in 2-3).
+      reference: optional ``(3, P)`` canonical shape (e.g. ``info["mean_shape"]`` of a training
+        set). When given, each pose is only rotated onto it (no iteration, no new frame): use it
+        to bring held-out poses into a learned dictionary's frame.
+
+    Returns:
+      ``(D, info)``: ``D (N, 3, P)`` float32 poses with zero mean over joints, unit RMS per
+      coordinate (``sqrt(||D_m||_F^2 / (3P)) = 1``; lift's 2D normalisation, the mean of the two
+      row stds of the centred 2D joints, matches this in expectation over random views), rotated
+      onto the canonical mean shape. ``info`` is JSON-serialisable: the recipe, the input scale
+      statistics (input units) and the mean shape, for the dictionary's metadata.
+    """
+    arr = _check_poses(poses)
+    positive_int(n_align_iter, "n_align_iter")
+    Dn, scales = _prepare_scale(jnp.asarray(arr, jnp.float32))
+    scales_np = np.asarray(scales, np.float64)
+    _check_scales(scales_np, "poses")
+    if reference is None:
+        D, mean_shape, change = _gpa_jit(Dn, int(n_align_iter))
+        change = float(change)
+    else:
+        ref = _check_poses(np.asarray(reference)[None], "reference")[0]
+        if ref.shape[1] != arr.shape[2]:
+            raise ValueError(f"reference has {ref.shape[1]} joints, poses have {arr.shape[2]}")
+        ref, _ = _centre_unit_rms(jnp.asarray(ref, jnp.float32))
+        D, mean_shape, change = _align_jit(Dn, ref), ref, None
+    info = {
+        "centre": "mean over joints subtracted",
+        "scale": "divided by sqrt(||Y||_F^2 / (3P)) (unit RMS per coordinate)",
+        "rotation": ("rotation-only (det +1) generalised Procrustes onto the mean shape; "
+                     "canonical frame = principal axes of the mean shape, signed by skew"),
+        "n_align_iter": int(n_align_iter) if reference is None else 0,
+        "mean_shape_change_last_iter": change,
+        "num_poses": int(arr.shape[0]),
+        "num_joints": int(arr.shape[2]),
+        "input_scale_mean": float(scales_np.mean()),
+        "input_scale_std": float(scales_np.std()),
+        "input_scale_median": float(np.median(scales_np)),
+        "mean_shape": np.round(np.asarray(mean_shape, np.float64), 6).tolist(),
+    }
+    return D, info
+
+
+def align_to_reference(poses, reference):
+    """Held-out poses ``(N, 3, P)`` -> prepared ``(N, 3, P)`` in the frame of ``reference (3, P)``."""
+    return prepare_training_poses(poses, reference=reference)[0]
+
+
+# ---------------------------------------------------------------------------------------------
+# Code step (shared by learning, encoding and the objective)
+# ---------------------------------------------------------------------------------------------
+class _Metric(NamedTuple):
+    C: jax.Array        # (3P, 3P)  M = C^T C
+    W: jax.Array        # (Kv, 3P)  cv = W r ; zeros((0, 3P)) for SR
+    At: jax.Array       # (3P, K)   C Bu_flat
+    L: jax.Array        # ()        lambda_max(At^T At)
+
+
+def _flat(B):
+    """Atoms ``(K, 3, P)`` -> columns ``(3P, K)``."""
+    return B.reshape(B.shape[0], -1).T
+
+
+def _metric(Bu, Bv, eta):
+    """Factor the lasso metric once per dictionary: ``M = eta (Bv Bv^T + eta I)^-1 = C^T C``."""
+    U = _flat(Bu)
+    n = U.shape[0]
+    if Bv is None:
+        C = jnp.eye(n, dtype=U.dtype)
+        W = jnp.zeros((0, n), U.dtype)
+    else:
+        V = _flat(Bv)
+        lam, E = jnp.linalg.eigh(V @ V.T)
+        lam = jnp.maximum(lam, 0.0)
+        C = jnp.sqrt(eta / (lam + eta))[:, None] * E.T
+        W = V.T @ (E / (lam + eta)) @ E.T       # Bv^T (Bv Bv^T + eta I)^-1, (Kv, 3P)
+    At = C @ U
+    # lambda_max of the 3P x 3P Gram, not the K x K one: same value, cheaper for K > 3P.
+    L = jnp.linalg.eigvalsh(At @ At.T)[-1]
+    return _Metric(C=C, W=W, At=At, L=L)
+
+
+def _solve_cu(met, d, c0, gamma, max_iter, tol):
+    """One pose: ``d (3P,)``, warm start ``c0 (K,)`` -> lasso code ``cu (K,)``."""
+    b = met.C @ d
+    At = met.At
+    return fista(lambda c: At.T @ (At @ c - b), c0, gamma, met.L,
+                 max_iter=max_iter, tol=tol).x
+
+
+def _codes(Bu, Bv, met, d, c0, gamma, max_iter, tol):
+    """Batch ``d (B, 3P)``, ``c0 (B, K)`` -> ``cu (B, K)``, ``cv (B, Kv)``, residual ``(B, 3P)``."""
+    cu = jax.vmap(_solve_cu, in_axes=(None, 0, 0, None, None, None))(
+        met, d, c0, gamma, max_iter, tol)
+    r = d - cu @ _flat(Bu).T
+    cv = r @ met.W.T
+    if Bv is not None:
+        r = r - cv @ _flat(Bv).T
+    return cu, cv, r
+
+
+def _per_pose_objective(r, cu, cv, gamma, eta):
+    """``(B, 3P), (B, K), (B, Kv) -> (B,)``: 1/2||r||^2 + gamma||cu||_1 + eta/2||cv||^2."""
+    return (0.5 * jnp.sum(r * r, axis=1) + gamma * jnp.sum(jnp.abs(cu), axis=1)
+            + 0.5 * eta * jnp.sum(cv * cv, axis=1))
+
+
+def _project_atoms(B):
+    """Each atom ``(3, P)`` onto {zero mean over joints} ∩ {||.||_F <= 1}; ``(K, 3, P)``."""
+    B = B - jnp.mean(B, axis=2, keepdims=True)
+    return jax.vmap(optax.projections.projection_l2_ball)(B)
+
+
+# ---------------------------------------------------------------------------------------------
+# Learning
+# ---------------------------------------------------------------------------------------------
+def _make_step(optimizer, gamma, eta, code_iter, code_tol):
+    """Build the jit-compiled learning step (one minibatch: codes, then one Optax update)."""
+
+    def loss_fn(params, d, cu, cv):
+        Bu, Bv = params
+        rec = cu @ _flat(Bu).T
+        if Bv is not None:
+            rec = rec + cv @ _flat(Bv).T
+        return 0.5 * jnp.mean(jnp.sum((d - rec) ** 2, axis=1))
+
+    def step(params, opt_state, codes, D, idx):
+        Bu, Bv = params
+        d = D[idx]
+        met = _metric(Bu, Bv, eta)
+        cu, cv, r = _codes(Bu, Bv, met, d, codes[idx], gamma, code_iter, code_tol)
+        batch_obj = jnp.mean(_per_pose_objective(r, cu, cv, gamma, eta))
+        grads = jax.grad(loss_fn)(params, d, cu, cv)
+        updates, opt_state = optimizer.update(grads, opt_state, params)
+        params = optax.apply_updates(params, updates)
+        params = tuple(None if B is None else _project_atoms(B) for B in params)
+        return params, opt_state, codes.at[idx].set(cu), batch_obj
+
+    return jax.jit(step, donate_argnums=(2,))
+
+
+@functools.lru_cache(maxsize=32)
+def _make_eval(gamma, eta, max_iter, tol):
+    """Jitted (and cached, so repeated calls reuse the compilation) ``(params, D (B, 3P), c0 (B, K)) -> (cu, cv, r)`` with a tight code solve."""
+
+    def ev(params, d, c0):
+        Bu, Bv = params
+        met = _metric(Bu, Bv, eta)
+        return _codes(Bu, Bv, met, d, c0, gamma, max_iter, tol)
+
+    return jax.jit(ev)
+
+
+def _init_atoms(D, n, rng):
+    """``n`` training poses drawn without replacement, as unit-norm zero-mean atoms ``(n, 3, P)``."""
+    pick = rng.choice(D.shape[0], size=n, replace=False)
+    B = D[pick] - D[pick].mean(axis=2, keepdims=True)
+    norms = np.sqrt(np.sum(B * B, axis=(1, 2), keepdims=True))
+    return (B / np.maximum(norms, _TINY)).astype(np.float32)
+
+
+def _array_hash(D) -> str:
+    return "sha256:" + hashlib.sha256(np.ascontiguousarray(D, np.float32).tobytes()).hexdigest()
+
+
+def default_optimizer(steps: int, learning_rate: float = 1e-2):
+    """Adam with a cosine decay of the step to 1 % over ``steps`` (a short linear warm-up)."""
+    warm = max(1, min(100, steps // 20))
+    sched = optax.warmup_cosine_decay_schedule(
+        init_value=learning_rate * 0.1, peak_value=learning_rate, warmup_steps=warm,
+        decay_steps=max(steps, warm + 1), end_value=learning_rate * 0.01)
+    return optax.adam(sched)
+
+
+def learn_dictionary(D, *, K: int = 158, Kv: int | None = None, gamma: float = 0.01,
+                     eta: float = 1.0, method: str = "sdm", steps: int = 2000,
+                     batch_size: int = 256, seed: int = 0, optimizer=None,
+                     learning_rate: float = 1e-2, init: str = "data", code_iter: int = 50,
+                     code_tol: float = 1e-5, eval_every: int | None = None,
+                     eval_size: int = 2048, progress: bool = True, skeleton: str = "unknown",
+                     metadata: dict | None = None):
+    """Learn ``Bu`` (sparse codes) and ``Bv`` (dense codes) jointly, or one SR dictionary.
+
+    Args:
+      D: ``(N, 3, P)`` training poses, prepared by :func:`prepare_training_poses` (centred,
+        unit RMS, aligned). Cast to float32.
+      K: number of sparse atoms.
+      Kv: number of dense atoms; ``None`` means ``K``; ``0`` (or ``method="sr"``) means SR.
+      gamma: l1 weight on ``cu`` (>= 0). eta: ridge weight on ``cv`` (> 0), penalty eta/2.
+      method: ``"sdm"`` or ``"sr"``.
+      steps: minibatch steps. batch_size: poses per step (memory is O(batch_size * K)
+        besides the persistent ``(N, K)`` codes).
+      seed: seeds the initial atoms and the minibatch order; runs are bit-reproducible.
+      optimizer: an ``optax.GradientTransformation`` for ``(Bu, Bv)``; default
+        :func:`default_optimizer` ``(steps, learning_rate)``.
+      init: ``"data"`` (atoms = random training poses, unit norm) or ``"random"`` (Gaussian).
+      code_iter, code_tol: FISTA cap and tolerance per step (warm-started, so few are used).
+      eval_every: steps between evaluations of the full objective on a fixed subset of
+        ``eval_size`` poses (default: about 20 evaluations per run).
+      progress: show a tqdm bar with the latest objective.
+      skeleton: joint-set name stored in the dictionary.
+      metadata: extra JSON-serialisable metadata (e.g. ``{"normalisation": info,
+        "training_set": "..."}``), merged into what is recorded.
+
+    Returns:
+      ``(Dictionary, history)``. ``history`` holds ``step``, ``objective`` and ``rms`` (per-pose
+      mean objective and RMS residual on the subset, at each evaluation), ``batch_objective``
+      (every step), ``final_objective``, ``final_kkt`` (largest lasso KKT violation of the subset's
+      final codes), ``nnz_mean`` (mean active sparse atoms) and ``time_s``.
+    """
+    arr = _check_poses(D, "D")
+    N, _, P = arr.shape
+    if method not in ("sdm", "sr"):
+        raise ValueError(f"method must be 'sdm' or 'sr', got {method!r}")
+    K = positive_int(K, "K")
+    if method == "sr":
+        Kv = 0
+    Kv = K if Kv is None else int(Kv)
+    if Kv < 0:
+        raise ValueError(f"Kv must be >= 0, got {Kv}")
+    method = "sdm" if Kv > 0 else "sr"
+    gamma = nonneg_scalar(gamma, "gamma")
+    eta = nonneg_scalar(eta, "eta")
+    if method == "sdm" and eta <= 0:
+        raise ValueError("eta must be > 0 for SDM: with no ridge on cv the dense atoms absorb "
+                         "every pose and the sparse dictionary learns nothing")
+    steps = positive_int(steps, "steps")
+    batch_size = min(positive_int(batch_size, "batch_size"), N)
+    if init not in ("data", "random"):
+        raise ValueError(f"init must be 'data' or 'random', got {init!r}")
+    if init == "data" and N < K + Kv:
+        raise ValueError(f"init='data' needs at least K + Kv = {K + Kv} training poses, got {N}")
+    if eval_every is None:
+        eval_every = max(1, steps // 20)
+    eval_every = positive_int(eval_every, "eval_every")
+
+    rng = np.random.default_rng(seed)
+    Dflat = np.ascontiguousarray(arr.reshape(N, 3 * P), np.float32)
+    if init == "data":
+        B0 = _init_atoms(arr, K + Kv, rng)
+    else:
+        B0 = rng.standard_normal((K + Kv, 3, P)).astype(np.float32)
+        B0 = np.asarray(_project_atoms(jnp.asarray(B0 * 10.0)))
+    params = (jnp.asarray(B0[:K]), jnp.asarray(B0[K:]) if Kv else None)
+    if optimizer is None:
+        optimizer = default_optimizer(steps, learning_rate)
+        opt_desc = f"adam, warmup-cosine step, peak {learning_rate:g}, end 1% after {steps}"
+    else:
+        opt_desc = "user-supplied optax transformation"
+    opt_state = optimizer.init(params)
+    step_fn = _make_step(optimizer, gamma, eta, int(code_iter), float(code_tol))
+    eval_fn = _make_eval(gamma, eta, 500, 1e-6)
+
+    eval_idx = np.sort(rng.choice(N, size=min(eval_size, N), replace=False))
+    D_eval = jnp.asarray(Dflat[eval_idx])
+    c_eval = jnp.zeros((len(eval_idx), K), jnp.float32)
+    Dj = jnp.asarray(Dflat)
+    codes = jnp.zeros((N, K), jnp.float32)
+
+    history = {"step": [], "objective": [], "rms": [], "batch_objective": []}
+
+    def evaluate(params, c0):
+        cu, cv, r = eval_fn(params, D_eval, c0)
+        obj = float(jnp.mean(_per_pose_objective(r, cu, cv, gamma, eta)))
+        rms = float(jnp.mean(jnp.sqrt(jnp.mean(r * r, axis=1))))
+        return cu, cv, obj, rms
+
+    from tqdm.auto import tqdm
+
+    t0 = time.perf_counter()
+    order = rng.permutation(N)
+    pos = 0
+    c_eval, _, obj, rms = evaluate(params, c_eval)
+    history["step"].append(0), history["objective"].append(obj), history["rms"].append(rms)
+    bar = tqdm(range(1, steps + 1), disable=not progress, desc=f"learn {method} K={K}",
+               mininterval=0.5)
+    for it in bar:
+        if pos + batch_size > N:
+            order, pos = rng.permutation(N), 0
+        idx = jnp.asarray(order[pos:pos + batch_size])
+        pos += batch_size
+        params, opt_state, codes, bobj = step_fn(params, opt_state, codes, Dj, idx)
+        history["batch_objective"].append(bobj)
+        if it % eval_every == 0 or it == steps:
+            c_eval, _, obj, rms = evaluate(params, c_eval)
+            history["step"].append(it), history["objective"].append(obj)
+            history["rms"].append(rms)
+            bar.set_postfix(objective=f"{obj:.4f}", rms=f"{rms:.4f}")
+    bar.close()
+    history["batch_objective"] = [float(b) for b in jax.device_get(history["batch_objective"])]
+    history["time_s"] = time.perf_counter() - t0
+
+    # Final codes of the subset, solved tightly for the final atoms: the KKT certificate.
+    Bu, Bv = params
+    final_eval = _make_eval(gamma, eta, 3000, 1e-7)
+    cu, cv, r = final_eval(params, D_eval, c_eval)
+    met = _metric(Bu, Bv, eta)
+    history["final_objective"] = float(jnp.mean(_per_pose_objective(r, cu, cv, gamma, eta)))
+    history["final_kkt"] = float(_max_kkt(met, D_eval, cu, gamma))
+    history["nnz_mean"] = float(jnp.mean(jnp.sum(cu != 0, axis=1)))
+
+    meta = {
+        "method": method, "skeleton": str(skeleton), "K": K, "Kv": Kv,
+        "gamma": gamma, "eta": eta,
+        "penalty": "1/2||D - Bu cu - Bv cv||^2 + gamma||cu||_1 + eta/2||cv||^2 per pose",
+        "atom_constraint": "zero mean over joints, ||atom||_F <= 1",
+        "training_hash": _array_hash(Dflat), "num_training_poses": int(N),
+        "steps": steps, "batch_size": batch_size, "seed": int(seed), "init": init,
+        "optimizer": opt_desc,
+        "code_version": code_version(),
+        "final_objective": history["final_objective"],
+        "final_rms": float(jnp.mean(jnp.sqrt(jnp.mean(r * r, axis=1)))),
+        "learning_time_s": round(history["time_s"], 3),
+    }
+    meta.update(dict(metadata or {}))
+    dic = Dictionary.from_arrays(np.asarray(Bu), None if Bv is None else np.asarray(Bv),
+                                 skeleton=skeleton, metadata=meta)
+    return dic, history
+
+
+def _max_kkt(met, d, cu, gamma):
+    """Largest lasso KKT violation over a batch ``d (B, 3P)``, ``cu (B, K)``, units of gamma."""
+    b = d @ met.C.T
+    g = (b - cu @ met.At.T) @ met.At                  # At^T (b - At cu), per pose
+    on = jnp.abs(g - gamma * jnp.sign(cu))
+    off = jnp.maximum(jnp.abs(g) - gamma, 0.0)
+    return jnp.max(jnp.where(cu != 0, on, off))
+
+
+# ---------------------------------------------------------------------------------------------
+# Encoding held-out poses
+# ---------------------------------------------------------------------------------------------
+def _dict_params(dictionary):
+    Bu = jnp.asarray(dictionary.Bu, jnp.float32)
+    Bv = None if dictionary.Bv is None else jnp.asarray(dictionary.Bv, jnp.float32)
+    return Bu, Bv
+
+
+def encode(dictionary: Dictionary, D, gamma: float = 0.01, eta: float = 1.0, *,
+           max_iter: int = 3000, tol: float = 1e-7, chunk: int = 4096):
+    """Optimal codes of prepared poses for a dictionary (the learning objective's inner problem).
+
+    Args:
+      dictionary: :class:`Dictionary` with ``P`` joints.
+      D: ``(N, 3, P)`` prepared poses (see :func:`align_to_reference`).
+      gamma, eta: penalties (eta/2 on ``cv``; ignored for SR).
+      chunk: poses per jitted call (bounds memory).
+
+    Returns:
+      ``(cu (N, K), cv (N, Kv), residual (N, 3, P))`` NumPy float32.
+    """
+    arr = _check_poses(D, "D")
+    if arr.shape[2] != dictionary.num_joints:
+        raise ValueError(f"D has {arr.shape[2]} joints, the dictionary has "
+                         f"{dictionary.num_joints}")
+    gamma = nonneg_scalar(gamma, "gamma")
+    eta = nonneg_scalar(eta, "eta")
+    if dictionary.Bv is not None and eta <= 0:
+        raise ValueError("eta must be > 0 for an SDM dictionary")
+    params = _dict_params(dictionary)
+    ev = _make_eval(gamma, eta, int(max_iter), float(tol))
+    N, _, P = arr.shape
+    flat = arr.reshape(N, 3 * P).astype(np.float32)
+    out_cu, out_cv, out_r = [], [], []
+    for s in range(0, N, chunk):
+        d = jnp.asarray(flat[s:s + chunk])
+        cu, cv, r = ev(params, d, jnp.zeros((d.shape[0], dictionary.K), jnp.float32))
+        out_cu.append(np.asarray(cu)), out_cv.append(np.asarray(cv)), out_r.append(np.asarray(r))
+    return (np.concatenate(out_cu), np.concatenate(out_cv),
+            np.concatenate(out_r).reshape(N, 3, P))
+
+
+def reconstruction_error(dictionary: Dictionary, D, gamma: float = 0.01, eta: float = 1.0,
+                         **kwargs) -> np.ndarray:
+    """Per-pose RMS residual ``(N,)`` of prepared poses ``D (N, 3, P)`` coded by ``dictionary``.
+
+    Units are those of ``D`` (unit-RMS poses: 1.0 means "as large as the pose itself").
+    """
+    _, _, r = encode(dictionary, D, gamma, eta, **kwargs)
+    return np.sqrt(np.mean(r.reshape(r.shape[0], -1) ** 2, axis=1))
+
+
+def objective(dictionary: Dictionary, D, gamma: float = 0.01, eta: float = 1.0,
+              **kwargs) -> float:
+    """Mean per-pose learning objective of ``dictionary`` on prepared poses ``D (N, 3, P)``."""
+    cu, cv, r = encode(dictionary, D, gamma, eta, **kwargs)
+    r = r.reshape(r.shape[0], -1)
+    return float(np.mean(0.5 * np.sum(r * r, 1) + gamma * np.abs(cu).sum(1)
+                         + 0.5 * (eta if cv.size else 0.0) * np.sum(cv * cv, 1)))
