@@ -1,0 +1,90 @@
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from sdm_jax.data import projection as pj
+
+
+def test_world_to_camera_matches_row_vector_formula():
+    rng = np.random.default_rng(0)
+    R = Rotation.random(random_state=1).as_matrix()
+    T = rng.normal(size=3)
+    X = rng.normal(size=(5, 3, 7))
+    cam = pj.world_to_camera(X, R, T)
+    ref = np.stack([(X[f].T - T) @ R for f in range(5)]).transpose(0, 2, 1)  # README formula
+    np.testing.assert_allclose(cam, ref, atol=1e-12)
+    assert pj.world_to_camera(X[0], R, T).shape == (3, 7)
+
+
+def test_perspective_known_values_and_distortion():
+    X = np.array([[1.0, -2.0], [2.0, 0.5], [4.0, 5.0]])  # (3, P=2)
+    uv = pj.perspective(X, f=[100.0, 200.0], c=[10.0, 20.0])
+    np.testing.assert_allclose(uv, [[35.0, -30.0], [120.0, 40.0]])
+    np.testing.assert_allclose(pj.perspective(X, [100, 200], [10, 20], [0, 0, 0], [0, 0]), uv)
+    k, p = np.array([0.1, -0.02, 0.003]), np.array([0.001, -0.002])
+    got = pj.perspective(X, [100, 200], [10, 20], k, p)
+    for j in range(2):  # scalar transcription of 3d-pose-baseline's project_point_radial
+        x, y = X[0, j] / X[2, j], X[1, j] / X[2, j]
+        r2 = x * x + y * y
+        rad = 1 + k[0] * r2 + k[1] * r2 ** 2 + k[2] * r2 ** 3
+        tan = p[0] * y + p[1] * x
+        xd = x * (rad + tan) + p[1] * r2
+        yd = y * (rad + tan) + p[0] * r2
+        np.testing.assert_allclose(got[:, j], [100 * xd + 10, 200 * yd + 20], rtol=1e-12)
+
+
+def test_perspective_rejects_points_behind_camera():
+    X = np.zeros((1, 3, 2))
+    X[0, 2] = [1.0, -1.0]
+    with pytest.raises(ValueError, match="behind"):
+        pj.perspective(X, [1, 1], [0, 0])
+    with pytest.raises(ValueError, match=r"\(F, 3, P\)"):
+        pj.perspective(np.ones((1, 2, 3)), [1, 1], [0, 0])
+
+
+def test_orbit_rotations_geometry():
+    Q = pj.orbit_rotations(8)
+    assert Q.shape == (8, 3, 3)
+    np.testing.assert_allclose(Q @ Q.transpose(0, 2, 1), np.broadcast_to(np.eye(3), Q.shape),
+                               atol=1e-12)
+    np.testing.assert_allclose(np.linalg.det(Q), 1.0)
+    # image y points down: world up (+z) maps to -y at zero elevation, in every frame
+    np.testing.assert_allclose(Q[:, :, 2], np.tile([0.0, -1.0, 0.0], (8, 1)), atol=1e-12)
+    # frame i is at azimuth 360 i / N: the depth axis points from (cos a, sin a, 0) to the subject
+    a = np.deg2rad(360 * np.arange(8) / 8)
+    np.testing.assert_allclose(Q[:, 2], -np.stack([np.cos(a), np.sin(a), 0 * a], 1), atol=1e-12)
+    np.testing.assert_allclose(pj.orbit_rotations(azimuth_deg=360 * np.arange(8) / 8), Q)
+    up = pj.orbit_rotations(azimuth_deg=[0.0], elevation_deg=30.0)[0]
+    assert up[2, 2] < 0   # camera above the subject looks down
+    with pytest.raises(ValueError, match="entries for 3 frames"):
+        pj.orbit_rotations(3, azimuth_deg=[0.0, 1.0])
+
+
+def test_orbit_orthographic_outputs():
+    rng = np.random.default_rng(2)
+    X = rng.normal(size=(12, 3, 15)) + np.array([5.0, -3.0, 1.0])[:, None]
+    x2d, cam, Q = pj.orbit_orthographic(X)
+    assert x2d.shape == (12, 2, 15) and cam.shape == (12, 3, 15)
+    np.testing.assert_allclose(x2d, cam[:, :2])
+    np.testing.assert_allclose(cam[:, :, 0], 0.0, atol=1e-12)  # root-centred
+    Xc = X - X[:, :, :1]
+    np.testing.assert_allclose(np.linalg.norm(cam, axis=1), np.linalg.norm(Xc, axis=1))
+    np.testing.assert_allclose(cam, np.einsum("fij,fjp->fip", Q, Xc), atol=1e-12)
+    # a quarter turn apart: the view at 90 degrees sees world -x as image x
+    x2, _, _ = pj.orbit_orthographic(X[:2], azimuth_deg=[0.0, 90.0], root=None)
+    np.testing.assert_allclose(x2[1, 0], -X[1, 0], atol=1e-12)
+    np.testing.assert_allclose(x2[0, 0], X[0, 1], atol=1e-12)
+    np.testing.assert_allclose(x2[:, 1], -X[:2, 2], atol=1e-12)
+
+
+def test_noise_is_seeded_and_has_the_given_std():
+    x = np.zeros((2000, 2, 15))
+    a = pj.add_noise_2d(x, 5.0, seed=3)
+    np.testing.assert_array_equal(a, pj.add_noise_2d(x, 5.0, seed=3))
+    assert not np.allclose(a, pj.add_noise_2d(x, 5.0, seed=4))
+    assert abs(a.std() - 5.0) < 0.05 and abs(a.mean()) < 0.05
+    np.testing.assert_array_equal(pj.add_noise_2d(x + 1, 0.0), x + 1)
+    with pytest.raises(ValueError, match="std"):
+        pj.add_noise_2d(x, -1.0)
+    with pytest.raises(ValueError, match=r"\(\.\.\., 2, P\)"):
+        pj.add_noise_2d(np.zeros((3, 3, 4)), 1.0)
