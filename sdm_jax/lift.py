@@ -1,0 +1,274 @@
+"""The front door: ``lift`` 2D joints to 3D with a :class:`~sdm_jax.Dictionary`.
+
+Validation (NumPy, before any tracing), normalisation, batching and the batch scheduler live
+here; the mathematics lives in :mod:`sdm_jax.solvers`.
+"""
+
+from __future__ import annotations
+
+import time
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sdm_jax._checks import as_array, nonneg_scalar, positive_int
+from sdm_jax.camera import complete_rotation, residual_operator
+from sdm_jax.dictionary import Dictionary
+from sdm_jax.solvers import alternating as alt
+
+METHODS = ("sdm", "sr")
+INITS = ("identity",)
+
+
+class LiftResult(NamedTuple):
+    """Output of :func:`lift` (a pytree; every field has a leading frame axis F).
+
+    pose3d: ``(F, 3, P)`` 3D joints in the dictionary's canonical frame, centred, in the input's
+      2D units (the per-frame normalisation is undone).
+    pose3d_camera: ``(F, 3, P)`` the same pose rotated into the camera frame with the full 3x3
+      rotation (rows: image u, image v, depth).
+    rotation: ``(F, 2, 3)`` weak-perspective camera (orthonormal rows).
+    coef_sparse: ``(F, K)`` sparse codes (normalised units). coef_dense: ``(F, Kv)``.
+    objective: ``(F,)`` final objective (normalised problem). iterations: ``(F,)`` int.
+    converged: ``(F,)`` bool. scale: ``(F,)`` 2D normalisation scale. centre: ``(F, 2)``.
+    """
+
+    pose3d: np.ndarray
+    pose3d_camera: np.ndarray
+    rotation: np.ndarray
+    coef_sparse: np.ndarray
+    coef_dense: np.ndarray
+    objective: np.ndarray
+    iterations: np.ndarray
+    converged: np.ndarray
+    scale: np.ndarray
+    centre: np.ndarray
+
+
+def _resolve_dtype(dtype):
+    if dtype is None:
+        return jnp.dtype(jnp.result_type(float))
+    dtype = jnp.dtype(dtype)
+    if dtype == jnp.float64 and not jax.config.jax_enable_x64:
+        raise ValueError("dtype=float64 needs 64-bit JAX: call "
+                         "jax.config.update('jax_enable_x64', True) before creating any array")
+    if dtype not in (jnp.float32, jnp.float64):
+        raise ValueError(f"dtype must be float32 or float64, got {dtype}")
+    return dtype
+
+
+def validate_inputs(x2d, dictionary, weights):
+    """Check and reshape user input. Returns ``(X (F,2,P), w (F,P), single_frame)`` as float64."""
+    if not isinstance(dictionary, Dictionary):
+        raise ValueError(f"dictionary must be an sdm_jax.Dictionary, got {type(dictionary).__name__}")
+    X = as_array(x2d, "x2d", ndim=(2, 3))
+    single = X.ndim == 2
+    if single:
+        X = X[None]
+    if X.shape[1] != 2:
+        hint = (" (it looks like (F, P, 2): pass x2d.transpose(0, 2, 1))"
+                if X.shape[2] == 2 else "")
+        raise ValueError(f"x2d must have shape (F, 2, P) or (2, P), got {tuple(np.shape(x2d))}"
+                         + hint)
+    F, _, P = X.shape
+    if F == 0:
+        raise ValueError("x2d is an empty batch (F = 0)")
+    if P < 3:
+        raise ValueError(f"x2d has P = {P} joints; at least 3 are needed")
+    if P != dictionary.num_joints:
+        raise ValueError(f"x2d has P = {P} joints but the dictionary ({dictionary.skeleton}) has "
+                         f"{dictionary.num_joints}")
+    if weights is None:
+        w = np.ones((F, P))
+    else:
+        w = as_array(weights, "weights", ndim=(1, 2))
+        if w.ndim == 1:
+            w = np.broadcast_to(w, (F, P)) if w.shape[0] == P else w
+        if w.shape != (F, P):
+            raise ValueError(f"weights must have shape (F, P) = {(F, P)} or (P,), got {w.shape}")
+        if np.any(w < 0):
+            raise ValueError("weights must be >= 0 (use 0 for missing joints)")
+        few = np.flatnonzero((w > 0).sum(axis=1) < 3)
+        if few.size:
+            raise ValueError(f"{few.size} frame(s) have fewer than 3 joints with positive weight "
+                             f"(first: frame {few[0]}); such frames cannot be lifted")
+    # coincident joints leave the scale undefined
+    wn = w / w.sum(axis=1, keepdims=True)
+    c = np.einsum("fdp,fp->fd", X, wn)
+    spread = np.einsum("fdp,fp->f", (X - c[..., None]) ** 2, wn)
+    flat = np.flatnonzero(spread <= 1e-12 * np.maximum(np.abs(X).max(axis=(1, 2)) ** 2, 1e-300))
+    if flat.size:
+        raise ValueError(f"{flat.size} frame(s) have all (weighted) joints coincident (first: frame "
+                         f"{flat[0]}); a 2D pose needs spread to be lifted")
+    return X, np.ascontiguousarray(w), single
+
+
+def _normalise(X, w):
+    """Per-frame weighted centring and scale (mean of the two axis stds), in NumPy float64."""
+    wn = w / w.sum(axis=1, keepdims=True)
+    c = np.einsum("fdp,fp->fd", X, wn)
+    Xc = X - c[..., None]
+    var = np.einsum("fdp,fp->fd", Xc**2, wn)
+    s = np.sqrt(var).mean(axis=1)
+    return Xc / s[:, None, None], c, s
+
+
+@partial(jax.jit, static_argnames=("config", "n_steps"))
+def _block(state, X, w, atoms, alpha, beta, config, n_steps):
+    S = jax.vmap(residual_operator)(w)
+    return jax.vmap(alt.run_block, in_axes=(0, 0, 0, None, None, None, None, None))(
+        state, X, S, atoms, alpha, beta, config, n_steps)
+
+
+@partial(jax.jit, static_argnames=("config",))
+def _init(X, atoms, config):
+    del config
+    return jax.vmap(lambda x: alt.init_state(atoms, x.dtype))(X)
+
+
+def _bucket(n, batch_size):
+    """Batch sizes come from a small set (powers of 4 times 64) so few programs get compiled."""
+    b = 64
+    while b < n and b < batch_size:
+        b *= 4
+    return min(b, batch_size) if n > 64 else b
+
+
+def _schedule(Xn, w, atoms, alpha, beta, config, dtype, batch_size, block, progress):
+    """Run the solver over all frames with slot refilling: a finished frame's slot is handed to
+    the next waiting frame, and the batch shrinks once the queue is empty, so the work per
+    frame is close to its own iteration count rather than the slowest frame's."""
+    F = Xn.shape[0]
+    out = None
+    pending = 0
+    B = _bucket(F, batch_size)
+    slot_frame = np.full(B, -1)
+    Xs = np.zeros((B,) + Xn.shape[1:], dtype)
+    ws = np.ones((B, Xn.shape[2]), dtype)
+    state = None
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=F, desc="lift", unit="frame")
+    while True:
+        # refill empty slots
+        empty = np.flatnonzero(slot_frame < 0)
+        n_new = min(len(empty), F - pending)
+        fresh = empty[:n_new]
+        if n_new:
+            idx = np.arange(pending, pending + n_new)
+            pending += n_new
+            slot_frame[fresh] = idx
+            Xs[fresh] = Xn[idx]
+            ws[fresh] = w[idx]
+        if state is None:
+            state = jax.device_get(_init(jnp.asarray(Xs), atoms, config))
+            state = alt.State(*[np.array(a) for a in state])
+            init_row = jax.tree.map(lambda a: a[0].copy(), state)
+        elif n_new:
+            for name, a in zip(alt.State._fields, state):
+                a[fresh] = getattr(init_row, name)
+        # padding slots are marked converged so they do no work
+        state.converged[slot_frame < 0] = True
+        if (slot_frame >= 0).sum() == 0:
+            break
+        new = _block(alt.State(*map(jnp.asarray, state)), jnp.asarray(Xs), jnp.asarray(ws),
+                     atoms, alpha, beta, config, block)
+        state = alt.State(*[np.array(a) for a in jax.device_get(new)])
+        done = (state.converged | (state.iterations >= config.max_iter)) & (slot_frame >= 0)
+        if out is None:
+            out = alt.State(*[np.zeros((F,) + a.shape[1:], a.dtype) for a in state])
+        finished = np.flatnonzero(done)
+        if finished.size:
+            for name, a in zip(alt.State._fields, state):
+                getattr(out, name)[slot_frame[finished]] = a[finished]
+            slot_frame[finished] = -1
+            if bar is not None:
+                bar.update(finished.size)
+        n_live = int((slot_frame >= 0).sum()) + (F - pending)
+        if n_live == 0:
+            break
+        # shrink the batch once the queue is drained
+        if pending == F:
+            nb = _bucket(n_live, batch_size)
+            if nb < B:
+                live = np.flatnonzero(slot_frame >= 0)
+                keep = np.concatenate([live, np.flatnonzero(slot_frame < 0)[: nb - live.size]])
+                slot_frame, Xs, ws = slot_frame[keep], Xs[keep], ws[keep]
+                state = alt.State(*[a[keep] for a in state])
+                B = nb
+    if bar is not None:
+        bar.close()
+    return out
+
+
+def lift(x2d, dictionary: Dictionary, *, alpha: float = 0.1, beta: float = 1.0,
+         method: str = "sdm", init: str = "identity", weights=None, max_iter: int = 1000,
+         tol: float = 1e-6, inner_max_iter: int = 50, inner_tol: float = 1e-6,
+         rotation: str = "exact", normalize: bool = True, dtype=None, batch_size: int = 4096,
+         block: int = 10, progress: bool = False) -> LiftResult:
+    """Lift 2D joints to 3D with the SDM (or the SR baseline).
+
+    Args:
+      x2d: ``(F, 2, P)`` or ``(2, P)`` 2D joints (pixels or any unit), columns in the
+        dictionary's joint order.
+      dictionary: a :class:`Dictionary` with ``P`` joints.
+      alpha: l1 weight on the sparse codes (normalised units).
+      beta: ridge weight on the dense codes, as ``beta/2 ||cv||^2`` (docs/ALGORITHM.md).
+      method: ``"sdm"`` (needs ``dictionary.Bv``) or ``"sr"`` (uses ``Bu`` only).
+      init: ``"identity"`` (``R = [I|0]``, codes 0: the paper's "Ours").
+      weights: ``(F, P)`` or ``(P,)`` per-joint confidences >= 0 (0 = missing).
+      max_iter, tol: outer iterations and relative objective tolerance (paper: 1e-6).
+      inner_max_iter, inner_tol: FISTA budget per outer iteration.
+      rotation: ``"exact"``, ``"svd"`` or ``"ls"`` (see :mod:`sdm_jax.solvers.rotation`).
+      normalize: centre and scale each frame (undone on output). With ``False`` the objective
+        is solved on ``x2d`` exactly as given.
+      dtype: float32 (default) or float64 (needs ``jax_enable_x64``).
+      batch_size: frames solved at once; block: outer iterations between scheduler checks.
+      progress: show a progress bar.
+    Returns:
+      :class:`LiftResult` (NumPy arrays; a leading axis of 1 is kept for a single frame input).
+    """
+    X, w, _single = validate_inputs(x2d, dictionary, weights)
+    alpha = nonneg_scalar(alpha, "alpha")
+    beta = nonneg_scalar(beta, "beta")
+    positive_int(max_iter, "max_iter")
+    positive_int(batch_size, "batch_size")
+    positive_int(block, "block")
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; choose one of {METHODS}")
+    if init not in INITS:
+        raise ValueError(f"unknown init {init!r}; choose one of {INITS}")
+    if method == "sdm" and dictionary.Bv is None:
+        raise ValueError("method='sdm' needs a dictionary with a deformation part Bv; this one is "
+                         "an SR dictionary (use method='sr')")
+    if tol < 0 or not np.isfinite(tol):
+        raise ValueError(f"tol must be a finite number >= 0, got {tol}")
+    dtype = _resolve_dtype(dtype)
+    if normalize:
+        Xn, centre, scale = _normalise(X, w)
+    else:
+        Xn, centre, scale = X, np.zeros((X.shape[0], 2)), np.ones(X.shape[0])
+    d = dictionary.astype(dtype)
+    atoms = alt.Atoms.build(d.Bu, d.Bv if method == "sdm" else None)
+    config = alt.Config(max_iter=int(max_iter), tol=float(tol), inner_max_iter=int(inner_max_iter),
+                        inner_tol=float(inner_tol), rotation=rotation)
+    if rotation not in ("exact", "svd", "ls"):
+        raise ValueError(f"unknown rotation {rotation!r}; use 'exact', 'svd' or 'ls'")
+    st = _schedule(Xn.astype(dtype), w.astype(dtype), atoms, jnp.asarray(alpha, dtype),
+                   jnp.asarray(beta, dtype), config, dtype, int(batch_size), int(block), progress)
+    Y = np.einsum("fk,kj->fj", st.cu, np.asarray(atoms.Bu))
+    if atoms.Bv.shape[0]:
+        Y = Y + np.einsum("fk,kj->fj", st.cv, np.asarray(atoms.Bv))
+    Y = Y.reshape(X.shape[0], 3, -1)
+    Q = np.asarray(jax.vmap(complete_rotation)(jnp.asarray(st.R)))
+    s = scale.astype(dtype)[:, None, None]
+    pose3d = (Y * s).astype(dtype)
+    return LiftResult(
+        pose3d=pose3d, pose3d_camera=np.einsum("fij,fjp->fip", Q, pose3d).astype(dtype),
+        rotation=st.R, coef_sparse=st.cu, coef_dense=st.cv, objective=st.objective,
+        iterations=st.iterations, converged=st.converged, scale=scale.astype(dtype),
+        centre=centre.astype(dtype))

@@ -1,0 +1,179 @@
+"""Algorithm 1: alternating minimisation of the SDM (and SR) objective, one frame at a time.
+
+Pure functions of arrays; batch with ``jax.vmap``. The loop is::
+
+    (cu, cv) <- exact joint minimiser for fixed R   (FISTA on the reduced lasso + closed-form cv)
+    R        <- exact rotation step for fixed Y      (Newton on SO(3), see rotation.py)
+
+until the relative objective change falls below ``tol``. See docs/ALGORITHM.md.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from sdm_jax.solvers.dense import RidgeFactor
+from sdm_jax.solvers.rotation import moments, rotation_step
+from sdm_jax.solvers.sparse import fista
+
+
+class Atoms(NamedTuple):
+    """Dictionary arrays in the flat layout the kernels use (shared by all frames).
+
+    Bu: ``(K, 3P)``; Bv: ``(Kv, 3P)`` (``Kv = 0`` for SR); Gu, Gv: ``(3P, 3P)`` Gram matrices
+    ``B^T B``, computed once per dictionary because every frame's projected Gram is
+    ``T G T^T`` with the small per-frame ``T = R kron S^T``.
+    """
+
+    Bu: jax.Array
+    Bv: jax.Array
+    Gu: jax.Array
+    Gv: jax.Array
+
+    @classmethod
+    def build(cls, Bu, Bv=None):
+        """From ``(K, 3, P)`` (and ``(Kv, 3, P)`` or ``None``) atoms."""
+        K, _, P = Bu.shape
+        Bu_f = Bu.reshape(K, 3 * P)
+        Bv_f = (jnp.zeros((0, 3 * P), Bu.dtype) if Bv is None
+                else Bv.reshape(Bv.shape[0], 3 * P).astype(Bu.dtype))
+        return cls(Bu_f, Bv_f, Bu_f.T @ Bu_f, Bv_f.T @ Bv_f)
+
+    @property
+    def num_joints(self):
+        return self.Bu.shape[1] // 3
+
+
+class Config(NamedTuple):
+    """Static solver settings (hashable: they select the compiled program)."""
+
+    max_iter: int = 1000
+    tol: float = 1e-6
+    inner_max_iter: int = 50
+    inner_tol: float = 1e-6
+    rotation: str = "exact"
+    n_newton: int = 8
+
+
+class State(NamedTuple):
+    """Per-frame solver state. R: (2,3); cu: (K,); cv: (Kv,); objective, prev: (); iterations:
+    () int32; converged: () bool."""
+
+    R: jax.Array
+    cu: jax.Array
+    cv: jax.Array
+    objective: jax.Array
+    prev: jax.Array
+    iterations: jax.Array
+    converged: jax.Array
+
+
+def init_state(atoms: Atoms, dtype, R0=None, cu0=None, cv0=None) -> State:
+    """Identity start ``R = [I|0]``, ``cu = cv = 0`` unless given (the paper's "Ours")."""
+    K, Kv = atoms.Bu.shape[0], atoms.Bv.shape[0]
+    R = jnp.eye(2, 3, dtype=dtype) if R0 is None else jnp.asarray(R0, dtype)
+    cu = jnp.zeros(K, dtype) if cu0 is None else jnp.asarray(cu0, dtype)
+    cv = jnp.zeros(Kv, dtype) if cv0 is None else jnp.asarray(cv0, dtype)
+    inf = jnp.asarray(jnp.inf, dtype)
+    return State(R, cu, cv, inf, inf, jnp.zeros((), jnp.int32), jnp.zeros((), bool))
+
+
+def _projector(R, S):
+    """``T = R kron S^T`` ``(2P, 3P)``: ``vec(R Y S) = T vec(Y)`` (row-major vec)."""
+    return jnp.kron(R, S.T)
+
+
+def coefficient_step(X, S, R, atoms: Atoms, alpha, beta, cu0, config: Config):
+    """Exact joint minimiser over ``(cu, cv)`` for a fixed camera.
+
+    Args:
+      X: ``(2, P)``; S: ``(P, P)`` residual operator; R: ``(2, 3)``; cu0: ``(K,)`` warm start.
+    Returns:
+      ``(cu (K,), cv (Kv,), inner_iterations ())``.
+    """
+    T = _projector(R, S)
+    b = (X @ S).reshape(-1)
+    Gu_t = T @ atoms.Gu @ T.T
+    Au = lambda c: T @ (c @ atoms.Bu)            # (K,) -> (2P,)
+    AuT = lambda r: atoms.Bu @ (T.T @ r)         # (2P,) -> (K,)
+    if atoms.Bv.shape[0] > 0:
+        factor = RidgeFactor(T @ atoms.Gv @ T.T, beta)
+        Mh = factor.sqrt_metric()
+        L = jnp.linalg.eigvalsh(Mh @ Gu_t @ Mh)[-1]
+        metric = factor.apply_metric
+    else:
+        L = jnp.linalg.eigvalsh(Gu_t)[-1]
+        metric = lambda r: r
+    res = fista(lambda c: AuT(metric(Au(c) - b)), cu0, alpha, L,
+                max_iter=config.inner_max_iter, tol=config.inner_tol)
+    cu = res.x
+    if atoms.Bv.shape[0] > 0:
+        cv = atoms.Bv @ (T.T @ factor.solve(b - Au(cu)))
+    else:
+        cv = jnp.zeros((0,), X.dtype)
+    return cu, cv, res.iterations
+
+
+def shape(atoms: Atoms, cu, cv):
+    """``Y (3, P)`` from codes."""
+    y = cu @ atoms.Bu
+    if atoms.Bv.shape[0] > 0:
+        y = y + cv @ atoms.Bv
+    return y.reshape(3, -1)
+
+
+def objective(X, S, R, cu, cv, atoms: Atoms, alpha, beta):
+    """The SDM objective of docs/ALGORITHM.md for one frame: ``()``."""
+    r = (X - R @ shape(atoms, cu, cv)) @ S
+    return 0.5 * jnp.sum(r * r) + alpha * jnp.sum(jnp.abs(cu)) + 0.5 * beta * jnp.sum(cv * cv)
+
+
+def outer_step(state: State, X, S, atoms: Atoms, alpha, beta, config: Config) -> State:
+    """One iteration of Algorithm 1 (coefficients, then rotation) with the stopping test."""
+    cu, cv, _ = coefficient_step(X, S, state.R, atoms, alpha, beta, state.cu, config)
+    Y = shape(atoms, cu, cv)
+    C, N = moments(X, Y, S)
+    R = rotation_step(C, N, state.R, method=config.rotation, n_newton=config.n_newton)
+    f = objective(X, S, R, cu, cv, atoms, alpha, beta)
+    tiny = jnp.finfo(f.dtype).tiny
+    conv = jnp.abs(state.objective - f) <= config.tol * jnp.maximum(jnp.abs(f), tiny)
+    return State(R, cu, cv, f, state.objective, state.iterations + 1, conv)
+
+
+def _active(state: State, config: Config):
+    return (~state.converged) & (state.iterations < config.max_iter)
+
+
+def run_block(state: State, X, S, atoms: Atoms, alpha, beta, config: Config, n_steps: int):
+    """Up to ``n_steps`` outer iterations; a converged frame is left unchanged (frozen).
+
+    Used by the front door's batch scheduler, which swaps finished frames out between blocks so
+    a batch never waits for its slowest frame.
+    """
+
+    def body(_, s):
+        new = outer_step(s, X, S, atoms, alpha, beta, config)
+        keep = _active(s, config)
+        return jax.tree.map(lambda a, b: jnp.where(keep, a, b), new, s)
+
+    return jax.lax.fori_loop(0, n_steps, body, state)
+
+
+def solve(X, S, atoms: Atoms, alpha, beta, config: Config = Config(), state: State | None = None):
+    """Algorithm 1 to convergence for one frame (``lax.while_loop``; jit/vmap friendly).
+
+    Args:
+      X: ``(2, P)`` centred 2D joints (normalised units); S: ``(P, P)`` residual operator;
+      atoms: :class:`Atoms`; alpha, beta: ``()``; state: start (identity when ``None``).
+    Returns:
+      Final :class:`State`.
+    """
+    if state is None:
+        state = init_state(atoms, X.dtype)
+    return jax.lax.while_loop(
+        lambda s: _active(s, config),
+        lambda s: outer_step(s, X, S, atoms, alpha, beta, config),
+        state)
