@@ -162,7 +162,7 @@ def run_block(state: State, X, S, atoms: Atoms, alpha, beta, config: Config, n_s
     return jax.lax.fori_loop(0, n_steps, body, state)
 
 
-def solve(X, S, atoms: Atoms, alpha, beta, config: Config = Config(), state: State | None = None):
+def solve(X, S, atoms: Atoms, alpha, beta, config: Config | None = None, state: State | None = None):
     """Algorithm 1 to convergence for one frame (``lax.while_loop``; jit/vmap friendly).
 
     Args:
@@ -171,6 +171,7 @@ def solve(X, S, atoms: Atoms, alpha, beta, config: Config = Config(), state: Sta
     Returns:
       Final :class:`State`.
     """
+    config = Config() if config is None else config
     if state is None:
         state = init_state(atoms, X.dtype)
     return jax.lax.while_loop(

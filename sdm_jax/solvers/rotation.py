@@ -16,7 +16,6 @@ import jax.numpy as jnp
 from sdm_jax.camera import complete_rotation
 
 
-
 def moments(X, Y, S):
     """``C (3, 3) = Yt Yt^T`` and ``N (3, 2) = Yt Xt^T`` with ``Yt = Y S``, ``Xt = X S``."""
     Yt = Y @ S

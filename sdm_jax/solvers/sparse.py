@@ -6,7 +6,8 @@ One problem in, one solution out; batch with ``jax.vmap``.
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
