@@ -1,0 +1,26 @@
+"""Random and planted SDM problems shared by the solver tests (float64 NumPy)."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+
+def unit_atoms(rng, K, P):
+    """``(K, 3, P)`` zero-mean atoms with unit Frobenius norm."""
+    B = rng.normal(size=(K, 3, P))
+    B -= B.mean(axis=2, keepdims=True)
+    return B / np.linalg.norm(B.reshape(K, -1), axis=1)[:, None, None]
+
+
+def planted(rng, K=24, Kv=12, P=12, n_active=3, noise=0.0):
+    """A planted frame: sparse cu*, dense cv*, random rotation, X = R* Y* (+ noise)."""
+    Bu, Bv = unit_atoms(rng, K, P), unit_atoms(rng, Kv, P)
+    cu = np.zeros(K)
+    cu[rng.choice(K, n_active, replace=False)] = rng.uniform(1.0, 3.0, n_active) * rng.choice(
+        [-1, 1], n_active)
+    cv = 0.3 * rng.normal(size=Kv)
+    Q = Rotation.random(random_state=rng).as_matrix()
+    Y = np.tensordot(cu, Bu, 1) + np.tensordot(cv, Bv, 1)
+    X = Q[:2] @ Y + noise * rng.normal(size=(2, P))
+    return dict(X=X, Bu=Bu, Bv=Bv, cu=cu, cv=cv, R=Q[:2], Y=Y)

@@ -1,0 +1,36 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from sdm_jax.solvers.dense import RidgeFactor, ridge
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(2, 12), st.integers(1, 40), st.floats(1e-3, 50.0), st.integers(0, 9999))
+def test_ridge_equals_normal_equations(m, K, beta, seed):
+    rng = np.random.default_rng(seed)
+    with jax.enable_x64(True):
+        A = rng.normal(size=(m, K))
+        r = rng.normal(size=m)
+        ref = np.linalg.solve(A.T @ A + beta * np.eye(K), A.T @ r)   # the K x K form
+        got = np.asarray(ridge(jnp.asarray(A), jnp.asarray(r), beta))
+        np.testing.assert_allclose(got, ref, rtol=1e-8, atol=1e-10)
+
+
+def test_metric_and_beta_zero_limit():
+    rng = np.random.default_rng(0)
+    with jax.enable_x64(True):
+        A = rng.normal(size=(6, 3))                     # rank 3 < 6: G is singular
+        G = A @ A.T
+        for beta in (0.0, 0.7):
+            f = RidgeFactor(jnp.asarray(G), beta)
+            M = np.asarray(f.U @ jnp.diag(f.metric) @ f.U.T)
+            assert np.all(np.isfinite(M))
+            if beta > 0:
+                np.testing.assert_allclose(M, beta * np.linalg.inv(G + beta * np.eye(6)), atol=1e-10)
+            else:
+                # beta -> 0: M -> projector onto the null space of A^T (what cv cannot explain)
+                P_null = np.eye(6) - A @ np.linalg.pinv(A)
+                np.testing.assert_allclose(M, P_null, atol=1e-8)
