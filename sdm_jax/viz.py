@@ -14,13 +14,28 @@ def _limb_colour(skel, i, j):
     return COLOURS[side]
 
 
-def draw_2d(ax, x2d, skeleton, *, invert_y=True, title=None):
-    """Draw one 2D pose ``(2, P)`` with limbs coloured by side (left blue, right red)."""
+def draw_2d(ax, x2d, skeleton, *, invert_y=True, title=None, weights=None, limits=None):
+    """Draw one 2D pose ``(2, P)`` with limbs coloured by side (left blue, right red).
+
+    weights: optional ``(P,)``; joints of weight 0 (missing) are drawn hollow and their limbs
+      thin and dashed, so a picture shows which joints the lift had to infer.
+    limits: optional ``(xmin, xmax, ymin, ymax)`` (fixed axes, e.g. for animations).
+    """
     skel = get_skeleton(skeleton)
+    x2d = np.asarray(x2d)
+    miss = np.zeros(x2d.shape[1], bool) if weights is None else np.asarray(weights) <= 0
     for i, j in skel.limbs:
-        ax.plot(x2d[0, [i, j]], x2d[1, [i, j]], color=_limb_colour(skel, i, j), lw=2)
-    ax.scatter(x2d[0], x2d[1], s=8, c="k", zorder=3)
+        dashed = miss[i] or miss[j]
+        ax.plot(x2d[0, [i, j]], x2d[1, [i, j]], color=_limb_colour(skel, i, j),
+                lw=1 if dashed else 2, ls="--" if dashed else "-", alpha=0.5 if dashed else 1)
+    ax.scatter(x2d[0, ~miss], x2d[1, ~miss], s=8, c="k", zorder=3)
+    if miss.any():
+        ax.scatter(x2d[0, miss], x2d[1, miss], s=14, facecolors="none", edgecolors="0.4",
+                   zorder=3)
     ax.set_aspect("equal")
+    if limits is not None:
+        ax.set_xlim(limits[0], limits[1])
+        ax.set_ylim(limits[2], limits[3])
     if invert_y and not ax.yaxis_inverted():
         ax.invert_yaxis()
     ax.set_xticks([])
@@ -37,9 +52,13 @@ def view_rotation(azimuth_deg, elevation_deg=10.0):
     return Rx @ Ry
 
 
-def draw_3d_view(ax, pose_cam, skeleton, azimuth_deg, *, elevation_deg=10.0, gt=None, title=None):
+def draw_3d_view(ax, pose_cam, skeleton, azimuth_deg, *, elevation_deg=10.0, gt=None, title=None,
+                 half_width=None):
     """Draw a camera-frame 3D pose ``(3, P)`` seen from a novel view (orthographic), optionally
-    over a ground-truth pose in grey."""
+    over a ground-truth pose ``(3, P)`` in grey (same unit; centred independently).
+
+    half_width: optional fixed half extent of the axes around the pose centre.
+    """
     Rv = view_rotation(azimuth_deg, elevation_deg)
     if gt is not None:
         g = Rv @ (gt - gt.mean(axis=1, keepdims=True))
@@ -47,24 +66,26 @@ def draw_3d_view(ax, pose_cam, skeleton, azimuth_deg, *, elevation_deg=10.0, gt=
         for i, j in skel.limbs:
             ax.plot(g[0, [i, j]], g[1, [i, j]], color="0.75", lw=3, zorder=1)
     p = Rv @ (pose_cam - pose_cam.mean(axis=1, keepdims=True))
-    draw_2d(ax, p[:2], skeleton, title=title)
+    lim = None if half_width is None else (-half_width, half_width, -half_width, half_width)
+    draw_2d(ax, p[:2], skeleton, title=title, limits=lim)
 
 
 def figure_lifts(x2d, pose3d_camera, skeleton, *, frames=None, gt=None, views=(60.0, -90.0),
-                 max_frames=6, titles=None):
+                 max_frames=6, titles=None, weights=None):
     """A page of frames: the 2D input and the 3D estimate in two novel views (Fig. 5 analog).
 
     Args:
       x2d: ``(F, 2, P)``; pose3d_camera: ``(F, 3, P)``; gt: optional ``(F, 3, P)`` ground truth
         (camera frame), drawn in grey behind the estimate.
+      frames: frame indices to show (default: ``max_frames`` spread evenly).
+      views: azimuths (degrees) of the novel views about the camera's vertical axis.
+      titles: one label per shown frame (default ``"frame i"``).
+      weights: optional ``(F, P)`` joint weights; missing joints (0) are drawn hollow.
     Returns:
       a matplotlib Figure.
     """
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-
+    plt = _pyplot()
+    x2d, pose3d_camera = np.asarray(x2d), np.asarray(pose3d_camera)
     F = x2d.shape[0]
     if frames is None:
         frames = np.linspace(0, F - 1, min(F, max_frames)).round().astype(int)
@@ -73,9 +94,129 @@ def figure_lifts(x2d, pose3d_camera, skeleton, *, frames=None, gt=None, views=(6
                              squeeze=False)
     for r, f in enumerate(frames):
         t = titles[r] if titles is not None else f"frame {f}"
-        draw_2d(axes[r, 0], x2d[f], skeleton, title=f"2D input, {t}")
+        draw_2d(axes[r, 0], x2d[f], skeleton, title=f"2D input, {t}",
+                weights=None if weights is None else weights[f])
         for c, az in enumerate(views):
             draw_3d_view(axes[r, 1 + c], pose3d_camera[f], skeleton, az,
                          gt=None if gt is None else gt[f], title=f"3D, view {az:+.0f} deg")
     fig.tight_layout()
     return fig
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+ANIMATION_SUFFIXES = (".gif", ".mp4")
+
+
+def animation_writer(suffix: str, fps: float):
+    """A matplotlib writer for ``.gif`` (Pillow) or ``.mp4`` (ffmpeg); ``ValueError`` saying
+    what to install when the needed one is missing."""
+    from matplotlib import animation
+
+    if suffix == ".gif":
+        if not animation.writers.is_available("pillow"):
+            raise ValueError("writing a .gif needs Pillow (pip install pillow); or write .mp4 "
+                             "(needs ffmpeg) or a still picture (.png)")
+        return animation.PillowWriter(fps=fps)
+    if suffix == ".mp4":
+        if not animation.writers.is_available("ffmpeg"):
+            raise ValueError("writing an .mp4 needs the ffmpeg program on PATH; or write .gif "
+                             "(needs Pillow) or a still picture (.png)")
+        return animation.FFMpegWriter(fps=fps)
+    raise ValueError(f"animations are written as {ANIMATION_SUFFIXES}, got {suffix!r}")
+
+
+def _extent_2d(x2d, weights):
+    """(xmin, xmax, ymin, ymax) covering every valid joint of every frame, with a margin."""
+    x = np.asarray(x2d)
+    m = np.ones(x.shape[::2], bool) if weights is None else np.asarray(weights) > 0
+    xs, ys = x[:, 0][m], x[:, 1][m]
+    pad = 0.08 * max(np.ptp(xs), np.ptp(ys), 1e-9)
+    return xs.min() - pad, xs.max() + pad, ys.min() - pad, ys.max() + pad
+
+
+def animate_lifts(path, x2d, pose3d_camera, skeleton, *, weights=None, views=(60.0, -90.0),
+                  fps: float = 10.0, frames=None, titles=None, dpi: int = 80):
+    """Write an animated ``.gif`` or ``.mp4``: per frame the 2D input and two novel 3D views.
+
+    Args:
+      path: output file (``.gif``: Pillow; ``.mp4``: ffmpeg).
+      x2d: ``(F, 2, P)``; pose3d_camera: ``(F, 3, P)``; weights: optional ``(F, P)``.
+      frames: indices to animate (default all); titles: per-frame labels (length F).
+    Returns:
+      the path. Raises ``ValueError`` when the writer for the suffix is not installed.
+    """
+    from pathlib import Path
+
+    from matplotlib import animation
+
+    path = Path(path)
+    writer = animation_writer(path.suffix.lower(), fps)
+    plt = _pyplot()
+    x2d, pose3d_camera = np.asarray(x2d), np.asarray(pose3d_camera)
+    frames = np.arange(x2d.shape[0]) if frames is None else np.asarray(frames)
+    lim2 = _extent_2d(x2d[frames], None if weights is None else np.asarray(weights)[frames])
+    cen = pose3d_camera - pose3d_camera.mean(axis=2, keepdims=True)
+    half = 1.1 * float(np.linalg.norm(cen[frames], axis=1).max())
+    fig, axes = plt.subplots(1, 1 + len(views), figsize=(2.4 * (1 + len(views)), 2.6))
+
+    def draw(f):
+        for ax in axes:
+            ax.cla()
+        t = titles[f] if titles is not None else f"frame {f}"
+        draw_2d(axes[0], x2d[f], skeleton, title=f"2D input, {t}", limits=lim2,
+                weights=None if weights is None else weights[f])
+        for c, az in enumerate(views):
+            draw_3d_view(axes[1 + c], pose3d_camera[f], skeleton, az, half_width=half,
+                         title=f"3D, view {az:+.0f} deg")
+        return []
+
+    anim = animation.FuncAnimation(fig, draw, frames=[int(f) for f in frames], blit=False)
+    try:
+        anim.save(str(path), writer=writer, dpi=dpi)
+    finally:
+        plt.close(fig)
+    return path
+
+
+STILL_SUFFIXES = (".png", ".pdf", ".svg", ".jpg", ".jpeg")
+
+
+def save_poses_figure(path, poses, *, frames=None, max_frames: int = 6, fps: float = 10.0,
+                      views=(60.0, -90.0)):
+    """Picture of a lifted-poses file (:class:`sdm_jax.io.PosesFile`): a still page of frames
+    (``.png``, ``.pdf``, ``.svg``, ``.jpg``) or an animation of every frame (``.gif``, ``.mp4``).
+
+    Returns the path; ``ValueError`` for another suffix or a missing animation writer.
+    """
+    from pathlib import Path
+
+    path = Path(path)
+    suffix = path.suffix.lower()
+    x2d, cam, w = poses.x2d_fcp, poses.pose3d_fcp, poses.weights
+    labels = [f"id {i}" + (f" p{p}" if p else "") for i, p in zip(poses.frame_ids.tolist(),
+                                                                  poses.person.tolist())]
+    if suffix in ANIMATION_SUFFIXES:
+        return animate_lifts(path, x2d, cam, poses.skeleton, weights=w, views=views, fps=fps,
+                             frames=frames, titles=labels)
+    if suffix not in STILL_SUFFIXES:
+        raise ValueError(f"{path}: picture must end in one of {STILL_SUFFIXES + ANIMATION_SUFFIXES}")
+    F = x2d.shape[0]
+    if frames is None:
+        frames = np.linspace(0, F - 1, min(F, max_frames)).round().astype(int)
+    frames = np.asarray(frames)
+    fig = figure_lifts(x2d, cam, poses.skeleton, frames=frames, views=views, weights=w,
+                       titles=[labels[f] for f in frames])
+    plt = _pyplot()
+    try:
+        fig.savefig(path, dpi=90)
+    finally:
+        plt.close(fig)
+    return path
