@@ -11,6 +11,8 @@ try:
 except PackageNotFoundError:  # running from a source tree that was not installed
     __version__ = "0.0.0+local"
 
+from sdm_jax.solvers.convex import ConvexResult, convex_init, convex_relaxation, prox_spectral_norm
+from sdm_jax.solvers.pmp import PMPResult, pmp
 from sdm_jax import metrics
 from sdm_jax.dictionary import Dictionary
 from sdm_jax.lift import LiftResult, lift

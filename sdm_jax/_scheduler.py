@@ -39,10 +39,14 @@ def _bucket(n, batch_size):
     return min(b, batch_size) if n > 64 else b
 
 
-def schedule(Xn, w, atoms, alpha, beta, config, dtype, batch_size, block, progress):
+def schedule(Xn, w, atoms, alpha, beta, config, dtype, batch_size, block, progress, init=None):
     """Run the solver over all frames with slot refilling: a finished frame's slot is handed to
     the next waiting frame, and the batch shrinks once the queue is empty, so the work per
-    frame is close to its own iteration count rather than the slowest frame's."""
+    frame is close to its own iteration count rather than the slowest frame's.
+
+    ``init``: optional per-frame start ``(R0 (F,2,3), cu0 (F,K), cv0 (F,Kv))`` (NumPy); the
+    identity start of :func:`alt.init_state` otherwise.
+    """
     F = Xn.shape[0]
     out = None
     pending = 0
@@ -73,6 +77,8 @@ def schedule(Xn, w, atoms, alpha, beta, config, dtype, batch_size, block, progre
         elif n_new:
             for name, a in zip(alt.State._fields, state):
                 a[fresh] = getattr(init_row, name)
+        if n_new and init is not None:
+            state.R[fresh], state.cu[fresh], state.cv[fresh] = (a[idx] for a in init)
         # padding slots are marked converged so they do no work
         state.converged[slot_frame < 0] = True
         if (slot_frame >= 0).sum() == 0:

@@ -18,8 +18,8 @@ from sdm_jax.camera import complete_rotation
 from sdm_jax.dictionary import Dictionary
 from sdm_jax.solvers import alternating as alt
 
-METHODS = ("sdm", "sr")
-INITS = ("identity",)
+METHODS = ("sdm", "sr", "convex", "pmp")
+INITS = ("identity", "multistart", "convex")
 
 
 class LiftResult(NamedTuple):
@@ -115,11 +115,99 @@ def _normalise(X, w):
     return Xc / s[:, None, None], c, s
 
 
+def yaw_starts(n, vertical_axis=1):
+    """``(n, 2, 3)`` cameras: the identity view turned by ``2 pi j / n`` about the canonical
+    vertical axis (``y`` for sdm_jax dictionaries: x = subject's left, y = down, z = back)."""
+    out = np.zeros((n, 2, 3))
+    a, b = [i for i in range(3) if i != vertical_axis]
+    for j in range(n):
+        t = 2 * np.pi * j / n
+        Q = np.eye(3)
+        Q[a, a], Q[a, b], Q[b, a], Q[b, b] = np.cos(t), np.sin(t), -np.sin(t), np.cos(t)
+        out[j] = Q[:2]
+    return out
+
+
+def _check_cameras(R0, F):
+    R0 = as_array(R0, "init", ndim=(2, 3))
+    if R0.ndim == 2:
+        R0 = np.broadcast_to(R0, (F, 2, 3))
+    if R0.shape != (F, 2, 3):
+        raise ValueError(f"init cameras must have shape (F, 2, 3) = {(F, 2, 3)}, got {R0.shape}")
+    err = np.abs(np.einsum("fij,fkj->fik", R0, R0) - np.eye(2)).max()
+    if err > 1e-4:
+        raise ValueError(f"init cameras must have orthonormal rows (max deviation {err:.2g})")
+    return np.ascontiguousarray(R0)
+
+
+def _map_frames(fn, arrays, batch_size):
+    """``jit(vmap(fn))`` over frames in fixed-size chunks (the last padded) -> NumPy pytree."""
+    F = arrays[0].shape[0]
+    B = min(_bucket_size(F), batch_size)
+    f = jax.jit(jax.vmap(fn))  # baselines are compiled per call: their closures hold the atoms
+    outs = []
+    for i in range(0, F, B):
+        chunk = [a[i:i + B] for a in arrays]
+        n = chunk[0].shape[0]
+        if n < B:  # pad by repeating the first frame: same program, no recompilation
+            chunk = [np.concatenate([c, np.repeat(c[:1], B - n, axis=0)]) for c in chunk]
+        out = jax.device_get(f(*map(jnp.asarray, chunk)))
+        outs.append(jax.tree.map(lambda a, n=n: np.asarray(a)[:n], out))
+    return jax.tree.map(lambda *a: np.concatenate(a), *outs)
+
+
+def _bucket_size(F):
+    b = 64
+    while b < F:
+        b *= 4
+    return b
+
+
+def _lift_baseline(method, Xn, w, d, alpha, scale, centre, dtype, batch_size, max_iter, n_bases):
+    """The paper's baselines on ``Bu``: convex relaxation (Zhou et al.) and PMP (Ramakrishna)."""
+    from sdm_jax.skeletons import get_skeleton
+
+    Xn, w = Xn.astype(dtype), w.astype(dtype)
+    F = Xn.shape[0]
+    if method == "convex":
+        from sdm_jax.solvers.convex import convex_relaxation
+
+        r = _map_frames(lambda x, wi: convex_relaxation(x, d.Bu, alpha, weights=wi,
+                                                        max_iter=max_iter),
+                        (Xn, w), batch_size)
+        Y, Q, R, coef = r.Y, r.rotation, r.R, r.coef_signed
+        obj, its, conv = r.objective, r.iterations, r.converged
+        cam_scale = np.ones(F, dtype)
+    else:
+        from sdm_jax.solvers.pmp import pmp
+
+        parents = get_skeleton(d.skeleton).parents if d.skeleton != "unknown" else None
+        if parents is None:
+            raise ValueError("method='pmp' needs the dictionary's skeleton (limb lengths)")
+        mean = d.metadata.get("normalisation", {}).get("mean_shape")
+        mean = None if mean is None else jnp.asarray(mean, dtype)
+        r = _map_frames(lambda x, wi: pmp(x, d.Bu, parents, mean=mean, n_bases=n_bases,
+                                          weights=wi), (Xn, w), batch_size)
+        Y, Q, R, coef = r.Y, r.rotation, r.R, r.coef
+        obj, its = r.reprojection_error, np.asarray(r.n_selected)
+        conv = np.ones(F, bool)
+        cam_scale = np.asarray(r.scale, dtype)
+    s = scale.astype(dtype)[:, None, None]
+    pose3d = (np.asarray(Y) * s * cam_scale[:, None, None]).astype(dtype)
+    return LiftResult(
+        pose3d=pose3d, pose3d_camera=np.einsum("fij,fjp->fip", np.asarray(Q), pose3d).astype(dtype),
+        rotation=np.asarray(R, dtype), coef_sparse=np.asarray(coef, dtype),
+        coef_dense=np.zeros((F, 0), dtype), objective=np.asarray(obj, dtype),
+        iterations=np.asarray(its), converged=np.asarray(conv, bool), scale=scale.astype(dtype),
+        centre=centre.astype(dtype))
+
+
 def lift(x2d, dictionary: Dictionary, *, alpha: float = 0.1, beta: float = 1.0,
          method: str = "sdm", init: str = "identity", weights=None, max_iter: int = 1000,
          tol: float = 1e-6, inner_max_iter: int = 50, inner_tol: float = 1e-6,
          rotation: str = "exact", normalize: bool = True, dtype=None, batch_size: int = 4096,
-         block: int = 10, progress: bool = False) -> LiftResult:
+         block: int = 10, n_starts: int = 8, n_bases: int = 10,
+         progress: bool = False) -> LiftResult:
     """Lift 2D joints to 3D with the SDM (or the SR baseline).
 
     Args:
@@ -128,8 +216,14 @@ def lift(x2d, dictionary: Dictionary, *, alpha: float = 0.1, beta: float = 1.0,
       dictionary: a :class:`Dictionary` with ``P`` joints.
       alpha: l1 weight on the sparse codes (normalised units).
       beta: ridge weight on the dense codes, as ``beta/2 ||cv||^2`` (docs/ALGORITHM.md).
-      method: ``"sdm"`` (needs ``dictionary.Bv``) or ``"sr"`` (uses ``Bu`` only).
-      init: ``"identity"`` (``R = [I|0]``, codes 0: the paper's "Ours").
+      method: ``"sdm"`` (needs ``dictionary.Bv``), ``"sr"`` (uses ``Bu`` only), ``"convex"``
+        (Zhou et al.'s convex relaxation on ``Bu`` with ``lam = alpha``) or ``"pmp"``
+        (Ramakrishna et al.'s projected matching pursuit on ``Bu``).
+      init: ``"identity"`` (``R = [I|0]``, codes 0: the paper's "Ours"); ``"multistart"``
+        (``n_starts`` cameras yawed about the body's vertical axis, all solved in one batch,
+        the lowest objective kept per frame); or an ``(F, 2, 3)`` / ``(2, 3)`` array of
+        starting cameras (orthonormal rows); ``"convex"`` (the convex relaxation's camera and
+        codes, with ``lam = alpha``: the paper's "Ours+refined").
       weights: ``(F, P)`` or ``(P,)`` per-joint confidences >= 0 (0 = missing).
       max_iter, tol: outer iterations and relative objective tolerance (paper: 1e-6).
       inner_max_iter, inner_tol: FISTA budget per outer iteration.
@@ -138,6 +232,7 @@ def lift(x2d, dictionary: Dictionary, *, alpha: float = 0.1, beta: float = 1.0,
         is solved on ``x2d`` exactly as given.
       dtype: float32 (default) or float64 (needs ``jax_enable_x64``).
       batch_size: frames solved at once; block: outer iterations between scheduler checks.
+      n_starts: cameras tried by ``init="multistart"``; n_bases: atoms chosen by ``"pmp"``.
       progress: show a progress bar.
     Returns:
       :class:`LiftResult` (NumPy arrays; a leading axis of 1 is kept for a single frame input).
@@ -150,8 +245,18 @@ def lift(x2d, dictionary: Dictionary, *, alpha: float = 0.1, beta: float = 1.0,
     positive_int(block, "block")
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose one of {METHODS}")
-    if init not in INITS:
-        raise ValueError(f"unknown init {init!r}; choose one of {INITS}")
+    R0 = None
+    if isinstance(init, str):
+        if init not in INITS:
+            raise ValueError(f"unknown init {init!r}; choose one of {INITS} or pass an "
+                             "(F, 2, 3) array of starting cameras")
+    else:
+        R0 = _check_cameras(init, X.shape[0])
+        init = "given"
+    positive_int(n_starts, "n_starts")
+    if method in ("convex", "pmp") and not isinstance(init, str) or (
+            method in ("convex", "pmp") and init != "identity"):
+        raise ValueError(f"method={method!r} has no init option (it is an initialiser itself)")
     if method == "sdm" and dictionary.Bv is None:
         raise ValueError("method='sdm' needs a dictionary with a deformation part Bv; this one is "
                          "an SR dictionary (use method='sr')")
@@ -162,14 +267,39 @@ def lift(x2d, dictionary: Dictionary, *, alpha: float = 0.1, beta: float = 1.0,
         Xn, centre, scale = _normalise(X, w)
     else:
         Xn, centre, scale = X, np.zeros((X.shape[0], 2)), np.ones(X.shape[0])
+    F = X.shape[0]
     d = dictionary.astype(dtype)
     atoms = alt.Atoms.build(d.Bu, d.Bv if method == "sdm" else None)
     config = alt.Config(max_iter=int(max_iter), tol=float(tol), inner_max_iter=int(inner_max_iter),
                         inner_tol=float(inner_tol), rotation=rotation)
     if rotation not in ("exact", "svd", "ls"):
         raise ValueError(f"unknown rotation {rotation!r}; use 'exact', 'svd' or 'ls'")
-    st = schedule(Xn.astype(dtype), w.astype(dtype), atoms, jnp.asarray(alpha, dtype),
-                   jnp.asarray(beta, dtype), config, dtype, int(batch_size), int(block), progress)
+    if method in ("convex", "pmp"):
+        return _lift_baseline(method, Xn, w, d, alpha, scale, centre, dtype, int(batch_size),
+                              int(max_iter), n_bases)
+    if init == "convex":
+        from sdm_jax.solvers.convex import convex_init
+
+        R0, cu0 = _map_frames(lambda x, wi: convex_init(x, d.Bu, alpha, weights=wi),
+                              (Xn.astype(dtype), w.astype(dtype)), int(batch_size))
+        cu0 = np.asarray(cu0, dtype)
+    if init == "multistart":
+        starts = yaw_starts(n_starts, dictionary.metadata.get("vertical_axis", 1))  # (n, 2, 3)
+        R0 = np.repeat(starts[None], F, axis=0).reshape(-1, 2, 3)                  # frame-major
+        Xj, wj = np.repeat(Xn, n_starts, axis=0), np.repeat(w, n_starts, axis=0)
+    else:
+        Xj, wj = Xn, w
+    start = None
+    if R0 is not None:
+        start = (np.asarray(R0, dtype), cu0 if init == "convex" else
+                 np.zeros((Xj.shape[0], atoms.Bu.shape[0]), dtype),
+                 np.zeros((Xj.shape[0], atoms.Bv.shape[0]), dtype))
+    st = schedule(Xj.astype(dtype), wj.astype(dtype), atoms, jnp.asarray(alpha, dtype),
+                  jnp.asarray(beta, dtype), config, dtype, int(batch_size), int(block), progress,
+                  init=start)
+    if init == "multistart":
+        best = st.objective.reshape(F, n_starts).argmin(axis=1) + n_starts * np.arange(F)
+        st = alt.State(*[a[best] for a in st])
     Y = np.einsum("fk,kj->fj", st.cu, np.asarray(atoms.Bu))
     if atoms.Bv.shape[0]:
         Y = Y + np.einsum("fk,kj->fj", st.cv, np.asarray(atoms.Bv))
