@@ -1,0 +1,115 @@
+"""Algorithm 1 kernels: each block step is the exact minimiser of its subproblem, the outer
+objective never increases, and planted problems are solved."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sdm_jax.camera import residual_operator
+from sdm_jax.solvers import alternating as alt
+from sdm_jax.solvers.sparse import lasso_kkt_violation
+from tests._problems import planted, unit_atoms
+
+CFG = alt.Config(max_iter=400, tol=1e-12, inner_max_iter=3000, inner_tol=1e-12)
+
+
+def _linear(R, B, S):
+    """Dense (2P, K) matrix of c -> vec(R sum c_k B_k S), built independently with einsum."""
+    return np.einsum("ij,kjp,pq->kiq", R, B, S).reshape(B.shape[0], -1).T
+
+
+@pytest.fixture(scope="module")
+def step_fns():
+    coef = jax.jit(lambda X, S, R, atoms, a, b, cu0: alt.coefficient_step(X, S, R, atoms, a, b,
+                                                                          cu0, CFG))
+    outer = jax.jit(lambda st, X, S, atoms, a, b: alt.outer_step(st, X, S, atoms, a, b, CFG))
+    return coef, outer
+
+
+def test_coefficient_step_is_exact(step_fns):
+    coef, _ = step_fns
+    rng = np.random.default_rng(0)
+    with jax.enable_x64(True):
+        for trial in range(4):
+            K, Kv, P = 20, 10, 9
+            Bu, Bv = unit_atoms(rng, K, P), unit_atoms(rng, Kv, P)
+            X = rng.normal(size=(2, P))
+            R = np.linalg.qr(rng.normal(size=(3, 3)))[0][:2]
+            w = np.ones(P) if trial % 2 == 0 else rng.uniform(0.1, 2.0, P)
+            S = np.asarray(residual_operator(jnp.asarray(w)))
+            alpha, beta = 0.05 * (trial + 1), 0.5 + trial
+            atoms = alt.Atoms.build(jnp.asarray(Bu), jnp.asarray(Bv))
+            cu, cv, _ = coef(jnp.asarray(X), jnp.asarray(S), jnp.asarray(R), atoms, alpha, beta,
+                             jnp.zeros(K))
+            cu, cv = np.asarray(cu), np.asarray(cv)
+            Au, Av, b = _linear(R, Bu, S), _linear(R, Bv, S), (X @ S).reshape(-1)
+            # cv: the ridge solution for this cu, via the K x K normal equations
+            cv_ref = np.linalg.solve(Av.T @ Av + beta * np.eye(Kv), Av.T @ (b - Au @ cu))
+            np.testing.assert_allclose(cv, cv_ref, rtol=1e-8, atol=1e-10)
+            # cu: lasso KKT with cv held at its optimum (joint optimality)
+            viol = float(lasso_kkt_violation(jnp.asarray(Au), jnp.asarray(b - Av @ cv),
+                                             jnp.asarray(cu), alpha))
+            assert viol < 1e-7
+
+
+def test_outer_objective_never_increases(step_fns):
+    _, outer = step_fns
+    rng = np.random.default_rng(1)
+    with jax.enable_x64(True):
+        for trial in range(3):
+            K, Kv, P = 20, 10, 9
+            Bu, Bv = unit_atoms(rng, K, P), unit_atoms(rng, Kv, P)
+            X = rng.normal(size=(2, P))
+            atoms = alt.Atoms.build(jnp.asarray(Bu), jnp.asarray(Bv))
+            S = residual_operator(jnp.ones(P))
+            st = alt.init_state(atoms, jnp.float64)
+            prev = 0.5 * float(np.sum(np.asarray(jnp.asarray(X) @ S) ** 2))   # f at codes 0
+            for _ in range(25):
+                st = outer(st, jnp.asarray(X), S, atoms, 0.1, 1.0)
+                f = float(st.objective)
+                assert f <= prev * (1 + 1e-10) + 1e-12
+                prev = f
+
+
+def test_planted_problem(record_property):
+    """From the planted camera the solver reaches an objective no worse than the planted point.
+    From the identity start this non-convex problem often falls into a worse minimum when the
+    planted camera is a uniformly random rotation (7 of these 12 when this was written): that
+    rate is recorded, not asserted; multistart and convex starts exist for it."""
+    rng = np.random.default_rng(2)
+    alpha, beta = 0.01, 0.05
+    solve = jax.jit(jax.vmap(lambda X, S, R0, atoms: alt.solve(
+        X, S, atoms, alpha, beta, CFG, alt.init_state(atoms, X.dtype, R0=R0)),
+        in_axes=(0, None, 0, None)))
+    worse_from_identity = 0
+    n = 12
+    with jax.enable_x64(True):
+        for _ in range(n):
+            pr = planted(rng)
+            atoms = alt.Atoms.build(jnp.asarray(pr["Bu"]), jnp.asarray(pr["Bv"]))
+            S = residual_operator(jnp.ones(pr["X"].shape[1]))
+            f_star = float(alt.objective(jnp.asarray(pr["X"]), S, jnp.asarray(pr["R"]),
+                                         jnp.asarray(pr["cu"]), jnp.asarray(pr["cv"]), atoms,
+                                         alpha, beta))
+            R0 = jnp.asarray(np.stack([pr["R"], np.eye(2, 3)]))
+            X = jnp.asarray(np.stack([pr["X"]] * 2))
+            st = solve(X, S, R0, atoms)
+            f = np.asarray(st.objective)
+            assert f[0] <= f_star * (1 + 1e-8)
+            worse_from_identity += int(f[1] > f_star * (1 + 1e-6))
+    record_property("worse_from_identity", f"{worse_from_identity}/{n}")
+
+
+def test_all_codes_shrink_to_zero_terminates():
+    rng = np.random.default_rng(3)
+    P = 9
+    Bu = unit_atoms(rng, 20, P)
+    atoms = alt.Atoms.build(jnp.asarray(Bu, jnp.float32))
+    X = jnp.asarray(rng.normal(size=(2, P)), jnp.float32)
+    st = alt.solve(X, residual_operator(jnp.ones(P, jnp.float32)), atoms, 1e3, 0.0,
+                   alt.Config(max_iter=50))
+    assert bool(st.converged)
+    np.testing.assert_array_equal(np.asarray(st.cu), 0.0)
+    np.testing.assert_allclose(np.asarray(st.R), np.eye(2, 3))
+    assert np.isfinite(float(st.objective))
