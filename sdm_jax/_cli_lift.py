@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -74,6 +75,17 @@ def _dictionary(args):
     return Dictionary.load(args.dictionary), str(args.dictionary)
 
 
+MAX_WARNINGS = 20
+
+
+def _report(caught) -> None:
+    """Print reader warnings (skipped frames and why) to stderr, at most MAX_WARNINGS."""
+    for w in caught[:MAX_WARNINGS]:
+        print(f"sdm lift: warning: {w.message}", file=sys.stderr)
+    if len(caught) > MAX_WARNINGS:
+        print(f"sdm lift: warning: ... and {len(caught) - MAX_WARNINGS} more", file=sys.stderr)
+
+
 def run_lift(args) -> int:
     """Read ``args.input``, lift, write ``args.out`` (and ``args.plot``). Returns 0."""
     from sdm_jax import io
@@ -96,9 +108,14 @@ def run_lift(args) -> int:
     if d.skeleton not in ("cmu15", "h36m17", "humaneva15"):
         raise ValueError(f"dictionary skeleton {d.skeleton!r}: COCO keypoints can be mapped onto "
                          "cmu15, h36m17 or humaneva15 only")
-    kp = read_keypoints(args.input, fmt=args.format, num_joints=d.num_joints, people=args.people,
-                        allow_pickle=args.allow_pickle)
-    frames = to_skeleton(kp, d.skeleton, min_score=args.min_score)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            kp = read_keypoints(args.input, fmt=args.format, num_joints=d.num_joints,
+                                people=args.people, allow_pickle=args.allow_pickle)
+            frames = to_skeleton(kp, d.skeleton, min_score=args.min_score)
+        finally:
+            _report(caught)
     t0 = time.perf_counter()
     res = lift(frames.x2d, d, alpha=args.alpha, beta=args.beta, method=method,
                weights=frames.weights, max_iter=args.max_iter, progress=not args.quiet)

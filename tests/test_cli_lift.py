@@ -11,7 +11,6 @@ import pytest
 
 from sdm_jax import Dictionary, io, lift
 from sdm_jax._cli_lift import _parse_frames, add_lift_parser, add_show_parser
-from sdm_jax.data.keypoints import KeypointWarning
 from sdm_jax.skeletons import from_coco17, get_skeleton
 
 MAX_ITER = "40"   # every lift here uses the same solver config: one compiled program
@@ -68,11 +67,18 @@ def coco_file(tmp_path_factory, coco_keypoints):
 def lifted(coco_file, tmp_path_factory):
     path, _ = coco_file
     out = tmp_path_factory.mktemp("out")
-    with pytest.warns(KeypointWarning, match=r"id 999\) skipped: only 2 joint"):
-        rc = run(["lift", str(path), "--out", str(out / "poses.npz"), "--plot",
-                  str(out / "fig.png"), "--max-iter", MAX_ITER, "--quiet"])
+    rc = run(["lift", str(path), "--out", str(out / "poses.npz"), "--plot",
+              str(out / "fig.png"), "--max-iter", MAX_ITER, "--quiet"])
     assert rc == 0
     return io.load(out / "poses.npz"), out
+
+
+def test_lift_warns_on_stderr_which_frame_and_why(coco_file, tmp_path, capsys):
+    path, _ = coco_file
+    run(["lift", str(path), "--out", str(tmp_path / "o.json"), "--max-iter", MAX_ITER, "--quiet"])
+    err = capsys.readouterr().err
+    assert "sdm lift: warning:" in err
+    assert "frame 3 (id 999) skipped: only 2 joint(s) of cmu15 with score >= 0.3" in err
 
 
 def test_lift_output_file(lifted):
@@ -115,9 +121,8 @@ def test_lift_residual_is_the_fit(lifted):
 def test_lift_all_people_json(coco_file, tmp_path):
     path, _ = coco_file
     out = tmp_path / "all.json"
-    with pytest.warns(KeypointWarning):
-        run(["lift", str(path), "--people", "all", "--out", str(out), "--max-iter", MAX_ITER,
-             "--quiet"])
+    run(["lift", str(path), "--people", "all", "--out", str(out), "--max-iter", MAX_ITER,
+         "--quiet"])
     doc = json.loads(out.read_text())
     assert doc["frame_ids"] == [100, 100, 101, 101, 102, 102]
     assert doc["person"] == [0, 1, 0, 1, 0, 1]
