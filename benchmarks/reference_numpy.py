@@ -185,7 +185,10 @@ def _taylor_tensors():
     """
     G = _GEN
     basis = np.eye(9).reshape(9, 3, 3)
-    comm = lambda A, B: A @ B - B @ A  # noqa: E731
+
+    def comm(A, B):
+        return A @ B - B @ A
+
     gN = -np.einsum("iab->iba", G)  # d/domega_i of -tr(W Nt) = -sum_ab G_i[a,b] Nt[b,a]
     gC = np.stack([[0.5 * np.trace(_D @ comm(G[i], E)) for E in basis] for i in range(3)])
     hN = np.zeros((3, 3, 3, 3))
@@ -193,7 +196,8 @@ def _taylor_tensors():
     for i in range(3):
         for j in range(3):
             hN[i, j] = -0.5 * (G[i] @ G[j] + G[j] @ G[i]).T
-            hC[i, j] = [0.25 * np.trace(_D @ (comm(G[i], comm(G[j], E)) + comm(G[j], comm(G[i], E))))
+            hC[i, j] = [0.25 * np.trace(_D @ (comm(G[i], comm(G[j], E))
+                                              + comm(G[j], comm(G[i], E))))
                         for E in basis]
     return gN, gC.reshape(3, 3, 3), hN, hC.reshape(3, 3, 3, 3)
 
@@ -582,18 +586,17 @@ def _fista_batch(c, L, M, R, w, b, Bflat, alpha, inner_iter, inner_tol):
     w (n, 1, P), b (n, 2, P) = X S, Bflat (K, 3P). The two products with Bflat are the only
     O(K) work and are (n, K) x (K, 3P) matrix-matrix products.
     """
-    n, K = c.shape
     P = b.shape[-1]
     dt = c.dtype
     BT = Bflat.T
 
-    def grad(y, idx):
-        r = _apply_S(R[idx] @ (y @ Bflat).reshape(-1, 3, P), w[idx]) - b[idx]
+    def grad(y, R, M, w, b):
+        r = _apply_S(R @ (y @ Bflat).reshape(-1, 3, P), w) - b
         if M is not None:
-            r = np.einsum("nij,nj->ni", M[idx], r.reshape(-1, 2 * P)).reshape(-1, 2, P)
-        return (np.swapaxes(R[idx], -1, -2) @ _apply_St(r, w[idx])).reshape(-1, 3 * P) @ BT
+            r = np.einsum("nij,nj->ni", M, r.reshape(-1, 2 * P)).reshape(-1, 2, P)
+        return (np.swapaxes(R, -1, -2) @ _apply_St(r, w)).reshape(-1, 3 * P) @ BT
 
-    g0 = grad(np.zeros_like(c), np.arange(n))
+    g0 = grad(np.zeros_like(c), R, M, w, b)
     scale = np.maximum(np.abs(g0).max(-1), alpha) + np.finfo(dt).tiny
     good = L > np.finfo(dt).eps * scale
     out = c.copy()
@@ -601,24 +604,28 @@ def _fista_batch(c, L, M, R, w, b, Bflat, alpha, inner_iter, inner_tol):
     idx = np.flatnonzero(good)
     x, y = c[idx].copy(), c[idx].copy()
     t = np.ones(idx.size, dt)
-    thr = (alpha / L[idx]).astype(dt)
+    thr = (alpha / L[idx]).astype(dt)[:, None]
+    invL = (1 / L[idx]).astype(dt)[:, None]
+    # per-frame operands, compacted together with idx so no frame is gathered every iteration
+    ops = [R[idx], None if M is None else M[idx], w[idx], b[idx], scale[idx]]
     for _ in range(inner_iter):
         if idx.size == 0:
             break
-        Li = L[idx][:, None]
-        z = y - grad(y, idx) / Li
-        xn = np.sign(z) * np.maximum(np.abs(z) - thr[:, None], 0)
-        done = np.abs(xn - y).max(-1) * L[idx] <= inner_tol * scale[idx]
+        z = y - grad(y, *ops[:4]) * invL
+        xn = z - np.clip(z, -thr, thr)  # soft threshold
+        diff, step = xn - y, xn - x
+        done = np.abs(diff).max(-1) <= inner_tol * ops[4] * invL[:, 0]
         tn = 0.5 * (1 + np.sqrt(1 + 4 * t * t))
-        restart = np.sum((y - xn) * (xn - x), -1) > 0
+        restart = np.einsum("nk,nk->n", diff, step) < 0  # (y - x+).(x+ - x) > 0: uphill
         mom = np.where(restart, 0, (t - 1) / tn)[:, None].astype(dt)
-        tn = np.where(restart, 1, tn).astype(dt)
-        y = xn + mom * (xn - x)
-        x, t = xn, tn
+        t = np.where(restart, 1, tn).astype(dt)
+        y = xn + mom * step
+        x = xn
         if done.any():
             out[idx[done]] = x[done]
             keep = ~done
-            idx, x, y, t, thr = idx[keep], x[keep], y[keep], t[keep], thr[keep]
+            idx, x, y, t, thr, invL = idx[keep], x[keep], y[keep], t[keep], thr[keep], invL[keep]
+            ops = [None if a is None else a[keep] for a in ops]
     out[idx] = x
     return out
 
@@ -716,7 +723,8 @@ def solve_batch(X, Bu, Bv, alpha, beta, w=None, max_iter=1000, tol=1e-6, inner_i
         cu_i = _fista_batch(cu[idx], L, M, Ri, wb[idx], Xt[idx], Buf, a_, inner_iter, inner_tol)
         cv_i = cv[idx]
         if Bv is not None:
-            r = (Xt[idx] - _apply_S(Ri @ (cu_i @ Buf).reshape(-1, 3, P), wb[idx])).reshape(-1, 2 * P)
+            r = Xt[idx] - _apply_S(Ri @ (cu_i @ Buf).reshape(-1, 3, P), wb[idx])
+            r = r.reshape(-1, 2 * P)
             r = np.einsum("nij,nj->ni", U * inv[:, None, :], np.einsum("nji,nj->ni", U, r))
             cv_i = (np.swapaxes(Ri, -1, -2) @ _apply_St(r.reshape(-1, 2, P), wb[idx])
                     ).reshape(-1, 3 * P) @ Bvf.T
@@ -731,7 +739,7 @@ def solve_batch(X, Bu, Bv, alpha, beta, w=None, max_iter=1000, tol=1e-6, inner_i
         f_cur[idx] = f
         conv[idx] = np.abs(f_prev[idx] - f) <= tol * np.maximum(f, 1e-30)
         f_prev[idx] = f
-    return dict(R=R, cu=cu, cv=None if Bv is None else cv, Y=synth(cu, cv if Bv is not None else None),
+    return dict(R=R, cu=cu, cv=None if Bv is None else cv, Y=synth(cu, cv),
                 objective=f_cur, iterations=iters, converged=conv)
 
 
@@ -774,27 +782,34 @@ def _time(argv=None):
     ap.add_argument("--beta", type=float, default=1.0)
     ap.add_argument("--max-iter", type=int, default=100)
     ap.add_argument("--inner-iter", type=int, default=200)
+    ap.add_argument("--variants", default="float64:local,float32:local,float64:global",
+                    help="comma-separated dtype:starts pairs for solve_batch")
     a = ap.parse_args(argv)
     pr = random_problem(a.frames, a.K, a.P, a.Kv or None, noise=0.01)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     ref = [solve_frame(pr["X"][f], pr["Bu"], pr["Bv"], a.alpha, a.beta, max_iter=a.max_iter)
            for f in range(a.frame_frames)]
-    dt = time.perf_counter() - t0
-    print(f"solve_frame: {a.frame_frames / dt:8.2f} frames/s "
+    dt, dc = time.perf_counter() - t0, time.process_time() - c0
+    print(f"K={a.K} Kv={a.Kv} P={a.P} alpha={a.alpha} beta={a.beta} max_iter={a.max_iter} "
+          f"inner_iter={a.inner_iter}")
+    print(f"solve_frame: {a.frame_frames / dt:8.2f} frames/s wall, "
+          f"{a.frame_frames / dc:8.2f} frames/CPU-s "
           f"(mean iters {np.mean([r['iterations'] for r in ref]):.1f})")
-    for dtype in (np.float64, np.float32):
-        for starts in ("local", "global"):
-            t0 = time.perf_counter()
-            out = solve_batch(pr["X"], pr["Bu"], pr["Bv"], a.alpha, a.beta, max_iter=a.max_iter,
-                              inner_iter=a.inner_iter, dtype=dtype, rotation_starts=starts)
-            dt = time.perf_counter() - t0
-            gap = np.array([out["objective"][f] - ref[f]["objective"]
-                            for f in range(a.frame_frames)]) / np.array(
-                [r["objective"] for r in ref])
-            print(f"solve_batch {np.dtype(dtype).name} {starts:6s}: {a.frames / dt:8.1f} frames/s "
-                  f"(mean iters {out['iterations'].mean():.1f}, converged "
-                  f"{out['converged'].mean():.0%}, rel. objective gap to solve_frame "
-                  f"median {np.median(gap):+.1e} max {gap.max():+.1e})")
+    for variant in a.variants.split(","):
+        dtype, starts = variant.split(":")
+        t0, c0 = time.perf_counter(), time.process_time()
+        out = solve_batch(pr["X"], pr["Bu"], pr["Bv"], a.alpha, a.beta, max_iter=a.max_iter,
+                          inner_iter=a.inner_iter, dtype=dtype, rotation_starts=starts)
+        dt, dc = time.perf_counter() - t0, time.process_time() - c0
+        gap = np.array([out["objective"][f] - ref[f]["objective"]
+                        for f in range(a.frame_frames)]) / np.array(
+            [r["objective"] for r in ref])
+        print(f"solve_batch {np.dtype(dtype).name} {starts:6s}: "
+              f"{a.frames / dt:8.1f} frames/s wall, "
+              f"{a.frames / dc:8.1f} frames/CPU-s "
+              f"(mean iters {out['iterations'].mean():.1f}, converged "
+              f"{out['converged'].mean():.0%}, rel. objective gap to solve_frame "
+              f"median {np.median(gap):+.1e} max {gap.max():+.1e})")
 
 
 if __name__ == "__main__":
