@@ -125,7 +125,8 @@ class Dictionary(eqx.Module):
         if not path.is_file():
             raise FileNotFoundError(f"dictionary file not found: {path}")
         try:
-            with np.load(path, allow_pickle=False) as f:
+            # an open handle of our own, so a corrupt zip cannot leak the file numpy opened
+            with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as f:
                 keys = set(f.files)
                 if "Bu" not in keys:
                     raise ValueError(f"{path}: not an sdm_jax dictionary (no 'Bu' array; "

@@ -1,0 +1,146 @@
+"""The front door: batching, dtypes, the NumPy reference, the objective from outside, bad input."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from benchmarks import reference_numpy as ref
+from sdm_jax import Dictionary, lift, sdm_objective
+from sdm_jax.lift import yaw_starts
+from tests._problems import unit_atoms
+
+K, KV, P = 16, 8, 10
+TIGHT = dict(max_iter=500, tol=1e-12, inner_max_iter=2000, inner_tol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def problem():
+    rng = np.random.default_rng(0)
+    Bu, Bv = unit_atoms(rng, K, P), unit_atoms(rng, KV, P)
+    cu = rng.normal(size=(6, K)) * (rng.random((6, K)) < 0.3) * 2
+    Y = np.einsum("fk,kdp->fdp", cu, Bu) + np.einsum("fk,kdp->fdp", 0.2 * rng.normal(size=(6, KV)), Bv)
+    Q = np.linalg.qr(rng.normal(size=(6, 3, 3)))[0]
+    X = np.einsum("fij,fjp->fip", Q[:, :2], Y) + 0.02 * rng.normal(size=(6, 2, P)) + 5.0
+    return dict(Bu=Bu, Bv=Bv, X=X)
+
+
+def _dict(pr, dtype=None):
+    return Dictionary.from_arrays(pr["Bu"], pr["Bv"], skeleton="test", dtype=dtype)
+
+
+def test_batch_equals_frame_by_frame(problem):
+    with jax.enable_x64(True):
+        d = _dict(problem)
+        batch = lift(problem["X"], d, alpha=0.05, beta=0.5, dtype="float64", **TIGHT)
+        for f in (0, 3):
+            one = lift(problem["X"][f], d, alpha=0.05, beta=0.5, dtype="float64", **TIGHT)
+            np.testing.assert_allclose(one.pose3d[0], batch.pose3d[f], atol=1e-7)
+            np.testing.assert_allclose(one.rotation[0], batch.rotation[f], atol=1e-7)
+
+
+def test_matches_numpy_reference(problem):
+    """An independent float64 NumPy implementation of Algorithm 1 gives the same answer."""
+    with jax.enable_x64(True):
+        d = _dict(problem)
+        res = lift(problem["X"], d, alpha=0.05, beta=0.5, dtype="float64", normalize=False,
+                   **TIGHT)
+    for f in range(3):
+        r = ref.solve_frame(problem["X"][f], problem["Bu"], problem["Bv"], 0.05, 0.5,
+                            max_iter=500, tol=1e-12)
+        np.testing.assert_allclose(res.objective[f], r["objective"], rtol=1e-7)
+        np.testing.assert_allclose(res.pose3d[f], r["Y"], atol=1e-5)
+
+
+def test_float32_agrees_with_float64(problem):
+    d32 = _dict(problem, dtype=jnp.float32)
+    r32 = lift(problem["X"], d32, alpha=0.05, beta=0.5, max_iter=500, tol=1e-7)
+    with jax.enable_x64(True):
+        r64 = lift(problem["X"], _dict(problem), alpha=0.05, beta=0.5, dtype="float64", **TIGHT)
+    assert r32.pose3d.dtype == np.float32 and r64.pose3d.dtype == np.float64
+    # float32 stops at a relative objective change near its rounding level; the poses agree
+    # to a small fraction of their size (stated tolerance: 1e-3 relative RMS)
+    rms = np.sqrt(np.mean(r64.pose3d**2))
+    err = np.sqrt(np.mean((r32.pose3d - r64.pose3d) ** 2, axis=(1, 2))) / rms
+    assert np.median(err) < 1e-3, err
+
+
+def test_objective_checkable_from_outside(problem):
+    with jax.enable_x64(True):
+        d = _dict(problem)
+        X = problem["X"] - problem["X"].mean(axis=2, keepdims=True)
+        res = lift(X, d, alpha=0.05, beta=0.5, dtype="float64", normalize=False, max_iter=50)
+        for f in range(2):
+            val = sdm_objective(jnp.asarray(X[f]), jnp.asarray(res.rotation[f]),
+                                jnp.asarray(res.coef_sparse[f]), jnp.asarray(res.coef_dense[f]),
+                                d.Bu, d.Bv, 0.05, 0.5)
+            np.testing.assert_allclose(float(val), res.objective[f], rtol=1e-10)
+            np.testing.assert_allclose(res.rotation[f] @ res.rotation[f].T, np.eye(2), atol=1e-10)
+
+
+def test_zero_weight_joints_are_ignored(problem):
+    with jax.enable_x64(True):
+        d = _dict(problem)
+        w = np.ones(P)
+        w[[2, 7]] = 0.0
+        X2 = problem["X"].copy()
+        X2[:, :, [2, 7]] += 100.0 * np.random.default_rng(1).normal(size=(6, 2, 2))
+        a = lift(problem["X"], d, alpha=0.05, beta=0.5, weights=w, dtype="float64", **TIGHT)
+        b = lift(X2, d, alpha=0.05, beta=0.5, weights=w, dtype="float64", **TIGHT)
+        np.testing.assert_allclose(a.pose3d, b.pose3d, atol=1e-8)
+
+
+def test_multistart_never_worse_than_any_start(problem):
+    d = _dict(problem, dtype=jnp.float32)
+    ms = lift(problem["X"], d, alpha=0.05, beta=0.5, init="multistart", n_starts=4, max_iter=200)
+    for R0 in yaw_starts(4):
+        single = lift(problem["X"], d, alpha=0.05, beta=0.5, init=R0, max_iter=200)
+        assert np.all(ms.objective <= single.objective * (1 + 1e-6) + 1e-7)
+
+
+def test_sr_method_uses_one_dictionary(problem):
+    d = _dict(problem, dtype=jnp.float32)
+    r = lift(problem["X"], d, alpha=0.05, method="sr", max_iter=100)
+    assert r.coef_dense.shape == (6, 0) and r.coef_sparse.shape == (6, K)
+    sr_only = Dictionary.from_arrays(problem["Bu"], None, skeleton="test", dtype=jnp.float32)
+    r2 = lift(problem["X"], sr_only, alpha=0.05, method="sr", max_iter=100)
+    np.testing.assert_allclose(r.pose3d, r2.pose3d, atol=1e-5)
+    with pytest.raises(ValueError, match="deformation part"):
+        lift(problem["X"], sr_only, method="sdm")
+
+
+@pytest.mark.parametrize("bad, match", [
+    (np.zeros((3, 2, 5, 1)), "rank"),
+    (np.zeros((4, 3, P)), r"\(F, 2, P\)"),
+    (np.zeros((4, P, 2)), "looks like"),
+    (np.zeros((0, 2, P)), "empty"),
+    (np.zeros((2, 2, P - 1)), "dictionary"),
+    (np.zeros((2, 2, 2)), "at least 3"),
+    (np.ones((2, 2, P)), "coincident"),
+    (np.full((2, 2, P), np.nan), "non-finite"),
+    (np.where(np.eye(2, P, dtype=bool)[None], np.inf, 1.0) + np.arange(P), "non-finite"),
+])
+def test_bad_input_shapes_and_values(problem, bad, match):
+    d = _dict(problem, dtype=jnp.float32)
+    with pytest.raises(ValueError, match=match):
+        lift(bad, d)
+
+
+def test_bad_arguments(problem):
+    d = _dict(problem, dtype=jnp.float32)
+    X = problem["X"]
+    for kw, match in [(dict(alpha=-1), "alpha"), (dict(beta=-0.1), "beta"),
+                      (dict(beta=float("nan")), "beta"), (dict(method="magic"), "method"),
+                      (dict(init="psychic"), "init"), (dict(max_iter=0), "max_iter"),
+                      (dict(weights=-np.ones(P)), "weights"),
+                      (dict(weights=np.ones(P - 1)), "weights"),
+                      (dict(weights=np.eye(1, P).repeat(6, 0)), "fewer than 3"),
+                      (dict(init=np.ones((2, 3))), "orthonormal"),
+                      (dict(rotation="nope"), "rotation")]:
+        with pytest.raises(ValueError, match=match):
+            lift(X, d, **kw)
+    with pytest.raises(TypeError, match="Dictionary"):
+        lift(X, problem["Bu"])
+    if not jax.config.jax_enable_x64:
+        with pytest.raises(ValueError, match="jax_enable_x64"):
+            lift(X, d, dtype="float64")
