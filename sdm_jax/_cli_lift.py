@@ -55,6 +55,9 @@ def add_lift_parser(subparsers) -> argparse.ArgumentParser:
                    help="keypoints with a lower confidence are missing (default 0.3)")
     p.add_argument("--people", choices=("best", "all"), default="best",
                    help="COCO: keep the highest-score person per image, or everyone")
+    p.add_argument("--joint-order", choices=("auto", "coco17", "dictionary"), default="auto",
+                   help="joint order of array input: auto = 17 joints are COCO unless the "
+                        "dictionary itself has 17 (e.g. h36m17)")
     p.add_argument("--max-iter", type=int, default=1000, help="outer iterations (default 1000)")
     p.add_argument("--out", default="poses3d.npz", help="output .npz or .json (default "
                                                          "poses3d.npz)")
@@ -86,6 +89,24 @@ def _report(caught) -> None:
         print(f"sdm lift: warning: ... and {len(caught) - MAX_WARNINGS} more", file=sys.stderr)
 
 
+def _joint_order(kp, order: str, d):
+    """Apply ``--joint-order`` to array input (COCO JSON is always COCO-17)."""
+    import dataclasses
+
+    if order == "auto" or (kp.layout == "coco17" and order == "coco17"):
+        return kp
+    if order == "coco17":
+        if kp.xy.shape[1] != 17:
+            raise ValueError(f"--joint-order coco17: the input has {kp.xy.shape[1]} joints, not 17")
+        return dataclasses.replace(kp, layout="coco17")
+    if kp.source.endswith(".json"):
+        raise ValueError("--joint-order dictionary: COCO JSON keypoints are always COCO-17")
+    if kp.xy.shape[1] != d.num_joints:
+        raise ValueError(f"--joint-order dictionary: the input has {kp.xy.shape[1]} joints, the "
+                         f"dictionary ({d.skeleton}) {d.num_joints}")
+    return dataclasses.replace(kp, layout=None)
+
+
 def run_lift(args) -> int:
     """Read ``args.input``, lift, write ``args.out`` (and ``args.plot``). Returns 0."""
     from sdm_jax import io
@@ -113,6 +134,7 @@ def run_lift(args) -> int:
         try:
             kp = read_keypoints(args.input, fmt=args.format, num_joints=d.num_joints,
                                 people=args.people, allow_pickle=args.allow_pickle)
+            kp = _joint_order(kp, args.joint_order, d)
             frames = to_skeleton(kp, d.skeleton, min_score=args.min_score)
         finally:
             _report(caught)

@@ -181,6 +181,17 @@ def test_lift_bad_input_files(tmp_path):
         run(["lift", str(arr)])
 
 
+def test_joint_order_option(tmp_path):
+    arr = tmp_path / "k.npy"
+    np.save(arr, np.random.default_rng(0).random((2, 15, 2)))
+    with pytest.raises(ValueError, match="--joint-order coco17: the input has 15 joints"):
+        run(["lift", str(arr), "--joint-order", "coco17"])
+    arr17 = tmp_path / "k17.npy"
+    np.save(arr17, np.random.default_rng(0).random((2, 17, 2)))
+    with pytest.raises(ValueError, match="--joint-order dictionary: the input has 17 joints"):
+        run(["lift", str(arr17), "--joint-order", "dictionary"])
+
+
 def test_parse_frames():
     np.testing.assert_array_equal(_parse_frames("0,2,-1", 5), [0, 2, 4])
     np.testing.assert_array_equal(_parse_frames("1:5:2", 5), [1, 3])
