@@ -76,3 +76,36 @@ def residual_operator(w):
     P = w.shape[0]
     H = jnp.eye(P, dtype=w.dtype) - jnp.outer(w, jnp.ones_like(w)) / jnp.sum(w)
     return H * jnp.sqrt(w)[None, :]
+
+
+def body_frame(Y, keys):
+    """Rotation ``Q`` ``(3, 3)`` taking a pose to the canonical body frame of sdm_jax.
+
+    Canonical frame (camera convention): x = the subject's left, y = down (head to feet),
+    z = x cross y = the subject's back, so the identity camera ``R = [I|0]`` sees an upright
+    body facing it, image y pointing down as in pixel coordinates. Built from semantic joint
+    keys (``"lhip"``, ``"rshoulder"``, ``"head"``, ``"lankle"``, ...) of
+    :mod:`sdm_jax.skeletons`; ``Q @ Y`` is the pose in that frame.
+
+    Args:
+      Y: ``(3, P)`` a (mean) pose in any orientation; keys: ``P`` joint keys.
+    Returns:
+      ``(3, 3)`` proper rotation (NumPy).
+    """
+    import numpy as np
+
+    Y = np.asarray(Y, np.float64)
+    keys = list(keys)
+
+    def mean_of(names):
+        idx = [i for i, k in enumerate(keys) if k in names]
+        if not idx:
+            raise ValueError(f"body_frame needs joints among {sorted(names)}; skeleton has {keys}")
+        return Y[:, idx].mean(axis=1)
+
+    left = mean_of({"lhip", "lshoulder"}) - mean_of({"rhip", "rshoulder"})
+    down = mean_of({"lankle", "rankle", "lknee", "rknee"}) - mean_of({"head", "neck_base", "nose"})
+    y = down / np.linalg.norm(down)
+    x = left - (left @ y) * y
+    x /= np.linalg.norm(x)
+    return np.stack([x, y, np.cross(x, y)])

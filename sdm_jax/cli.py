@@ -31,10 +31,11 @@ def run_demo(args) -> int:
     print(f"sdm demo: {x2d.shape[0]} frames of {source} (2D from a camera circling the subject)")
     print(f"dictionary: shipped default {d!r}")
     t0 = time.perf_counter()
-    res = lift(x2d, d, alpha=args.alpha, beta=args.beta, method=args.method, progress=True)
+    res = lift(x2d, d, alpha=args.alpha, beta=args.beta, method=args.method, init=args.init,
+               progress=True)
     wall = time.perf_counter() - t0
     err = np.asarray(pa_mpjpe(res.pose3d_camera, gt))
-    print(f"method={args.method} alpha={args.alpha} beta={args.beta}: "
+    print(f"method={args.method} init={args.init} alpha={args.alpha} beta={args.beta}: "
           f"PA-MPJPE {err.mean():.1f} mm (median {np.median(err):.1f}), "
           f"converged {res.converged.mean():.0%}, median {np.median(res.iterations):.0f} "
           f"iterations, {wall:.1f} s ({x2d.shape[0] / wall:.0f} frames/s incl. compilation)")
@@ -48,8 +49,10 @@ def _add_demo(sub):
     p = sub.add_parser("demo", help="lift the shipped example sequence with the shipped default "
                                     "dictionary, print a summary and write a picture")
     p.add_argument("--method", choices=("sdm", "sr"), default="sdm")
+    p.add_argument("--init", choices=("multistart", "identity", "convex"), default="multistart",
+                   help="starting cameras (default: 8 yaw starts; identity = the paper's 'Ours')")
     p.add_argument("--alpha", type=float, default=0.1)
-    p.add_argument("--beta", type=float, default=1.0)
+    p.add_argument("--beta", type=float, default=10.0)
     p.add_argument("--frames", type=int, default=0, help="only the first N frames (0 = all)")
     p.add_argument("--out", default="sdm_demo.png", help="picture to write (PNG)")
     p.set_defaults(func=run_demo)
@@ -59,11 +62,17 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sdm", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     _add_demo(sub)
-    for mod, fn in (("sdm_jax._cli_learn", "add_learn_parser"),
-                    ("sdm_jax.protocols", "add_eval_parser")):
+    from sdm_jax import _cli_learn, _cli_lift
+
+    _cli_lift.add_lift_parser(sub)
+    _cli_lift.add_show_parser(sub)
+    _cli_learn.add_learn_parser(sub)
+    for mod, fn in (("sdm_jax.protocols", "add_eval_parser"), ("sdm_jax._cli_tune", "add_tune_parser")):
         try:
             module = __import__(mod, fromlist=[fn])
-        except ImportError:
+        except ModuleNotFoundError as exc:  # optional until every module has landed
+            if exc.name != mod:
+                raise
             continue
         getattr(module, fn)(sub)
     return parser

@@ -95,6 +95,23 @@ class Dictionary(eqx.Module):
                           Bv=None if self.Bv is None else self.Bv.astype(dtype),
                           skeleton=self.skeleton, metadata_json=self.metadata_json)
 
+    def rotated(self, Q) -> Dictionary:
+        """Every atom (and a stored ``normalisation.mean_shape``) premultiplied by ``Q`` (3, 3).
+
+        The model is unchanged up to the camera: ``R (Q Y)`` with ``R Q`` as the new camera.
+        """
+        Q = jnp.asarray(as_array(Q, "Q", ndim=2), self.Bu.dtype)
+        if Q.shape != (3, 3):
+            raise ValueError(f"Q must be (3, 3), got {Q.shape}")
+        meta = self.metadata
+        norm = meta.get("normalisation", {})
+        if "mean_shape" in norm:
+            norm["mean_shape"] = np.round(np.asarray(Q) @ np.asarray(norm["mean_shape"]),
+                                          6).tolist()
+        rot = lambda B: None if B is None else jnp.einsum("ij,kjp->kip", Q, B)
+        return Dictionary(Bu=rot(self.Bu), Bv=rot(self.Bv), skeleton=self.skeleton,
+                          metadata_json=json.dumps(meta, sort_keys=True))
+
     def with_metadata(self, **updates) -> Dictionary:
         meta = self.metadata
         meta.update(updates)
