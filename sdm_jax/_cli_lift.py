@@ -190,7 +190,8 @@ def _parse_frames(text, F: int):
         else:
             idx = np.array([int(v) for v in text.split(",") if v.strip()])
     except ValueError:
-        raise ValueError(f"--frames: expected 'i,j,k' or 'start:stop[:step]', got {text!r}") from None
+        raise ValueError(f"--frames: expected 'i,j,k' or 'start:stop[:step]', "
+                         f"got {text!r}") from None
     if idx.size == 0 or idx.min() < -F or idx.max() >= F:
         raise ValueError(f"--frames {text!r}: the file has {F} frames (0..{F - 1})")
     return idx % F

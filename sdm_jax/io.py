@@ -243,4 +243,4 @@ def load(path) -> PosesFile:
         raise
 
 
-__all__ = ["FORMAT", "PosesFile", "from_lift", "reprojection", "save", "load"]
+__all__ = ["FORMAT", "PosesFile", "from_lift", "load", "reprojection", "save"]

@@ -207,7 +207,8 @@ def save_poses_figure(path, poses, *, frames=None, max_frames: int = 6, fps: flo
         return animate_lifts(path, x2d, cam, poses.skeleton, weights=w, views=views, fps=fps,
                              frames=frames, titles=labels)
     if suffix not in STILL_SUFFIXES:
-        raise ValueError(f"{path}: picture must end in one of {STILL_SUFFIXES + ANIMATION_SUFFIXES}")
+        raise ValueError(f"{path}: picture must end in one of "
+                         f"{STILL_SUFFIXES + ANIMATION_SUFFIXES}")
     F = x2d.shape[0]
     if frames is None:
         frames = np.linspace(0, F - 1, min(F, max_frames)).round().astype(int)

@@ -111,7 +111,7 @@ def test_lift_matches_library_call(lifted, coco_file, coco_keypoints):
 
 def test_lift_residual_is_the_fit(lifted):
     poses, _ = lifted
-    r, t = io.reprojection(poses.x2d_fcp, poses.pose3d_fcp, poses.weights)
+    r, _ = io.reprojection(poses.x2d_fcp, poses.pose3d_fcp, poses.weights)
     np.testing.assert_allclose(poses.residual, r, rtol=1e-6)
     # a converged fit reprojects to within a few percent of the body's 2D height
     height = np.ptp(poses.x2d[..., 1], axis=1)

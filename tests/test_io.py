@@ -53,7 +53,8 @@ def test_reprojection_ignores_zero_weight_joints():
 @given(seed=st.integers(0, 1000))
 def test_reprojection_matches_scipy(seed):
     rng = np.random.default_rng(seed)
-    x, pose, w = rng.normal(size=(1, 2, 6)) * 10, rng.normal(size=(1, 3, 6)) * 10, rng.random((1, 6))
+    x, pose = rng.normal(size=(1, 2, 6)) * 10, rng.normal(size=(1, 3, 6)) * 10
+    w = rng.random((1, 6))
     w[0, 0] = 0.0
 
     def f(t):

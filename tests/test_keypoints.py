@@ -9,9 +9,18 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sdm_jax.data.keypoints import (KeypointWarning, arrays_to_keypoints, guess_format,
-                                    read_coco, read_csv, read_keypoints, read_npy, read_npz,
-                                    to_skeleton, weights_from_scores)
+from sdm_jax.data.keypoints import (
+    KeypointWarning,
+    arrays_to_keypoints,
+    guess_format,
+    read_coco,
+    read_csv,
+    read_keypoints,
+    read_npy,
+    read_npz,
+    to_skeleton,
+    weights_from_scores,
+)
 from sdm_jax.skeletons import get_skeleton
 
 COCO = get_skeleton("coco17")

@@ -8,12 +8,12 @@ from types import SimpleNamespace
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+import pytest
 
-from sdm_jax import io, viz  # noqa: E402
-from sdm_jax.data.keypoints import Frames  # noqa: E402
+from sdm_jax import io, viz
+from sdm_jax.data.keypoints import Frames
 
 
 @pytest.fixture(scope="module")

@@ -143,26 +143,31 @@ def read_coco(path, *, people: str = "best", category_id: int | None = 1) -> Key
     if isinstance(data, dict) and isinstance(data.get("annotations"), list):
         data = data["annotations"]
     if not isinstance(data, list):
-        raise ValueError(f"{path}: expected a JSON list of COCO keypoint results (or a dict "
-                         f"with an 'annotations' list), got a JSON {type(data).__name__}")
+        raise ValueError(  # noqa: TRY004  (bad file content, not a bad argument)
+            f"{path}: expected a JSON list of COCO keypoint results (or a dict "
+            f"with an 'annotations' list), got a JSON {type(data).__name__}")
     entries = []   # (image_id, det_score, kp (17, 3), position in file)
     other_cat = 0
     for n, e in enumerate(data):
         where = f"{path}: entry {n}"
         if not isinstance(e, dict):
-            raise ValueError(f"{where}: expected an object with 'image_id' and 'keypoints', got "
-                             f"a JSON {type(e).__name__}")
+            raise ValueError(  # noqa: TRY004
+                f"{where}: expected an object with 'image_id' and 'keypoints', got "
+                f"a JSON {type(e).__name__}")
         if "keypoints" not in e or "image_id" not in e:
-            raise ValueError(f"{where}: missing {'keypoints' if 'keypoints' not in e else 'image_id'!r}")
+            what = "keypoints" if "keypoints" not in e else "image_id"
+            raise ValueError(f"{where}: missing {what!r}")
         if category_id is not None and "category_id" in e and e["category_id"] != category_id:
             other_cat += 1
             continue
         img = e["image_id"]
         if isinstance(img, bool) or not isinstance(img, int | str):
-            raise ValueError(f"{where}: image_id must be an integer or a string, got {img!r}")
+            raise ValueError(  # noqa: TRY004
+                f"{where}: image_id must be an integer or a string, got {img!r}")
         kp = e["keypoints"]
         if not isinstance(kp, list):
-            raise ValueError(f"{where} (image_id {img}): 'keypoints' must be a list of 51 numbers")
+            raise ValueError(  # noqa: TRY004
+                f"{where} (image_id {img}): 'keypoints' must be a list of 51 numbers")
         if len(kp) != 3 * NUM_COCO:
             hint = (" (a COCO-WholeBody file? its first 17 keypoints are the body)"
                     if len(kp) == 3 * 133 else "")
@@ -340,7 +345,8 @@ def read_npy(path, *, num_joints=None, allow_pickle: bool = False) -> Keypoints:
     except (OSError, EOFError) as exc:
         raise ValueError(f"{path}: corrupt or truncated .npy ({exc})") from None
     if not isinstance(arr, np.ndarray):
-        raise ValueError(f"{path}: expected a single array (.npy), found an npz archive")
+        raise ValueError(  # noqa: TRY004
+            f"{path}: expected a single array (.npy), found an npz archive")
     return arrays_to_keypoints(arr, num_joints=num_joints, source=str(path))
 
 
@@ -521,6 +527,18 @@ def to_skeleton(kp: Keypoints, skeleton, *, min_score: float = 0.3) -> Frames:
                   person=kp.person[keep], skeleton=skel.name, skipped=tuple(skipped))
 
 
-__all__ = ["Keypoints", "Frames", "KeypointWarning", "FORMATS", "read_coco", "read_npz",
-           "read_npy", "read_csv", "read_keypoints", "arrays_to_keypoints", "guess_format",
-           "weights_from_scores", "to_skeleton"]
+__all__ = [
+    "FORMATS",
+    "Frames",
+    "KeypointWarning",
+    "Keypoints",
+    "arrays_to_keypoints",
+    "guess_format",
+    "read_coco",
+    "read_csv",
+    "read_keypoints",
+    "read_npy",
+    "read_npz",
+    "to_skeleton",
+    "weights_from_scores",
+]
