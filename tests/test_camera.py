@@ -45,3 +45,22 @@ def test_complete_rotation_is_proper():
         Q *= np.sign(np.linalg.det(Q))
         Qc = np.asarray(complete_rotation(jnp.asarray(Q[:2])))
         np.testing.assert_allclose(Qc, Q, atol=1e-12)
+
+
+def test_body_frame_canonical_axes():
+    from scipy.spatial.transform import Rotation
+
+    from sdm_jax.camera import body_frame
+    from sdm_jax.skeletons import get_skeleton
+
+    skel = get_skeleton("cmu15")
+    # an upright T-ish pose in the canonical frame: x = left, y = down, z = back
+    P = {"pelvis": (0, 0, 0), "rhip": (-1, 0, 0), "rknee": (-1, 4, 0), "rankle": (-1, 8, 0),
+         "lhip": (1, 0, 0), "lknee": (1, 4, 0), "lankle": (1, 8, 0), "neck_base": (0, -5, 0),
+         "head": (0, -7, 0), "rshoulder": (-2, -5, 0), "relbow": (-3, -2, 0),
+         "rwrist": (-3, 0, 0), "lshoulder": (2, -5, 0), "lelbow": (3, -2, 0), "lwrist": (3, 0, 0)}
+    Y = np.array([P[k] for k in skel.keys], float).T
+    Q0 = Rotation.from_rotvec([0.3, -1.2, 2.0]).as_matrix()
+    Q = body_frame(Q0 @ Y, skel.keys)
+    np.testing.assert_allclose(Q @ Q0, np.eye(3), atol=1e-12)
+    assert np.isclose(np.linalg.det(Q), 1.0)

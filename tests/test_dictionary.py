@@ -70,3 +70,15 @@ def test_shipped_defaults_load():
         assert np.all(norms <= 1 + 1e-5)
     with pytest.raises(ValueError, match="no shipped"):
         Dictionary.default("pmp")
+
+
+def test_rotated_changes_only_the_camera():
+    from scipy.spatial.transform import Rotation
+
+    d = _d().with_metadata(normalisation={"mean_shape": np.ones((3, 7)).tolist()})
+    Q = Rotation.from_rotvec([0.1, 0.5, -0.3]).as_matrix()
+    e = d.rotated(Q)
+    np.testing.assert_allclose(np.asarray(e.Bu), np.einsum("ij,kjp->kip", Q, np.asarray(d.Bu)),
+                               rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(e.metadata["normalisation"]["mean_shape"], Q @ np.ones((3, 7)),
+                               atol=1e-5)
