@@ -88,3 +88,22 @@ def test_noise_is_seeded_and_has_the_given_std():
         pj.add_noise_2d(x, -1.0)
     with pytest.raises(ValueError, match=r"\(\.\.\., 2, P\)"):
         pj.add_noise_2d(np.zeros((3, 3, 4)), 1.0)
+
+
+def test_fit_camera_dlt_recovers_a_known_camera():
+    rng = np.random.default_rng(0)
+    R0 = Rotation.random(random_state=1).as_matrix()
+    t0 = np.array([0.1, -0.2, 5.0])
+    K0 = np.array([[800.0, 0.5, 320.0], [0.0, 780.0, 240.0], [0.0, 0.0, 1.0]])
+    X = rng.normal(size=(60, 3))
+    uvw = (X @ R0.T + t0) @ K0.T
+    uv = uvw[:, :2] / uvw[:, 2:]
+    K, R, t, rms = pj.fit_camera_dlt(X, uv)
+    np.testing.assert_allclose(K, K0, atol=1e-6)
+    np.testing.assert_allclose(R, R0, atol=1e-9)
+    np.testing.assert_allclose(t, t0, atol=1e-9)
+    assert rms < 1e-8
+    K, R, t, rms = pj.fit_camera_dlt(X, uv + rng.normal(scale=0.5, size=uv.shape))
+    assert 0.2 < rms < 0.8 and np.abs(K[0, 0] - 800) < 20
+    with pytest.raises(ValueError, match="N >= 6"):
+        pj.fit_camera_dlt(X[:5], uv[:5])

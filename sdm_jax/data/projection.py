@@ -154,5 +154,59 @@ def add_noise_2d(x2d, std: float, seed: int = 0):
     return x + std * np.random.default_rng(seed).standard_normal(x.shape)
 
 
+
+
+def fit_camera_dlt(points_world, pixels):
+    """Calibrate a pinhole camera from 3D-2D correspondences (normalised DLT + RQ).
+
+    Used for HumanEva-I, whose VideoPose3D files hold 3D and 2D but no calibration.
+
+    Args:
+      points_world: ``(N, 3)`` world points (N >= 6, not coplanar).  pixels: ``(N, 2)``.
+    Returns:
+      ``(K, R, t, rms)``: intrinsics ``(3, 3)`` with ``K[2, 2] = 1`` and positive focal lengths,
+      rotation ``(3, 3)`` (det +1) and translation ``(3,)`` with ``x_cam = R x + t`` (points in
+      front: z > 0), and the reprojection rms in px.
+    """
+    X = as_array(points_world, "points_world", ndim=2).astype(np.float64)
+    u = as_array(pixels, "pixels", ndim=2).astype(np.float64)
+    if X.shape[1] != 3 or u.shape != (X.shape[0], 2) or X.shape[0] < 6:
+        raise ValueError(f"need (N, 3) points and (N, 2) pixels with N >= 6, got {X.shape} and "
+                         f"{u.shape}")
+
+    # Hartley normalisation keeps the homogeneous system well conditioned.
+    def similarity(pts):
+        mu = pts.mean(axis=0)
+        s = np.sqrt(pts.shape[1]) / max(np.linalg.norm(pts - mu, axis=1).mean(), 1e-12)
+        T = np.eye(pts.shape[1] + 1)
+        T[:-1, :-1] *= s
+        T[:-1, -1] = -s * mu
+        return T
+
+    T3, T2 = similarity(X), similarity(u)
+    Xh = (T3 @ np.c_[X, np.ones(len(X))].T).T
+    uh = (T2 @ np.c_[u, np.ones(len(u))].T).T
+    zeros = np.zeros_like(Xh)
+    A = np.concatenate([np.c_[Xh, zeros, -uh[:, :1] * Xh], np.c_[zeros, Xh, -uh[:, 1:2] * Xh]])
+    P = np.linalg.svd(A, full_matrices=False)[2][-1].reshape(3, 4)
+    P = np.linalg.inv(T2) @ P @ T3
+    if np.linalg.det(P[:, :3]) < 0:
+        P = -P
+    from scipy.linalg import rq
+
+    K, R = rq(P[:, :3])
+    D = np.diag(np.sign(np.diag(K)))
+    K, R = K @ D, D @ R
+    t = np.linalg.solve(K, P[:, 3])
+    K = K / K[2, 2]
+    cam = X @ R.T + t
+    if np.median(cam[:, 2]) < 0:
+        raise ValueError("DLT fit puts the points behind the camera; the correspondences are "
+                         "inconsistent")
+    proj = cam @ K.T
+    rms = float(np.sqrt(np.mean(np.sum((proj[:, :2] / proj[:, 2:3] - u) ** 2, axis=1))))
+    return K, R, t, rms
+
+
 __all__ = ["world_to_camera", "perspective", "orbit_rotations", "orbit_orthographic",
-           "add_noise_2d"]
+           "add_noise_2d", "fit_camera_dlt"]

@@ -1,0 +1,156 @@
+import argparse
+import json
+
+import numpy as np
+import pytest
+
+from sdm_jax import protocols as P
+from sdm_jax.dictionary import Dictionary
+from sdm_jax.skeletons import get_skeleton
+
+# by module path: the package re-exports the function lift, which shadows the submodule
+lift_module = pytest.importorskip("sdm_jax.lift")
+
+
+@pytest.fixture(scope="module")
+def data(shared_dir):
+    d = shared_dir / "data"
+    for f in ("h36m/positions_3d_10hz.npz", "cmu/positions_3d.npz",
+              "humaneva/data_3d_humaneva15.npz"):
+        if not (d / f).is_file():
+            pytest.skip(f"{f} missing in the shared folder")
+    return d
+
+
+def crude_dictionary(poses, skeleton, K=40, Kv=6, seed=0):
+    """Normalised poses as sparse atoms plus their top principal components as dense atoms."""
+    Y = poses - poses.mean(axis=2, keepdims=True)
+    Y = Y / np.sqrt((Y ** 2).mean(axis=(1, 2), keepdims=True))
+    Bu = Y[np.random.default_rng(seed).choice(len(Y), min(K, len(Y)), replace=False)]
+    flat = (Y - Y.mean(0)).reshape(len(Y), -1)
+    Bv = np.linalg.svd(flat, full_matrices=False)[2][:Kv].reshape(Kv, 3, -1)
+    return Dictionary.from_arrays(Bu, Bv, skeleton=skeleton)
+
+
+def test_cmu_set(data):
+    ps = P.build_cmu(data / "cmu/positions_3d.npz")
+    assert ps.num_frames == 7693 and ps.skeleton == "cmu15"
+    np.testing.assert_allclose(ps.x2d, ps.gt3d[:, :2])       # orthographic, no noise
+    np.testing.assert_allclose(ps.gt3d[:, :, 0], 0.0, atol=1e-9)
+    sk = get_skeleton("cmu15")
+    femur = np.linalg.norm(ps.gt3d[:, :, sk.index("LKnee")] - ps.gt3d[:, :, sk.index("LHip")], axis=1)
+    assert 350 < femur.mean() < 500                          # mm
+    # first frame of each sequence is seen from azimuth 0 (camera on world +x, image x = world y)
+    first = np.flatnonzero(np.r_[True, ps.keys[1:] != ps.keys[:-1]])
+    assert len(first) == 14
+    noisy = P.build_cmu(data / "cmu/positions_3d.npz", noise_std=5.0, seed=1, stride=10)
+    clean = P.build_cmu(data / "cmu/positions_3d.npz", stride=10)
+    assert abs((noisy.x2d - clean.x2d).std() - 5.0) < 0.2
+    np.testing.assert_array_equal(noisy.gt3d, clean.gt3d)
+    sub = P.build_cmu(data / "cmu/positions_3d.npz", max_frames=100)
+    assert sub.num_frames == 100 and set(sub.actions) == set(ps.actions)
+
+
+def test_h36m_set(data):
+    path = data / "h36m/positions_3d_10hz.npz"
+    ps = P.build_h36m(path, stride=20)
+    assert ps.settings["subjects"] == ["S9"] and len(set(ps.views)) == 4
+    assert set(ps.actions) == {"Directions", "Discussion", "Eating", "Greeting", "Phoning",
+                               "Photo", "Posing", "Purchases", "Sitting", "SittingDown",
+                               "Smoking", "Waiting", "WalkDog", "Walking", "WalkTogether"}
+    one = P.build_h36m(path, views=["2"], stride=20)
+    assert set(one.views) == {"55011271"} and one.num_frames * 4 == ps.num_frames
+    assert (ps.mm_per_unit > 2).all() and (ps.mm_per_unit < 10).all()   # Z / f: 3-7 m / 1150 px
+    # pixels are the perspective image of the camera-frame truth: relative to the root,
+    # u - u_root ~ (x - x_root) / (Z_root / f) for a body much shallower than its distance
+    rel_px = ps.x2d - ps.x2d[:, :, :1]
+    rel_mm = ps.gt3d[:, :2] / ps.mm_per_unit[:, None, None]
+    assert np.median(np.abs(rel_px - rel_mm)) < 3.0
+    with pytest.raises(ValueError, match="unknown camera '7'"):
+        P.build_h36m(path, views=["7"], stride=50)
+    with pytest.raises(ValueError, match=r"none of the subjects \['S2'\]"):
+        P.build_h36m(path, subjects=["S2"])
+
+
+def test_humaneva_set(data):
+    path = data / "humaneva/data_3d_humaneva15.npz"
+    with pytest.raises(ValueError, match="allow_pickle"):
+        P.build_humaneva(path)
+    ps = P.build_humaneva(path, allow_pickle=True)
+    assert ps.num_frames == 558 + 317 + 433 + 393 + 412 + 396
+    assert set(ps.actions) == {"Walking", "Jog"} and set(ps.views) == {"C1"}
+    assert max(ps.settings["dlt_rms_px"].values()) < 2.0
+    assert (ps.mm_per_unit > 0).all()
+    rel_px = ps.x2d - ps.x2d[:, :, :1]
+    rel_mm = ps.gt3d[:, :2] / ps.mm_per_unit[:, None, None]
+    assert np.median(np.abs(rel_px - rel_mm)) < 3.0
+
+
+def test_scoring_is_exact_for_a_perfect_lift(data, monkeypatch):
+    ps = P.build_humaneva(data / "humaneva/data_3d_humaneva15.npz", allow_pickle=True,
+                          max_frames=30)
+
+    def perfect(x2d, dictionary, **kw):   # returns the truth in the input's 2D units
+        return lift_module.LiftResult(
+            pose3d=None, pose3d_camera=ps.gt3d / ps.mm_per_unit[:, None, None] + 3.0,
+            rotation=None, coef_sparse=None, coef_dense=None, objective=None,
+            iterations=np.ones(ps.num_frames), converged=np.ones(ps.num_frames, bool),
+            scale=None, centre=None)
+
+    monkeypatch.setattr(lift_module, "lift", perfect)
+    d = crude_dictionary(ps.gt3d, "humaneva15")
+    r = P.evaluate(ps, d, "sdm", 0.1, 1.0)
+    assert r["pa_mpjpe_mm"] < 1e-3 and r["n_mpjpe_mm"] < 1e-3 and r["mpjpe_mm"] < 1e-3
+    assert sum(a["frames"] for a in r["per_action"].values()) == r["frames"] == 30
+    assert r["cdf"]["thresholds_mm"][1] == 10 and r["cdf"]["pa_mpjpe"][1] == 1.0
+
+
+@pytest.mark.slow  # the lift compiles for P = 17; test_cli runs the real lift by default
+def test_evaluate_with_the_real_lift(data):
+    ps = P.build_h36m(data / "h36m/positions_3d_10hz.npz", views=["1"], max_frames=8)
+    d = crude_dictionary(P.build_h36m(data / "h36m/positions_3d_10hz.npz", views=["1"],
+                                      stride=50).gt3d, "h36m17")
+    r = P.evaluate(ps, d, "sdm", 0.1, 1.0, lift_options={"max_iter": 30})
+    json.dumps(r)
+    assert r["frames"] == 8
+    assert list(r["per_joint"]["n_mpjpe_mm"]) == list(get_skeleton("h36m17").joint_names)
+    for k in ("pa_mpjpe_mm", "n_mpjpe_mm", "mpjpe_mm"):
+        assert np.isfinite(r[k]) and 0 < r[k] < 1000
+    with pytest.raises(ValueError, match="does not fit the cmu protocol"):
+        P.evaluate(P.build_cmu(data / "cmu/positions_3d.npz", max_frames=4), d, "sdm")
+
+
+def test_cmu15_dictionary_on_h36m_through_the_correspondence(data, monkeypatch):
+    ps = P.build_h36m(data / "h36m/positions_3d_10hz.npz", views=["3"], max_frames=5)
+    seen = {}
+
+    def fake(x2d, dictionary, **kw):
+        seen["shape"] = x2d.shape
+        return lift_module.LiftResult(None, np.zeros((5, 3, 15)), None, None, None, None,
+                                      np.ones(5), np.ones(5, bool), None, None)
+
+    monkeypatch.setattr(lift_module, "lift", fake)
+    c = crude_dictionary(P.build_cmu(data / "cmu/positions_3d.npz", stride=50).gt3d, "cmu15")
+    r = P.evaluate(ps, c, "sr", 0.1, 0.0)
+    assert seen["shape"] == (5, 2, 15)
+    assert list(r["per_joint"]["pa_mpjpe_mm"])[7] == "Neck"
+    assert r["settings"]["eval_skeleton"] == "cmu15"
+
+
+def test_cli(data, tmp_path):
+    d = crude_dictionary(P.build_cmu(data / "cmu/positions_3d.npz", stride=50).gt3d, "cmu15")
+    d.save(tmp_path / "d.npz")
+    parser = argparse.ArgumentParser()
+    P.add_eval_parser(parser.add_subparsers(dest="cmd"))
+    out = tmp_path / "res.json"
+    args = parser.parse_args(["eval", "--protocol", "cmu", "--data",
+                              str(data / "cmu/positions_3d.npz"), "--dictionary",
+                              str(tmp_path / "d.npz"), "--max-frames", "8", "--max-iter", "30",
+                              "--noise-std", "2", "--out", str(out), "--no-progress"])
+    assert args.func(args) == 0
+    res = json.loads(out.read_text())
+    for k in ("pa_mpjpe_mm", "n_mpjpe_mm", "mpjpe_mm", "per_action", "per_joint", "frames",
+              "settings", "wall_time_s"):
+        assert k in res
+    assert res["frames"] == 8 and res["settings"]["noise_std_mm"] == 2.0
+    assert res["settings"]["lift_options"] == {"max_iter": 30}
