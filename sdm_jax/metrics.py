@@ -173,5 +173,14 @@ def error_cdf(errors, thresholds):
     return jnp.mean(e[None, :] <= t[:, None], axis=1)
 
 
-__all__ = ["mpjpe", "n_mpjpe", "pa_mpjpe", "per_joint_mpjpe", "per_joint_n_mpjpe",
-           "per_joint_pa_mpjpe", "per_action", "error_cdf", "PER_JOINT"]
+__all__ = [
+    "PER_JOINT",
+    "error_cdf",
+    "mpjpe",
+    "n_mpjpe",
+    "pa_mpjpe",
+    "per_action",
+    "per_joint_mpjpe",
+    "per_joint_n_mpjpe",
+    "per_joint_pa_mpjpe",
+]

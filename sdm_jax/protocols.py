@@ -304,7 +304,7 @@ def evaluate(protocol, dictionary, method: str = "sdm", alpha: float = 0.1, beta
                              "a name")
         ps = protocol
     else:
-        raise ValueError(f"protocol must be a ProtocolSet or one of {PROTOCOLS}")
+        raise ValueError(f"protocol must be a ProtocolSet or one of {PROTOCOLS}")  # noqa: TRY004
     x2d, gt, sk = _to_dictionary_skeleton(ps, dictionary)
     t_lift = time.perf_counter()
     res = lift(x2d, dictionary, alpha=alpha, beta=beta, method=method, init=init,
@@ -439,5 +439,15 @@ def run_eval(args) -> int:
     return 0
 
 
-__all__ = ["ProtocolSet", "build_h36m", "build_humaneva", "build_cmu", "build_protocol",
-           "evaluate", "format_table", "add_eval_parser", "run_eval", "PROTOCOLS"]
+__all__ = [
+    "PROTOCOLS",
+    "ProtocolSet",
+    "add_eval_parser",
+    "build_cmu",
+    "build_h36m",
+    "build_humaneva",
+    "build_protocol",
+    "evaluate",
+    "format_table",
+    "run_eval",
+]

@@ -254,4 +254,4 @@ def from_coco17(keypoints, scores, dst):
     return x2d, weights
 
 
-__all__ = ["Skeleton", "SKELETONS", "get_skeleton", "correspondence", "convert", "from_coco17"]
+__all__ = ["SKELETONS", "Skeleton", "convert", "correspondence", "from_coco17", "get_skeleton"]

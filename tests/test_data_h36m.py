@@ -38,7 +38,7 @@ def test_plain_npz_roundtrip_and_validation(tmp_path):
     np.savez(bad, **{"S1/Walking": _poses(3)[:, :17]})
     with pytest.raises(ValueError, match=r"S1/Walking.*\(N, 32, 3\)"):
         h36m.load_positions(bad)
-    np.savez(bad, **{"Walking": _poses(3)})
+    np.savez(bad, Walking=_poses(3))
     with pytest.raises(ValueError, match="not of the form 'S<n>/<action>'"):
         h36m.load_positions(bad)
     nan = _poses(3)

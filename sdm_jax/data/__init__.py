@@ -8,13 +8,35 @@ from sdm_jax.data import bvh, cmu, h36m, humaneva, projection
 from sdm_jax.data._common import MocapSequence, action_of, from_fcp, to_fcp
 from sdm_jax.data.bvh import BVH, load_bvh, parse_bvh, rig_mapping, to_skeleton
 from sdm_jax.data.h36m import Camera, camera_views, load_cameras
-from sdm_jax.data.projection import (add_noise_2d, orbit_orthographic, orbit_rotations,
-                                     perspective, world_to_camera)
+from sdm_jax.data.projection import (
+                                     add_noise_2d,
+                                     orbit_orthographic,
+                                     orbit_rotations,
+                                     perspective,
+                                     world_to_camera,
+)
 
 __all__ = [
-    "bvh", "cmu", "h36m", "humaneva", "projection",
-    "MocapSequence", "action_of", "to_fcp", "from_fcp",
-    "BVH", "load_bvh", "parse_bvh", "rig_mapping", "to_skeleton",
-    "Camera", "load_cameras", "camera_views",
-    "world_to_camera", "perspective", "orbit_rotations", "orbit_orthographic", "add_noise_2d",
+                                     "BVH",
+                                     "Camera",
+                                     "MocapSequence",
+                                     "action_of",
+                                     "add_noise_2d",
+                                     "bvh",
+                                     "camera_views",
+                                     "cmu",
+                                     "from_fcp",
+                                     "h36m",
+                                     "humaneva",
+                                     "load_bvh",
+                                     "load_cameras",
+                                     "orbit_orthographic",
+                                     "orbit_rotations",
+                                     "parse_bvh",
+                                     "perspective",
+                                     "projection",
+                                     "rig_mapping",
+                                     "to_fcp",
+                                     "to_skeleton",
+                                     "world_to_camera",
 ]

@@ -95,7 +95,7 @@ def read_member(f, key: str, path, *, allow_pickle: bool):
         raise ValueError(f"{path}: {key!r} is unreadable ({exc})") from None
     except (zipfile.BadZipFile, EOFError, OSError, KeyError) as exc:
         raise ValueError(f"{path}: {key!r} is corrupt or truncated ({exc})") from None
-    except Exception as exc:  # unpickling errors of damaged pickles
+    except Exception as exc:  # noqa: BLE001 (a damaged pickle can raise anything)
         raise ValueError(f"{path}: {key!r} could not be decoded ({type(exc).__name__}: "
                          f"{exc})") from None
 
@@ -108,7 +108,7 @@ def unpickle_dict(f, key: str, path) -> dict:
                          f"{obj.shape} and dtype {obj.dtype}")
     d = obj.item()
     if not isinstance(d, dict):
-        raise ValueError(f"{path}: {key!r} should be a dict, got {type(d).__name__}")
+        raise ValueError(f"{path}: {key!r} should be a dict, got {type(d).__name__}")  # noqa: TRY004 (bad file content)
     return d
 
 

@@ -345,4 +345,4 @@ def to_skeleton(bvh: BVH, dst, *, scale: float = 1.0, up: str = "y") -> np.ndarr
     return np.ascontiguousarray(np.swapaxes(pos, 1, 2))
 
 
-__all__ = ["BVH", "parse_bvh", "load_bvh", "forward_kinematics", "rig_mapping", "to_skeleton"]
+__all__ = ["BVH", "forward_kinematics", "load_bvh", "parse_bvh", "rig_mapping", "to_skeleton"]

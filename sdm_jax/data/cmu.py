@@ -104,4 +104,4 @@ def load_sequences(path, *, split: str | None = "test", actions=None,
     return out
 
 
-__all__ = ["load_positions", "load_joints", "load_sequences", "to_cmu15", "CMU15_INDICES"]
+__all__ = ["CMU15_INDICES", "load_joints", "load_positions", "load_sequences", "to_cmu15"]

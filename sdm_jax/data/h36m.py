@@ -23,8 +23,15 @@ from pathlib import Path
 
 import numpy as np
 
-from sdm_jax.data._common import (MocapSequence, action_of, check_positions, open_npz,
-                                  read_member, to_fcp, unpickle_dict)
+from sdm_jax.data._common import (
+    MocapSequence,
+    action_of,
+    check_positions,
+    open_npz,
+    read_member,
+    to_fcp,
+    unpickle_dict,
+)
 from sdm_jax.data.projection import perspective, world_to_camera
 
 #: Indices of the 17 standard joints among the 32 of the mocap skeleton (3d-pose-baseline order).
@@ -95,13 +102,13 @@ def load_cameras(path) -> dict[str, tuple[Camera, ...]]:
     out: dict[str, tuple[Camera, ...]] = {}
     try:
         with h5py.File(path, "r") as h5:
-            subj_groups = sorted(k for k in h5.keys() if re.fullmatch(r"subject\d+", k))
+            subj_groups = sorted(k for k in h5 if re.fullmatch(r"subject\d+", k))
             if not subj_groups:
                 raise ValueError(f"{path}: no 'subject<i>' groups; not a Human3.6M cameras.h5 "
                                  f"(top-level keys: {sorted(h5.keys())})")
             for sg in subj_groups:
                 cams = []
-                cam_keys = sorted((k for k in h5[sg].keys() if re.fullmatch(r"camera\d+", k)),
+                cam_keys = sorted((k for k in h5[sg] if re.fullmatch(r"camera\d+", k)),
                                   key=lambda s: int(s[6:]))
                 if not cam_keys:
                     raise ValueError(f"{path}: group {sg} has no 'camera<j>' groups")
@@ -142,7 +149,7 @@ def _subsample(arrays: dict, src_fps: float, fps: float, where) -> dict:
     if fps > src_fps or abs(step - round(step)) > 1e-9:
         raise ValueError(f"{where}: holds {src_fps:g} Hz data; cannot produce {fps:g} Hz "
                          f"(only integer subsampling)")
-    return {k: v[:: int(round(step))] for k, v in arrays.items()}
+    return {k: v[:: round(step)] for k, v in arrays.items()}
 
 
 def _read_plain_npz(path) -> dict[str, np.ndarray]:
@@ -294,5 +301,14 @@ def camera_views(positions, cameras, *, distort: bool = False):
     return cam3d, pix
 
 
-__all__ = ["Camera", "load_cameras", "load_positions", "load_sequences", "to_h36m17",
-           "camera_views", "h36m_action", "H36M17_INDICES", "H36M_ACTIONS"]
+__all__ = [
+    "H36M17_INDICES",
+    "H36M_ACTIONS",
+    "Camera",
+    "camera_views",
+    "h36m_action",
+    "load_cameras",
+    "load_positions",
+    "load_sequences",
+    "to_h36m17",
+]

@@ -14,8 +14,14 @@ from pathlib import Path
 
 import numpy as np
 
-from sdm_jax.data._common import (MocapSequence, action_of, check_positions, open_npz,
-                                  to_fcp, unpickle_dict)
+from sdm_jax.data._common import (
+    MocapSequence,
+    action_of,
+    check_positions,
+    open_npz,
+    to_fcp,
+    unpickle_dict,
+)
 
 NUM_JOINTS = 15
 FPS = 60.0
@@ -36,7 +42,7 @@ def _read_dict(path, key: str, allow_pickle: bool) -> dict:
         d = unpickle_dict(f, key, path)
     for subj, acts in d.items():
         if not isinstance(acts, dict):
-            raise ValueError(f"{path}: {key}[{subj!r}] should be a dict of actions, got "
+            raise ValueError(f"{path}: {key}[{subj!r}] should be a dict of actions, got "  # noqa: TRY004
                              f"{type(acts).__name__}")
     return d
 
@@ -104,4 +110,4 @@ def load_sequences(path, *, subjects=None, actions=None,
     return out
 
 
-__all__ = ["load_positions_3d", "load_positions_2d", "load_sequences", "split_key", "CAMERAS"]
+__all__ = ["CAMERAS", "load_positions_2d", "load_positions_3d", "load_sequences", "split_key"]

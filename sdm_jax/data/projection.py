@@ -208,5 +208,11 @@ def fit_camera_dlt(points_world, pixels):
     return K, R, t, rms
 
 
-__all__ = ["world_to_camera", "perspective", "orbit_rotations", "orbit_orthographic",
-           "add_noise_2d", "fit_camera_dlt"]
+__all__ = [
+    "add_noise_2d",
+    "fit_camera_dlt",
+    "orbit_orthographic",
+    "orbit_rotations",
+    "perspective",
+    "world_to_camera",
+]
