@@ -43,7 +43,7 @@ def main(argv=None) -> int:
 
     poses, skeleton, desc = load_training_poses("cmu", args.data, every=args.every)
     test, _, _ = load_training_poses("cmu", args.data, subjects=["test"], every=args.every)
-    D, info = prepare_training_poses(poses)
+    D, info = prepare_training_poses(poses, skeleton=skeleton)
     Dte = align_to_reference(test, info["mean_shape"])
     scale_mm = 1000.0 * info["input_scale_mean"]
     print(desc)

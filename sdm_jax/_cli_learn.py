@@ -130,7 +130,7 @@ def run_learn(args) -> int:
                                                 subjects=args.subjects, every=args.every,
                                                 allow_pickle=args.allow_pickle)
     K = args.K if args.K is not None else PROTOCOLS[args.protocol][3]
-    D, info = prepare_training_poses(poses)
+    D, info = prepare_training_poses(poses, skeleton=skeleton)
     dic, hist = learn_dictionary(
         D, K=K, Kv=args.Kv, gamma=args.gamma, eta=args.eta, method=args.method,
         steps=args.steps, batch_size=args.batch_size, seed=args.seed, learning_rate=args.lr,

@@ -119,11 +119,29 @@ def _canonical_rotation(mean_shape):
     return s[:, None] * E.T
 
 
-def _gpa(poses, n_iter: int):
+def _anatomical_rotation(mean_shape, left, right, hips, neck):
+    """Rotation ``(3, 3)`` to the package's body frame: x = subject's left, y = down, z = back.
+
+    ``left``/``right``: ``(P,)`` 0/1 masks of the left/right hips and shoulders; ``hips``,
+    ``neck``: masks whose means give the pelvis and the neck (down = neck -> pelvis). This is
+    the camera frame of a subject facing the camera upright (x right, y down, z into the
+    scene), so lift's identity start ``R = [I | 0]`` is a frontal view.
+    """
+    mean_of = lambda m: mean_shape @ (m / jnp.sum(m))  # noqa: E731
+    y = mean_of(hips) - mean_of(neck)
+    y = y / jnp.linalg.norm(y)
+    x = mean_of(left) - mean_of(right)
+    x = x - jnp.dot(x, y) * y
+    x = x / jnp.linalg.norm(x)
+    return jnp.stack([x, y, jnp.cross(x, y)])
+
+
+def _gpa(poses, n_iter: int, masks=None):
     """Generalised Procrustes: ``(N, 3, P)`` centred unit-RMS poses -> (aligned, mean shape, change).
 
     The reference starts at the first pose and is replaced by the (re-normalised) mean of the
-    aligned poses; finally the mean shape is rotated to its canonical frame and everything is
+    aligned poses; finally the mean shape is rotated to its canonical frame (anatomical when
+    ``masks`` = (left, right, hips, neck) are given, else principal axes) and everything is
     aligned onto it once more.
     """
     rotate_all = jax.vmap(_rotate_onto, in_axes=(0, None))
@@ -136,8 +154,32 @@ def _gpa(poses, n_iter: int):
 
     ref0 = poses[0]
     ref, change = jax.lax.fori_loop(0, n_iter, body, (ref0, jnp.zeros((), poses.dtype)))
-    ref = _canonical_rotation(ref) @ ref
+    Q = _canonical_rotation(ref) if masks is None else _anatomical_rotation(ref, *masks)
+    ref = Q @ ref
     return rotate_all(poses, ref), ref, change
+
+
+def _skeleton_masks(skeleton, P):
+    """(left, right, hips, neck) ``(P,)`` float masks from a known skeleton's semantic keys."""
+    from sdm_jax.skeletons import get_skeleton
+
+    sk = get_skeleton(skeleton)
+    if sk.num_joints != P:
+        raise ValueError(f"skeleton {sk.name!r} has {sk.num_joints} joints, poses have {P}")
+    keys = list(sk.keys)
+
+    def mask(names):
+        m = np.zeros(P, np.float32)
+        for n in names:
+            if n in keys:
+                m[keys.index(n)] = 1.0
+        return m
+
+    masks = (mask(["lhip", "lshoulder"]), mask(["rhip", "rshoulder"]), mask(["lhip", "rhip"]),
+             mask(["neck_base"]) if "neck_base" in keys else mask(["lshoulder", "rshoulder"]))
+    if min(float(m.sum()) for m in masks) == 0:
+        raise ValueError(f"skeleton {sk.name!r} lacks hips/shoulders for the body frame")
+    return tuple(jnp.asarray(m) for m in masks)
 
 
 @jax.jit
@@ -166,7 +208,7 @@ def _check_scales(scales, name):
                          f"first at index {int(bad[0])}; drop them before learning")
 
 
-def prepare_training_poses(poses, *, n_align_iter: int = 5, reference=None):
+def prepare_training_poses(poses, *, n_align_iter: int = 5, reference=None, skeleton=None):
     """Centre, scale-normalise and rotation-align 3D poses for dictionary learning.
 
     Args:
@@ -175,6 +217,10 @@ def prepare_training_poses(poses, *, n_align_iter: int = 5, reference=None):
       reference: optional ``(3, P)`` canonical shape (e.g. ``info["mean_shape"]`` of a training
         set). When given, each pose is only rotated onto it (no iteration, no new frame): use it
         to bring held-out poses into a learned dictionary's frame.
+      skeleton: name of a known joint set (``"h36m17"``, ``"cmu15"``, ``"humaneva15"``): the
+        canonical frame is then the body frame lift expects, x = subject's left, y = down,
+        z = back (``R = [I | 0]`` is a frontal view). Without it the frame is the mean shape's
+        principal axes (largest variance first, signed by skew), which lift does not expect.
 
     Returns:
       ``(D, info)``: ``D (N, 3, P)`` float32 poses with zero mean over joints, unit RMS per
@@ -188,8 +234,9 @@ def prepare_training_poses(poses, *, n_align_iter: int = 5, reference=None):
     Dn, scales = _prepare_scale(jnp.asarray(arr, jnp.float32))
     scales_np = np.asarray(scales, np.float64)
     _check_scales(scales_np, "poses")
+    masks = None if skeleton is None else _skeleton_masks(skeleton, arr.shape[2])
     if reference is None:
-        D, mean_shape, change = _gpa_jit(Dn, int(n_align_iter))
+        D, mean_shape, change = _gpa_jit(Dn, int(n_align_iter), masks)
         change = float(change)
     else:
         ref = _check_poses(np.asarray(reference)[None], "reference")[0]
@@ -200,8 +247,10 @@ def prepare_training_poses(poses, *, n_align_iter: int = 5, reference=None):
     info = {
         "centre": "mean over joints subtracted",
         "scale": "divided by sqrt(||Y||_F^2 / (3P)) (unit RMS per coordinate)",
-        "rotation": ("rotation-only (det +1) generalised Procrustes onto the mean shape; "
-                     "canonical frame = principal axes of the mean shape, signed by skew"),
+        "rotation": "rotation-only (det +1) generalised Procrustes onto the mean shape",
+        "frame": ("principal axes of the mean shape, signed by skew" if skeleton is None
+                  else "body frame: x = subject's left, y = down, z = back"),
+        "frame_skeleton": None if skeleton is None else str(skeleton),
         "n_align_iter": int(n_align_iter) if reference is None else 0,
         "mean_shape_change_last_iter": change,
         "num_poses": int(arr.shape[0]),
@@ -510,7 +559,7 @@ def _dict_params(dictionary):
 
 
 def encode(dictionary: Dictionary, D, gamma: float = 0.01, eta: float = 1.0, *,
-           max_iter: int = 3000, tol: float = 1e-7, chunk: int = 4096):
+           max_iter: int = 1000, tol: float = 1e-6, chunk: int = 1024):
     """Optimal codes of prepared poses for a dictionary (the learning objective's inner problem).
 
     Args:

@@ -113,6 +113,25 @@ def test_alignment_is_the_best_rotation_and_never_a_reflection():
             np.testing.assert_allclose(A[m].T @ A[m], c.T @ c, atol=1e-4)
 
 
+def test_skeleton_gives_the_body_frame():
+    # h36m17 in the body frame (x = subject's left, y = down, z = back), metres.
+    body = np.array([
+        [0, -.13, -.13, -.13, .13, .13, .13, 0, 0, 0, 0, .18, .35, .5, -.18, -.35, -.5],
+        [0, 0, .45, .9, 0, .45, .9, -.25, -.5, -.6, -.7, -.5, -.4, -.3, -.5, -.4, -.3],
+        [0, 0, .02, .05, 0, .02, .05, .02, 0, -.1, -.05, 0, -.2, -.3, 0, -.05, -.1],
+    ])
+    rng = np.random.default_rng(6)
+    Rs = Rotation.random(20, random_state=7).as_matrix()
+    Y = np.einsum("nij,jp->nip", Rs, body) + 0.005 * rng.standard_normal((20, 3, 17))
+    D, info = prepare_training_poses(Y, skeleton="h36m17")
+    ref = body - body.mean(axis=1, keepdims=True)
+    ref /= np.sqrt(np.mean(ref ** 2))
+    np.testing.assert_allclose(np.asarray(info["mean_shape"]), ref, atol=0.02)
+    assert info["frame_skeleton"] == "h36m17"
+    with pytest.raises(ValueError, match="joints"):
+        prepare_training_poses(Y, skeleton="cmu15")
+
+
 @pytest.mark.parametrize("bad, msg", [
     (np.zeros((4, 8, 3)), "shape"),
     (np.full((2, 3, 8), np.nan), "non-finite"),
