@@ -1,0 +1,113 @@
+"""benchmarks/reproduce.py: its helpers against known answers, and a smoke run of the entry point.
+
+The smoke run learns tiny dictionaries on the real CMU data (skips without ../shared) and is
+marked slow (minutes on the shared 2-core machine, mostly JIT compilation).
+"""
+
+from __future__ import annotations
+
+import json
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from benchmarks import reproduce as rp
+from sdm_jax.camera import body_frame
+from sdm_jax.dictionary import Dictionary
+from sdm_jax.skeletons import get_skeleton
+
+
+def _tilted_dictionary(seed=0):
+    """The shipped cmu15 SDM dictionary turned by a random rotation, metadata without
+    ``vertical_axis`` (what learn_dictionary wrote before the body-frame convention)."""
+    d = Dictionary.default("sdm")
+    Q = Rotation.random(random_state=seed).as_matrix()
+    d = d.rotated(Q)
+    meta = {k: v for k, v in d.metadata.items() if k != "vertical_axis"}
+    return Dictionary.from_arrays(np.asarray(d.Bu), np.asarray(d.Bv), skeleton=d.skeleton,
+                                  metadata=meta)
+
+
+def test_canonical_frame_puts_the_mean_shape_upright_and_rotates_every_atom():
+    d = _tilted_dictionary(3)
+    c = rp.canonical_frame(d)
+    assert c.metadata["vertical_axis"] == 1
+    mean = np.asarray(c.metadata["normalisation"]["mean_shape"])
+    # In the canonical frame the body frame of the mean shape is the identity.
+    np.testing.assert_allclose(body_frame(mean, get_skeleton("cmu15").keys), np.eye(3),
+                               atol=1e-5)
+    Q = np.asarray(c.metadata["body_frame_rotation"])
+    np.testing.assert_allclose(np.linalg.det(Q), 1.0, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(c.Bu), np.einsum("ij,kjp->kip", Q, np.asarray(d.Bu)),
+                               atol=1e-5)
+    np.testing.assert_allclose(np.asarray(c.Bv), np.einsum("ij,kjp->kip", Q, np.asarray(d.Bv)),
+                               atol=1e-5)
+    # Idempotent: a dictionary that declares its vertical axis is returned as it is.
+    assert rp.canonical_frame(c) is c
+
+
+def test_oracle_cameras_recover_planted_rotations():
+    d = rp.canonical_frame(_tilted_dictionary(1))
+    mean = np.asarray(d.metadata["normalisation"]["mean_shape"])
+    Qs = Rotation.random(5, random_state=7).as_matrix()
+    scale = np.array([10.0, 250.0, 1.0, 3.0, 900.0])
+    gt = np.einsum("fij,jp->fip", Qs, mean) * scale[:, None, None] + 5.0   # any offset, scale
+    R = rp.oracle_cameras(SimpleNamespace(gt3d=gt), d)
+    assert R.shape == (5, 2, 3)
+    np.testing.assert_allclose(R, Qs[:, :2], atol=1e-6)
+
+
+def test_cache_key_depends_on_data_and_every_setting():
+    rng = np.random.default_rng(0)
+    D = rng.standard_normal((20, 3, 15)).astype(np.float32)
+    base = {"method": "sdm", "K": 8, "steps": 10}
+    k = rp._cache_key(D, base)
+    assert k == rp._cache_key(D.copy(), dict(base))
+    assert k != rp._cache_key(D, {**base, "K": 9})
+    assert k != rp._cache_key(D, {**base, "steps": 11})
+    D2 = D.copy()
+    D2[3, 1, 4] += 1e-3
+    assert k != rp._cache_key(D2, base)
+
+
+def test_quick_flag_sets_small_defaults_and_keeps_explicit_values():
+    a = rp.parse_args(["--protocol", "cmu", "--quick"])
+    assert (a.max_frames, a.val_frames, a.K, a.steps) == (12, 12, 16, 40)
+    b = rp.parse_args(["--protocol", "cmu", "--quick", "--max-frames", "5", "--K", "4"])
+    assert (b.max_frames, b.K) == (5, 4)
+    c = rp.parse_args(["--protocol", "h36m"])
+    assert c.max_frames is None and c.K is None and c.allow_pickle
+
+
+def test_method_rows_cover_every_table_method():
+    dics = {"sdm": "D_sdm", "sr": "D_sr", "sr2": "D_sr2"}
+    spec = rp.method_specs(dics, 0.4, 20.0, 0.03, 0.1)
+    assert tuple(spec) == rp.ROWS
+    assert spec["SR (2K)"][:2] == ("D_sr2", "sr") and spec["Ours+refined"][4] == "convex"
+    assert spec["Ours"][1:] == ("sdm", 0.4, 20.0, "identity")
+    assert spec["Zhou (convex)"][1:3] == ("convex", 0.1)
+
+
+@pytest.mark.slow
+def test_quick_reproduction_on_cmu_writes_complete_results(shared_dir, tmp_path):
+    out = tmp_path / "results"
+    rc = rp.main(["--protocol", "cmu", "--quick", "--data-root", str(shared_dir / "data"),
+                  "--out", str(out), "--cache", str(tmp_path / "cache"), "--max-frames", "8"])
+    assert rc == 0
+    res = json.loads((out / "reproduce_cmu_quick.json").read_text())
+    assert res["test_set"]["frames"] == 8
+    for h in ("paper", "tuned"):
+        assert set(res["results"][h]) == set(rp.ROWS)
+        for row in rp.ROWS:
+            r = res["results"][h][row]
+            assert r["frames"] == 8
+            assert 0.0 < r["pa_mpjpe_mm"] < 1e4 and 0.0 < r["n_mpjpe_mm"] < 1e4
+    assert res["paper_hyperparameters"]["alpha"] == 1.5
+    assert res["timings_s"]["total_s"] > 0 and res["machine"]["cpu_count"] >= 1
+    assert len(list((tmp_path / "cache").glob("cmu_*.npz"))) == 3
+    md = (out / "reproduce_cmu_quick.md").read_text()
+    assert "47.3" in md and "Ours+refined" in md and "Table 4" in md
+    assert (out / "reproduce_cmu_quick.png").stat().st_size > 0
+    assert (out / "reproduce_cmu_quick_fig5.png").stat().st_size > 0
