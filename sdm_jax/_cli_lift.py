@@ -50,7 +50,10 @@ def add_lift_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--method", choices=("sdm", "sr"), default=None,
                    help="solver (default: sdm if the dictionary has a deformation part, else sr)")
     p.add_argument("--alpha", type=float, default=0.1, help="l1 weight (default 0.1)")
-    p.add_argument("--beta", type=float, default=1.0, help="ridge weight, beta/2 (default 1)")
+    p.add_argument("--beta", type=float, default=10.0, help="ridge weight, beta/2 (default 10)")
+    p.add_argument("--init", choices=("multistart", "identity", "convex"), default="multistart",
+                   help="starting cameras (default: multistart, several yaw starts, the lowest "
+                        "objective kept; identity = the paper's 'Ours', fastest)")
     p.add_argument("--min-score", type=float, default=0.3,
                    help="keypoints with a lower confidence are missing (default 0.3)")
     p.add_argument("--people", choices=("best", "all"), default="best",
@@ -139,11 +142,12 @@ def run_lift(args) -> int:
         finally:
             _report(caught)
     t0 = time.perf_counter()
-    res = lift(frames.x2d, d, alpha=args.alpha, beta=args.beta, method=method,
+    res = lift(frames.x2d, d, alpha=args.alpha, beta=args.beta, method=method, init=args.init,
                weights=frames.weights, max_iter=args.max_iter, progress=not args.quiet)
     wall = time.perf_counter() - t0
     meta = {"input": str(args.input), "input_layout": kp.layout or d.skeleton,
-            "dictionary": dname, "min_score": args.min_score, "people": args.people,
+            "dictionary": dname, "init": args.init, "min_score": args.min_score,
+            "people": args.people,
             "skipped": [list(s) for s in frames.skipped]}
     poses = io.from_lift(frames, res, method=method, alpha=args.alpha, beta=args.beta,
                          metadata=meta)

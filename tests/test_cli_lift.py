@@ -102,8 +102,8 @@ def test_lift_matches_library_call(lifted, coco_file, coco_keypoints):
     x2d, w = from_coco17(coco_keypoints, w_in, "cmu15")
     # the file's fillers for missing joints are irrelevant to the solver (weight 0)
     np.testing.assert_allclose(poses.weights, w)
-    res = lift(poses.x2d_fcp, Dictionary.default("sdm"), alpha=0.1, beta=1.0, weights=w,
-               max_iter=int(MAX_ITER))
+    res = lift(poses.x2d_fcp, Dictionary.default("sdm"), alpha=0.1, beta=10.0, weights=w,
+               init="multistart", max_iter=int(MAX_ITER))
     np.testing.assert_allclose(poses.pose3d_fcp, res.pose3d_camera, rtol=1e-5, atol=1e-3)
     valid = np.broadcast_to(w[:, None] > 0, x2d.shape)
     np.testing.assert_allclose(poses.x2d_fcp[valid], x2d[valid])
