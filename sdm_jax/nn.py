@@ -1,0 +1,199 @@
+"""The SDM solver as a trainable layer: an Equinox module mapping (F, 2, P) to (F, 3, P).
+
+Parameters are the two dictionaries and ``(log alpha, log beta)``; gradients reach them by
+implicit differentiation through the converged solution (:mod:`sdm_jax.implicit`), so the
+layer drops into ``jax.grad`` / ``optax`` loops like any other Equinox module::
+
+    layer = SDMLayer.from_dictionary(Dictionary.default("sdm"))
+    pose = layer(x2d)                                  # (F, 3, P), camera frame
+    loss, grads = eqx.filter_value_and_grad(loss_fn)(layer, x2d, gt)
+
+:func:`fit` is a small supervised training loop (3D supervision, PA-MPJPE loss, atoms
+projected back to the dictionary constraint after every step).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from sdm_jax._checks import as_array, positive_int
+from sdm_jax.dictionary import Dictionary
+from sdm_jax.implicit import DiffSolution, solve_differentiable
+from sdm_jax.metrics import pa_mpjpe
+from sdm_jax.solvers import alternating as alt
+
+OUTPUTS = ("camera", "canonical")
+
+
+class SDMLayer(eqx.Module):
+    """Differentiable SDM lifting layer.
+
+    Attributes:
+      Bu: ``(K, 3, P)`` sparse atoms; Bv: ``(Kv, 3, P)`` dense atoms.
+      log_alpha, log_beta: ``()`` log hyperparameters (normalised problem, as in ``lift``).
+      config: static primal solver settings; polish: Newton polish steps.
+      output: ``"camera"`` (``pose3d_camera``) or ``"canonical"`` (``pose3d``).
+    """
+
+    Bu: jax.Array
+    Bv: jax.Array
+    log_alpha: jax.Array
+    log_beta: jax.Array
+    config: alt.Config = eqx.field(static=True, default=alt.Config())
+    polish: int = eqx.field(static=True, default=1)
+    output: str = eqx.field(static=True, default="camera")
+
+    def __check_init__(self):
+        if self.output not in OUTPUTS:
+            raise ValueError(f"output must be one of {OUTPUTS}, got {self.output!r}")
+        if jnp.ndim(self.Bu) != 3 or jnp.shape(self.Bu)[1] != 3:
+            raise ValueError(f"Bu must have shape (K, 3, P), got {jnp.shape(self.Bu)}")
+        if jnp.ndim(self.Bv) != 3 or jnp.shape(self.Bv)[1:] != jnp.shape(self.Bu)[1:]:
+            raise ValueError(f"Bv must have shape (Kv, 3, {jnp.shape(self.Bu)[2]}), got "
+                             f"{jnp.shape(self.Bv)}")
+
+    @classmethod
+    def from_dictionary(cls, dictionary: Dictionary, alpha: float = 0.1, beta: float = 1.0,
+                        **kwargs) -> SDMLayer:
+        """Start from an SDM :class:`Dictionary` (its dtype is kept) and hyperparameters > 0."""
+        if not isinstance(dictionary, Dictionary) or dictionary.Bv is None:
+            raise ValueError("SDMLayer needs an SDM Dictionary (with Bv)")
+        if not (alpha > 0 and beta > 0):
+            raise ValueError(f"alpha and beta must be > 0 (log-parametrised), got {alpha}, {beta}")
+        dt = dictionary.Bu.dtype
+        return cls(Bu=dictionary.Bu, Bv=dictionary.Bv, log_alpha=jnp.log(jnp.asarray(alpha, dt)),
+                   log_beta=jnp.log(jnp.asarray(beta, dt)), **kwargs)
+
+    @property
+    def alpha(self):
+        return jnp.exp(self.log_alpha)
+
+    @property
+    def beta(self):
+        return jnp.exp(self.log_beta)
+
+    def solve(self, x2d, weights=None) -> DiffSolution:
+        """Full solutions for ``(F, 2, P)`` input (optional ``(F, P)`` weights), batched."""
+        x2d = jnp.asarray(x2d)
+        if x2d.ndim != 3 or x2d.shape[1] != 2 or x2d.shape[2] != self.Bu.shape[2]:
+            raise ValueError(f"x2d must have shape (F, 2, {self.Bu.shape[2]}), got {x2d.shape}")
+
+        def one(x, w):
+            return solve_differentiable(x, self.Bu, self.Bv, self.alpha, self.beta, weights=w,
+                                        config=self.config, polish=self.polish)
+
+        if weights is None:
+            return jax.vmap(lambda x: one(x, None))(x2d)
+        return jax.vmap(one)(x2d, jnp.asarray(weights))
+
+    def __call__(self, x2d, weights=None):
+        """``(F, 2, P)`` 2D joints -> ``(F, 3, P)`` 3D poses (``(2, P)`` -> ``(3, P)``)."""
+        single = jnp.ndim(x2d) == 2
+        x = jnp.asarray(x2d)[None] if single else x2d
+        w = None if weights is None else (jnp.asarray(weights)[None] if single else weights)
+        s = self.solve(x, w)
+        out = s.pose3d_camera if self.output == "camera" else s.pose3d
+        return out[0] if single else out
+
+    def project(self) -> SDMLayer:
+        """Atoms back to the dictionary constraint: zero mean over joints, ``||atom||_F <= 1``."""
+
+        def proj(B):
+            B = B - jnp.mean(B, axis=2, keepdims=True)
+            n = jnp.sqrt(jnp.sum(B * B, axis=(1, 2), keepdims=True))
+            return B / jnp.maximum(n, 1.0)
+
+        return eqx.tree_at(lambda m: (m.Bu, m.Bv), self, (proj(self.Bu), proj(self.Bv)))
+
+    def to_dictionary(self, skeleton: str = "unknown", metadata: dict | None = None) -> Dictionary:
+        """The current atoms as a :class:`Dictionary` (for ``lift`` or ``save``)."""
+        return Dictionary.from_arrays(np.asarray(self.Bu), np.asarray(self.Bv), skeleton=skeleton,
+                                      metadata=metadata, dtype=self.Bu.dtype)
+
+
+def pa_mpjpe_loss(layer: SDMLayer, x2d, gt3d):
+    """Mean PA-MPJPE of ``layer(x2d)`` ``(F, 2, P)`` against ``gt3d`` ``(F, 3, P)``: ``()``."""
+    return jnp.mean(pa_mpjpe(layer(x2d), gt3d))
+
+
+class FitResult(NamedTuple):
+    """Outcome of :func:`fit`: the trained layer, per-step training losses, seconds."""
+
+    layer: SDMLayer
+    losses: list
+    wall_s: float
+
+
+def fit(layer: SDMLayer, x2d, gt3d, *, steps: int = 30, learning_rate: float = 1e-3,
+        batch_size: int = 32, train_hyper: bool = True, seed: int = 0,
+        progress: bool = True) -> FitResult:
+    """Supervised fine-tuning with Adam: minibatches of ``(F, 2, P)`` / ``(F, 3, P)`` pairs.
+
+    Args:
+      layer: the starting :class:`SDMLayer`.
+      x2d, gt3d: training data; the loss is PA-MPJPE in ``gt3d``'s unit.
+      steps, learning_rate, batch_size, seed: Adam on minibatches drawn without replacement.
+      train_hyper: also learn ``log_alpha``/``log_beta`` (else only the dictionaries).
+      progress: tqdm bar.
+    Returns:
+      :class:`FitResult`.
+    """
+    X = as_array(x2d, "x2d", ndim=3)
+    G = as_array(gt3d, "gt3d", ndim=3)
+    if X.shape[0] != G.shape[0] or X.shape[1] != 2 or G.shape[1] != 3:
+        raise ValueError(f"x2d (F, 2, P) and gt3d (F, 3, P) disagree: {X.shape} vs {G.shape}")
+    positive_int(steps, "steps")
+    positive_int(batch_size, "batch_size")
+    dt = layer.Bu.dtype
+    params, static = eqx.partition(layer, eqx.is_inexact_array)
+    opt = optax.adam(learning_rate)
+    state = opt.init(params)
+
+    @eqx.filter_jit
+    def step(params, state, x, g):
+        def loss_fn(p):
+            return pa_mpjpe_loss(eqx.combine(p, static), x, g)
+
+        loss, grads = jax.value_and_grad(loss_fn)(params)
+        if not train_hyper:
+            grads = eqx.tree_at(lambda m: (m.log_alpha, m.log_beta), grads,
+                                (jnp.zeros((), dt), jnp.zeros((), dt)))
+        # a degenerate support in one frame must not wreck the atoms: drop non-finite steps
+        finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(leaf))
+                                    for leaf in jax.tree.leaves(grads)]))
+        updates, new_state = opt.update(grads, state, params)
+        new = eqx.combine(optax.apply_updates(params, updates), static).project()
+        new = eqx.partition(new, eqx.is_inexact_array)[0]
+        keep = lambda a, b: jnp.where(finite, a, b)  # noqa: E731
+        return (jax.tree.map(keep, new, params), jax.tree.map(keep, new_state, state), loss)
+
+    rng = np.random.default_rng(seed)
+    order = rng.permutation(X.shape[0])
+    pos, losses = 0, []
+    t0 = time.perf_counter()
+    it = range(int(steps))
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(it, desc="fit SDMLayer", leave=False)
+    for _ in it:
+        if pos + batch_size > X.shape[0]:
+            order, pos = rng.permutation(X.shape[0]), 0
+        b = order[pos:pos + batch_size]
+        pos += batch_size
+        params, state, loss = step(params, state, jnp.asarray(X[b], dt), jnp.asarray(G[b], dt))
+        losses.append(float(loss))
+        if hasattr(it, "set_postfix"):
+            it.set_postfix(loss=f"{losses[-1]:.2f}")
+    return FitResult(layer=eqx.combine(params, static), losses=losses,
+                     wall_s=time.perf_counter() - t0)
+
+
+__all__ = ["FitResult", "SDMLayer", "fit", "pa_mpjpe_loss"]
