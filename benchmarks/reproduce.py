@@ -442,7 +442,21 @@ def machine_info() -> dict:
             "processor": platform.processor(), "cpu_count": os.cpu_count(),
             "python": platform.python_version(), "jax": jax.__version__,
             "jax_backend": jax.default_backend(), "load_average": load,
-            "note": "2-core VM shared with other engineers' jobs: wall times are noisy"}
+            "note": "2-core VM shared with other engineers' jobs: wall times are noisy",
+            "git_commit": _git_commit()}
+
+
+def _git_commit():
+    """The commit the code ran from (``$SDM_REPRO_COMMIT`` for a snapshot without .git)."""
+    import subprocess
+
+    if os.environ.get("SDM_REPRO_COMMIT"):
+        return os.environ["SDM_REPRO_COMMIT"]
+    try:
+        return subprocess.run(["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True,
+                              text=True, timeout=10).stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        return None
 
 
 # -- outputs ------------------------------------------------------------------------------------
