@@ -4,10 +4,15 @@
 in fixed blocks of outer iterations on a fixed-size batch of slots; between blocks, finished
 frames are written out and their slots refilled from the queue, and once the queue is empty the
 batch shrinks to a smaller bucket, so total work tracks each frame's own iteration count.
+
+Also here: :func:`lift_stream` (inputs larger than memory, chunk by chunk, bounded memory) and
+:func:`lift_parallel` (frames split over worker processes, one CPU core each).
 """
 
 from __future__ import annotations
 
+import os
+from collections.abc import Iterable, Iterator
 from functools import partial
 
 import jax
@@ -18,10 +23,12 @@ from sdm_jax.camera import residual_operator
 from sdm_jax.solvers import alternating as alt
 
 
-@partial(jax.jit, static_argnames=("config", "n_steps"))
-def _block(state, X, w, atoms, alpha, beta, config, n_steps):
-    S = jax.vmap(residual_operator)(w)
-    return jax.vmap(alt.run_block, in_axes=(0, 0, 0, None, None, None, None, None))(
+@partial(jax.jit, static_argnames=("config", "n_steps", "unit"))
+def _block(state, X, w, atoms, alpha, beta, config, n_steps, unit=False):
+    # unit weights: S is the centring operator, applied as a mean subtraction (S = None)
+    S = None if unit else jax.vmap(residual_operator)(w)
+    in_s = None if unit else 0
+    return jax.vmap(alt.run_block, in_axes=(0, 0, in_s, None, None, None, None, None))(
         state, X, S, atoms, alpha, beta, config, n_steps)
 
 
@@ -39,15 +46,27 @@ def _bucket(n, batch_size):
     return min(b, batch_size) if n > 64 else b
 
 
-def schedule(Xn, w, atoms, alpha, beta, config, dtype, batch_size, block, progress, init=None):
+def schedule(Xn, w, atoms, alpha, beta, config, dtype, batch_size, block, progress, init=None,
+             *, stats: dict | None = None, bar=None):
     """Run the solver over all frames with slot refilling: a finished frame's slot is handed to
     the next waiting frame, and the batch shrinks once the queue is empty, so the work per
     frame is close to its own iteration count rather than the slowest frame's.
 
-    ``init``: optional per-frame start ``(R0 (F,2,3), cu0 (F,K), cv0 (F,Kv))`` (NumPy); the
-    identity start of :func:`alt.init_state` otherwise.
+    Args:
+      Xn: ``(F, 2, P)`` normalised 2D joints; w: ``(F, P)`` weights (all ones selects the
+        unit-weight kernel, which never forms ``S``); atoms: :class:`~alt.Atoms`;
+      config: :class:`~alt.Config`; batch_size, block: slots and outer iterations per block.
+      init: optional per-frame start ``(R0 (F,2,3), cu0 (F,K), cv0 (F,Kv))`` (NumPy); the
+        identity start of :func:`alt.init_state` otherwise.
+      stats: if a dict, receives ``slot_iterations`` (outer iterations executed, padding and
+        frozen slots included), ``frame_iterations`` (the sum of the frames' own counts) and
+        ``blocks``.
+      bar: an open tqdm bar to advance instead of making one (used by :func:`lift_stream`).
+    Returns:
+      :class:`~alt.State` with a leading frame axis ``F`` (NumPy arrays).
     """
     F = Xn.shape[0]
+    unit = bool(np.all(w == 1))
     out = None
     pending = 0
     B = _bucket(F, batch_size)
@@ -55,10 +74,13 @@ def schedule(Xn, w, atoms, alpha, beta, config, dtype, batch_size, block, progre
     Xs = np.zeros((B,) + Xn.shape[1:], dtype)
     ws = np.ones((B, Xn.shape[2]), dtype)
     state = None
-    bar = None
-    if progress:
+    own_bar = False
+    if progress and bar is None:
         from tqdm.auto import tqdm
         bar = tqdm(total=F, desc="lift", unit="frame")
+        own_bar = True
+    slot_its = 0
+    n_blocks = 0
     while True:
         # refill empty slots
         empty = np.flatnonzero(slot_frame < 0)
@@ -84,7 +106,9 @@ def schedule(Xn, w, atoms, alpha, beta, config, dtype, batch_size, block, progre
         if (slot_frame >= 0).sum() == 0:
             break
         new = _block(alt.State(*map(jnp.asarray, state)), jnp.asarray(Xs), jnp.asarray(ws),
-                     atoms, alpha, beta, config, block)
+                     atoms, alpha, beta, config, block, unit)
+        slot_its += B * block
+        n_blocks += 1
         state = alt.State(*[np.array(a) for a in jax.device_get(new)])
         done = (state.converged | (state.iterations >= config.max_iter)) & (slot_frame >= 0)
         if out is None:
@@ -108,6 +132,119 @@ def schedule(Xn, w, atoms, alpha, beta, config, dtype, batch_size, block, progre
                 slot_frame, Xs, ws = slot_frame[keep], Xs[keep], ws[keep]
                 state = alt.State(*[a[keep] for a in state])
                 B = nb
-    if bar is not None:
+    if own_bar:
         bar.close()
+    if stats is not None:
+        stats["slot_iterations"] = int(slot_its)
+        stats["frame_iterations"] = int(out.iterations.sum())
+        stats["blocks"] = int(n_blocks)
     return out
+
+
+def naive_slot_iterations(iterations, batch_size):
+    """Outer iterations that ``vmap(while_loop)`` over consecutive batches of ``batch_size``
+    frames executes: each batch runs until its slowest frame stops. ``iterations``: ``(F,)``."""
+    it = np.asarray(iterations)
+    return int(sum(len(c) * c.max() for c in np.array_split(it, max(1, -(-len(it) // batch_size)))
+                   if len(c)))
+
+
+# -- streaming -------------------------------------------------------------------------------
+def lift_stream(chunks: Iterable, dictionary, *, total: int | None = None,
+                progress: bool = True, **lift_kwargs) -> Iterator:
+    """Lift an iterable of ``(F_i, 2, P)`` chunks (e.g. a generator reading from disk), yielding
+    one :class:`~sdm_jax.lift.LiftResult` per chunk.
+
+    Memory is bounded by one chunk and its result (the compiled programs are shared, so later
+    chunks do not compile again). ``total`` (frames, if known) sizes the progress bar. Chunks
+    of a few thousand frames keep the scheduler's batches full; each chunk's last blocks run on
+    a shrinking batch, so very small chunks waste some work.
+    """
+    from sdm_jax.lift import lift
+
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=total, desc="lift", unit="frame")
+    try:
+        for chunk in chunks:
+            res = lift(chunk, dictionary, progress=False, **lift_kwargs)
+            if bar is not None:
+                bar.update(res.iterations.shape[0])
+            yield res
+    finally:
+        if bar is not None:
+            bar.close()
+
+
+def concat_results(results):
+    """Concatenate :class:`~sdm_jax.lift.LiftResult` s along frames."""
+    results = list(results)
+    return type(results[0])(*[np.concatenate(f) for f in zip(*results)])
+
+
+# -- multi-process -----------------------------------------------------------------------------
+_SINGLE_CORE_FLAGS = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+
+
+def _worker(args):
+    x2d, dict_path, kwargs = args
+    if str(kwargs.get("dtype")) == "float64":
+        jax.config.update("jax_enable_x64", True)  # this worker's own process
+    from sdm_jax.dictionary import Dictionary
+    from sdm_jax.lift import lift
+
+    return tuple(lift(x2d, Dictionary.load(dict_path), **kwargs))
+
+
+def lift_parallel(x2d, dictionary, *, n_workers: int | None = None, weights=None,
+                  **lift_kwargs):
+    """:func:`~sdm_jax.lift.lift` with the frames split into ``n_workers`` contiguous parts, each
+    run by its own process pinned to one XLA CPU thread (default: one per core).
+
+    Why processes and not ``jax.sharding`` over forced host devices: XLA CPU gets little from
+    intra-op threads on these small per-frame ops (about 4 % beyond one core), and its
+    host-platform "devices" share one process and one thread pool; see
+    benchmarks/results/throughput.md for what was measured. Each frame's iterates do not depend
+    on the other frames, so the result equals one process's up to float rounding of batched
+    products (the tests check it).
+
+    Returns:
+      one :class:`~sdm_jax.lift.LiftResult` for all frames, in input order.
+    """
+    import multiprocessing as mp
+    import tempfile
+
+    from sdm_jax.lift import LiftResult
+
+    x = np.asarray(x2d)
+    if n_workers is None:
+        n_workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
+            os.cpu_count() or 1)
+    n_workers = max(1, min(int(n_workers), x.shape[0] if x.ndim == 3 else 1))
+    if n_workers == 1 or x.ndim != 3:
+        from sdm_jax.lift import lift
+        return lift(x, dictionary, weights=weights, **lift_kwargs)
+    parts = np.array_split(np.arange(x.shape[0]), n_workers)
+    wts = None if weights is None else np.asarray(weights)
+    lift_kwargs = dict(lift_kwargs, progress=False)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = dictionary.save(os.path.join(tmp, "dictionary.npz"))
+        jobs = []
+        for p in parts:
+            kw = dict(lift_kwargs)
+            if wts is not None:
+                kw["weights"] = wts[p] if wts.ndim == 2 else wts
+            jobs.append((x[p], str(path), kw))
+        old = os.environ.get("XLA_FLAGS")
+        # children read XLA_FLAGS when they import jax; spawn gives each a fresh interpreter
+        os.environ["XLA_FLAGS"] = ((old + " ") if old else "") + _SINGLE_CORE_FLAGS
+        try:
+            with mp.get_context("spawn").Pool(n_workers) as pool:
+                outs = pool.map(_worker, jobs)
+        finally:
+            if old is None:
+                os.environ.pop("XLA_FLAGS", None)
+            else:
+                os.environ["XLA_FLAGS"] = old
+    return LiftResult(*[np.concatenate(f) for f in zip(*outs)])

@@ -15,7 +15,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from sdm_jax.solvers.dense import RidgeFactor
+from sdm_jax.solvers.dense import RidgeFactor, lambda_max_bound, spd_inverse
 from sdm_jax.solvers.rotation import moments, rotation_step
 from sdm_jax.solvers.sparse import fista
 
@@ -82,36 +82,114 @@ def init_state(atoms: Atoms, dtype, R0=None, cu0=None, cv0=None) -> State:
 
 
 def _projector(R, S):
-    """``T = R kron S^T`` ``(2P, 3P)``: ``vec(R Y S) = T vec(Y)`` (row-major vec)."""
+    """``T = R kron S^T`` ``(2P, 3P)``: ``vec(R Y S) = T vec(Y)`` (row-major vec). Reference only:
+    the kernels apply ``T`` factor by factor and never form it."""
     return jnp.kron(R, S.T)
+
+
+def _apply_S(Z, S):
+    """``Z S`` for ``Z`` ``(D, P)``; ``S = None`` is the unit-weight case, the centring operator."""
+    if S is None:
+        return Z - jnp.mean(Z, axis=-1, keepdims=True)
+    return jnp.sum(Z[:, :, None] * S[None, :, :], axis=1)
+
+
+def _apply_St(Z, S):
+    """``Z S^T`` for ``Z`` ``(D, P)`` (the centring operator is symmetric)."""
+    if S is None:
+        return Z - jnp.mean(Z, axis=-1, keepdims=True)
+    return jnp.sum(Z[:, None, :] * S[None, :, :], axis=2)
+
+
+def _rmul(R, Y):
+    """``R Y`` for a ``(2, 3)`` or ``(3, 2)`` camera factor and ``(., P)`` joints, as broadcast-and-
+    sum (a batched tiny matmul runs matrix by matrix on XLA CPU)."""
+    return jnp.sum(R[:, :, None] * Y[None, :, :], axis=1)
+
+
+def _matvec(A, x):
+    return jnp.sum(A * x[None, :], axis=1)
+
+
+def projected_gram(G, R, S):
+    """``T G T^T`` ``(2P, 2P)`` for a dictionary Gram ``G`` ``(3P, 3P)``, ``T = R kron S^T``.
+
+    Contracts ``R`` on the coordinate axes and ``S`` on the joint axes instead of forming the
+    ``(2P, 3P)`` Kronecker product (about 20x fewer flops). With ``S = None`` (unit weights) the
+    centring is applied to ``G`` itself, which does not depend on the frame.
+    """
+    P = G.shape[0] // 3
+    G4 = G.reshape(3, P, 3, P)
+    if S is None:
+        G4 = G4 - jnp.mean(G4, axis=1, keepdims=True)
+        G4 = G4 - jnp.mean(G4, axis=3, keepdims=True)
+    # (4, 9) outer products of R's rows times the (9, P*P) blocks of G: one plain matmul
+    RR = (R[:, None, :, None] * R[None, :, None, :]).reshape(4, 9)
+    G9 = jnp.transpose(G4, (0, 2, 1, 3)).reshape(9, P * P)
+    Gt = jnp.transpose((RR @ G9).reshape(2, 2, P, P), (0, 2, 1, 3))
+    if S is not None:
+        Gt = jnp.einsum("ap,iakb,bq->ipkq", S, Gt, S)
+    Gt = Gt.reshape(2 * P, 2 * P)
+    return 0.5 * (Gt + Gt.T)
+
+
+def _metric(Gv_t, beta, Gv):
+    """``(M, Ainv)``: ``M = beta (Gv_t + beta I)^-1`` and ``(Gv_t + beta I)^+``, both ``(2P, 2P)``.
+
+    Gauss-Jordan when ``beta`` is safely positive relative to the dictionary's scale (the usual
+    case: fused vector work); the spectral :class:`RidgeFactor` (pseudo-inverse limit) otherwise,
+    e.g. ``beta = 0``. The test uses only the shared dictionary and ``beta``, so under ``vmap``
+    over frames it stays a real branch, not a select that would run both.
+    """
+    m = Gv_t.shape[0]
+    eye = jnp.eye(m, dtype=Gv_t.dtype)
+    fast_ok = beta > 1e3 * jnp.finfo(Gv_t.dtype).eps * jnp.maximum(jnp.trace(Gv), 1.0)
+
+    def fast(Gv_t):
+        Ainv = spd_inverse(Gv_t + beta * eye)
+        return beta * Ainv, Ainv
+
+    def exact(Gv_t):
+        f = RidgeFactor(Gv_t, beta)
+        return (f.U * f.metric) @ f.U.T, (f.U * f.inv) @ f.U.T
+
+    return jax.lax.cond(fast_ok, fast, exact, Gv_t)
 
 
 def coefficient_step(X, S, R, atoms: Atoms, alpha, beta, cu0, config: Config):
     """Exact joint minimiser over ``(cu, cv)`` for a fixed camera.
 
+    Eliminates ``cv`` in closed form (a ``2P x 2P`` inverse) and runs FISTA on the reduced lasso
+    in ``cu`` with the metric ``M`` (docs/ALGORITHM.md). ``L`` is a guaranteed upper bound on
+    ``lambda_max(A_u^T M A_u)`` (:func:`~sdm_jax.solvers.dense.lambda_max_bound`), typically 1 %
+    above it.
+
     Args:
-      X: ``(2, P)``; S: ``(P, P)`` residual operator; R: ``(2, 3)``; cu0: ``(K,)`` warm start.
+      X: ``(2, P)``; S: ``(P, P)`` residual operator, or ``None`` for unit weights (the
+        centring operator, applied without a ``P x P`` product); R: ``(2, 3)``;
+      cu0: ``(K,)`` warm start.
     Returns:
       ``(cu (K,), cv (Kv,), inner_iterations ())``.
     """
-    T = _projector(R, S)
-    b = (X @ S).reshape(-1)
-    Gu_t = T @ atoms.Gu @ T.T
-    Au = lambda c: T @ (c @ atoms.Bu)            # (K,) -> (2P,)
-    AuT = lambda r: atoms.Bu @ (T.T @ r)         # (2P,) -> (K,)
+    P = atoms.num_joints
+    b = _apply_S(X, S).reshape(-1)
+    Gu_t = projected_gram(atoms.Gu, R, S)
+    Au = lambda c: _apply_S(_rmul(R, (c @ atoms.Bu).reshape(3, P)), S).reshape(-1)   # (K,)->(2P,)
+    AuT = lambda r: atoms.Bu @ _rmul(R.T, _apply_St(r.reshape(2, P), S)).reshape(-1)  # (2P,)->(K,)
     if atoms.Bv.shape[0] > 0:
-        factor = RidgeFactor(T @ atoms.Gv @ T.T, beta)
-        Mh = factor.sqrt_metric()
-        L = jnp.linalg.eigvalsh(Mh @ Gu_t @ Mh)[-1]
-        metric = factor.apply_metric
+        M, Ainv = _metric(projected_gram(atoms.Gv, R, S), beta, atoms.Gv)
+        L = lambda_max_bound(M @ Gu_t)
+        metric = lambda r: _matvec(M, r)
     else:
-        L = jnp.linalg.eigvalsh(Gu_t)[-1]
+        L = lambda_max_bound(Gu_t)
         metric = lambda r: r
-    res = fista(lambda c: AuT(metric(Au(c) - b)), cu0, alpha, L,
+    h = AuT(metric(b))  # the constant part of the gradient, once per outer step
+    res = fista(lambda c: AuT(metric(Au(c))) - h, cu0, alpha, L,
                 max_iter=config.inner_max_iter, tol=config.inner_tol)
     cu = res.x
     if atoms.Bv.shape[0] > 0:
-        cv = atoms.Bv @ (T.T @ factor.solve(b - Au(cu)))
+        r = _matvec(Ainv, b - Au(cu))
+        cv = atoms.Bv @ _rmul(R.T, _apply_St(r.reshape(2, P), S)).reshape(-1)
     else:
         cv = jnp.zeros((0,), X.dtype)
     return cu, cv, res.iterations
@@ -126,8 +204,8 @@ def shape(atoms: Atoms, cu, cv):
 
 
 def objective(X, S, R, cu, cv, atoms: Atoms, alpha, beta):
-    """The SDM objective of docs/ALGORITHM.md for one frame: ``()``."""
-    r = (X - R @ shape(atoms, cu, cv)) @ S
+    """The SDM objective of docs/ALGORITHM.md for one frame: ``()`` (``S = None``: unit weights)."""
+    r = _apply_S(X - _rmul(R, shape(atoms, cu, cv)), S)
     return 0.5 * jnp.sum(r * r) + alpha * jnp.sum(jnp.abs(cu)) + 0.5 * beta * jnp.sum(cv * cv)
 
 

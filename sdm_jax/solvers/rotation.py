@@ -17,10 +17,19 @@ from sdm_jax.camera import complete_rotation
 
 
 def moments(X, Y, S):
-    """``C (3, 3) = Yt Yt^T`` and ``N (3, 2) = Yt Xt^T`` with ``Yt = Y S``, ``Xt = X S``."""
-    Yt = Y @ S
-    Xt = X @ S
-    return Yt @ Yt.T, Yt @ Xt.T
+    """``C (3, 3) = Yt Yt^T`` and ``N (3, 2) = Yt Xt^T`` with ``Yt = Y S``, ``Xt = X S``.
+
+    ``S = None`` means unit weights, where ``S`` is the centring operator ``I - 1 1^T / P``.
+    """
+    if S is None:
+        Yt = Y - jnp.mean(Y, axis=-1, keepdims=True)
+        Xt = X - jnp.mean(X, axis=-1, keepdims=True)
+    else:
+        Yt = Y @ S
+        Xt = X @ S
+    # broadcast-and-sum rather than matmul: fuses under vmap (see _mm)
+    return (jnp.sum(Yt[:, None, :] * Yt[None, :, :], axis=-1),
+            jnp.sum(Yt[:, None, :] * Xt[None, :, :], axis=-1))
 
 
 def rotation_cost(R, C, N):
@@ -66,31 +75,128 @@ def rotation_ls(C, N):
     return orthonormalise_rows(A)
 
 
+def _mm(a, b):
+    """Tiny matrix product as a broadcast-and-sum: ``(m, k), (k, n) -> (m, n)``.
+
+    Under ``vmap`` a ``jnp.matmul`` of 3x3 operands becomes a batched dot that XLA CPU runs one
+    small matrix at a time; this form is elementwise work that fuses across the batch.
+    """
+    return jnp.sum(a[:, :, None] * b[None, :, :], axis=1)
+
+
+def _det3(A):
+    return (A[0, 0] * (A[1, 1] * A[2, 2] - A[1, 2] * A[2, 1])
+            - A[0, 1] * (A[1, 0] * A[2, 2] - A[1, 2] * A[2, 0])
+            + A[0, 2] * (A[1, 0] * A[2, 1] - A[1, 1] * A[2, 0]))
+
+
+def _adj3(A):
+    """Adjugate of a ``(3, 3)`` matrix (``A adj(A) = det(A) I``)."""
+    c = lambda i, j: (A[(i + 1) % 3, (j + 1) % 3] * A[(i + 2) % 3, (j + 2) % 3]
+                      - A[(i + 1) % 3, (j + 2) % 3] * A[(i + 2) % 3, (j + 1) % 3])
+    return jnp.stack([jnp.stack([c(j, i) for j in range(3)]) for i in range(3)])
+
+
+def sym3_eigvalsh(A):
+    """Eigenvalues of a symmetric ``(3, 3)`` matrix in closed form (Smith 1961): ``(3,)`` ascending.
+
+    No LAPACK call, so it vectorises under ``vmap``; absolute accuracy ``O(eps ||A||)``, which is
+    all the rotation step needs (it only sets a Levenberg shift).
+    """
+    q = jnp.trace(A) / 3.0
+    p1 = A[0, 1] ** 2 + A[0, 2] ** 2 + A[1, 2] ** 2
+    p2 = (A[0, 0] - q) ** 2 + (A[1, 1] - q) ** 2 + (A[2, 2] - q) ** 2 + 2.0 * p1
+    p = jnp.sqrt(p2 / 6.0)
+    tiny = jnp.finfo(A.dtype).tiny
+    Bm = (A - q * jnp.eye(3, dtype=A.dtype)) / jnp.maximum(p, tiny ** 0.5)
+    r = jnp.clip(0.5 * _det3(Bm), -1.0, 1.0)
+    phi = jnp.arccos(r) / 3.0
+    hi = q + 2.0 * p * jnp.cos(phi)
+    lo = q + 2.0 * p * jnp.cos(phi + 2.0 * jnp.pi / 3.0)
+    return jnp.stack([lo, 3.0 * q - hi - lo, hi])
+
+
+def polar_rows(A, fallback):
+    """Orthonormal-row polar factor ``(A A^T)^{-1/2} A`` of ``A`` ``(2, 3)`` in closed form.
+
+    Equal to :func:`orthonormalise_rows` (``U V^T`` of the SVD) when ``A`` has rank 2; for a
+    rank-deficient ``A`` (no unique answer) ``fallback`` ``(2, 3)`` is returned instead.
+    """
+    M = _mm(A, A.T)
+    det = M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
+    tr = M[0, 0] + M[1, 1]
+    eps = jnp.finfo(A.dtype).eps
+    ok = det > 1e2 * eps * tr * tr
+    s = jnp.sqrt(jnp.maximum(det, 0.0))
+    t = jnp.sqrt(jnp.maximum(tr + 2.0 * s, jnp.finfo(A.dtype).tiny))
+    # sqrt(M) = (M + s I) / t for 2x2 SPD M; its inverse by the 2x2 adjugate
+    Sq = (M + s * jnp.eye(2, dtype=A.dtype)) / t
+    dS = jnp.where(ok, Sq[0, 0] * Sq[1, 1] - Sq[0, 1] * Sq[1, 0], 1.0)
+    inv = jnp.stack([jnp.stack([Sq[1, 1], -Sq[0, 1]]), jnp.stack([-Sq[1, 0], Sq[0, 0]])]) / dS
+    return jnp.where(ok, _mm(inv, A), fallback)
+
+
+def _rotation_ls_fast(C, N, fallback):
+    """:func:`rotation_ls` without LAPACK: ``N^T (C + eps I)^{-1}`` then :func:`polar_rows`.
+
+    ``N``'s columns lie in the range of ``C``, so the tiny ridge only stands in for the
+    pseudo-inverse; the result is a Newton start, never the answer by itself.
+    """
+    Cr = C + (1e-6 * jnp.trace(C) + jnp.finfo(C.dtype).tiny) * jnp.eye(3, dtype=C.dtype)
+    return polar_rows(_mm(N.T, _adj3(Cr)), fallback)  # adj = det * inverse: the scale drops out
+
+
+def _cost_q(Q, C, N):
+    """:func:`rotation_cost` of ``Q[:2]`` written elementwise (``Q`` ``(3, 3)``)."""
+    R = Q[:2]
+    return -jnp.sum(R * N.T) + 0.5 * jnp.sum(_mm(R, C) * R)
+
+
+def _grad_hess(Q, C, N):
+    """Gradient ``(3,)`` and Hessian ``(3, 3)`` at ``w = 0`` of ``w -> cost(expm([w]_x) Q)``.
+
+    With ``Cq = Q C Q^T``, ``A = Q [N | 0]``, ``D = diag(1, 1, 0)`` and ``G = Cq D - A`` the cost
+    is, to second order, ``const + tr(W G) + 1/2 tr(W^2 G) + 1/2 tr(W Cq W^T D)``, which gives
+    ``g = vex-like(G)`` and ``H = sym(G) - tr(G) I + sum_{i<2} [e_i]^T Cq [e_i]`` below.
+    """
+    Cq = _mm(_mm(Q, C), Q.T)
+    A = _mm(Q[:, :], jnp.concatenate([N, jnp.zeros((3, 1), N.dtype)], axis=1))
+    D = jnp.array([1.0, 1.0, 0.0], C.dtype)
+    G = Cq * D[None, :] - A
+    g = jnp.stack([G[1, 2] - G[2, 1], G[2, 0] - G[0, 2], G[0, 1] - G[1, 0]])
+    z = jnp.zeros((), C.dtype)
+    H2 = jnp.stack([jnp.stack([Cq[2, 2], z, -Cq[2, 0]]),
+                    jnp.stack([z, Cq[2, 2], -Cq[2, 1]]),
+                    jnp.stack([-Cq[0, 2], -Cq[1, 2], Cq[0, 0] + Cq[1, 1]])])
+    H = 0.5 * (G + G.T) - jnp.trace(G) * jnp.eye(3, dtype=C.dtype) + H2
+    return g, 0.5 * (H + H.T)
+
+
 def _newton_refine(Q, C, N, n_steps):
-    """Riemannian (saddle-free) Newton on SO(3) with a tiny line search; never increases the cost."""
+    """Riemannian Newton on SO(3) with a Levenberg shift and a tiny line search.
 
-    def local(w, Q):
-        W = _hat(w)
-        # Second-order expansion of expm: exact gradient and Hessian at w = 0.
-        Qw = (jnp.eye(3, dtype=Q.dtype) + W + 0.5 * W @ W) @ Q
-        return rotation_cost(Qw[:2], C, N)
-
-    grad = jax.grad(local)
-    hess = jax.hessian(local)
+    The shift ``max(0, -2 lambda_min(H))`` makes an indefinite Hessian positive definite (it
+    flips the most negative curvature to ``|lambda_min|``, like saddle-free Newton), so every
+    step is a descent direction; near a minimum it is zero and the step is plain Newton. The
+    line search keeps the best of five scales including 0, so the cost never increases.
+    Everything is closed-form 3x3 algebra (no LAPACK), which vectorises under ``vmap``.
+    """
     scales = jnp.array([1.0, 0.5, 0.25, 0.0625, 0.0], C.dtype)
-    zero = jnp.zeros(3, C.dtype)
+    floor = 1e-6 * (jnp.trace(C) + jnp.finfo(C.dtype).tiny)
+    eye = jnp.eye(3, dtype=C.dtype)
 
     def body(_, Q):
-        g = grad(zero, Q)
-        H = hess(zero, Q)
-        H = 0.5 * (H + H.T)
-        lam, U = jnp.linalg.eigh(H)
-        floor = 1e-9 * (jnp.trace(C) + jnp.finfo(C.dtype).tiny)
-        # |lambda| turns saddle directions into descent directions (saddle-free Newton).
-        step = -(U / jnp.maximum(jnp.abs(lam), floor)) @ (U.T @ g)
-        cands = jax.vmap(lambda s: expm_so3(s * step) @ Q)(scales)
-        costs = jax.vmap(lambda Qc: rotation_cost(Qc[:2], C, N))(cands)
-        return cands[jnp.argmin(costs)]
+        g, H = _grad_hess(Q, C, N)
+        lam = sym3_eigvalsh(H)
+        shift = jax.lax.stop_gradient(jnp.maximum(-2.0 * lam[0], 0.0) + floor)
+        Hs = H + shift * eye
+        det = _det3(Hs)
+        det = jnp.where(jnp.abs(det) > jnp.finfo(C.dtype).tiny, det, jnp.finfo(C.dtype).tiny)
+        step = -jnp.sum(_adj3(Hs) * g[None, :], axis=1) / det
+        cands = jax.vmap(lambda s: _mm(expm_so3(s * step), Q))(scales)
+        costs = jax.vmap(lambda Qc: _cost_q(Qc, C, N))(cands)
+        best = jnp.arange(scales.shape[0]) == jnp.argmin(costs)
+        return jnp.sum(jnp.where(best[:, None, None], cands, 0.0), axis=0)
 
     return jax.lax.fori_loop(0, n_steps, body, Q)
 
@@ -115,12 +221,15 @@ def rotation_step(C, N, R_prev, *, method: str = "exact", n_newton: int = 8):
     elif method == "ls":
         R = rotation_ls(C, N)
     elif method == "exact":
-        starts = jnp.stack([complete_rotation(R_prev), complete_rotation(rotation_svd(C, N)),
-                            complete_rotation(rotation_ls(C, N))])
+        # same three starts as before, in closed form; a rank-deficient start falls back to R_prev
+        starts = jnp.stack([complete_rotation(R_prev),
+                            complete_rotation(polar_rows(N.T, R_prev)),
+                            complete_rotation(_rotation_ls_fast(C, N, R_prev))])
         refined = jax.vmap(lambda Q: _newton_refine(Q, C, N, n_newton))(starts)
-        costs = jax.vmap(lambda Q: rotation_cost(Q[:2], C, N))(refined)
+        costs = jax.vmap(lambda Q: _cost_q(Q, C, N))(refined)
         # argmin picks the first of ties, i.e. the previous camera when nothing is better.
-        R = refined[jnp.argmin(costs)][:2]
+        best = jnp.arange(3) == jnp.argmin(costs)
+        R = jnp.sum(jnp.where(best[:, None, None], refined, 0.0), axis=0)[:2]
     else:
         raise ValueError(f"unknown rotation method {method!r}; use 'exact', 'svd' or 'ls'")
     degenerate = jnp.trace(C) <= jnp.finfo(C.dtype).tiny

@@ -1,0 +1,337 @@
+"""Throughput of ``sdm_jax.lift`` (SDM, K = Kv = 258, P = 17, float32, tol 1e-6) on Human3.6M S9.
+
+    python benchmarks/throughput.py                 # 1k and 10k frames, baselines, waste, FLOPs
+    python benchmarks/throughput.py --with-100k     # also 100k frames streamed in chunks
+
+Inputs: ground-truth 2D of S9 (all takes, 10 Hz, 4 cameras, perspective projection without
+distortion; 58,896 views), the same frames' camera-frame 3D as ground truth for PA-MPJPE. The
+100k case repeats S9 views (there are fewer than 100k) and goes through ``lift_stream``.
+Dictionary: learned with ``sdm_jax.learn.learn_dictionary`` on S1 training poses (K = Kv = 258,
+300 steps), cached under /tmp/sdm_throughput (Human3.6M-derived: never committed).
+
+Each timed case runs in a fresh subprocess, so its peak RSS (``ru_maxrss``) and compile time are
+its own. The NumPy baselines (benchmarks/reference_numpy.py) run the same algorithm at the same
+outer stopping rule (tol 1e-6, max 1000 outer iterations, the same 50-iteration FISTA budget):
+``solve_batch`` vectorised over frames (float32) and ``solve_frame`` one frame at a time
+(float64, its exact coefficient step, the same three rotation starts). The CPU is shared with
+other users, so every number is a median of repeats where affordable and is noisy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+CACHE = Path(os.environ.get("SDM_THROUGHPUT_CACHE", "/tmp/sdm_throughput"))
+SHARED = Path(os.environ.get("SDM_SHARED", REPO.parent / "shared"))
+ALPHA, BETA, TOL, MAX_ITER = 0.1, 1.0, 1e-6, 1000
+# FISTA budget per outer iteration (lift's default 50); SDM_INNER overrides it for experiments
+INNER = int(os.environ.get("SDM_INNER", 50))
+
+
+def _maxrss_mb():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def prepare(steps: int = 300):
+    """S9 2D/3D arrays and the K=258 dictionary, built once into CACHE."""
+    CACHE.mkdir(parents=True, exist_ok=True)
+    data, dpath = CACHE / "s9.npz", CACHE / "h36m17_sdm258.npz"
+    h = SHARED / "data" / "h36m"
+    if not data.exists():
+        from sdm_jax.data import h36m
+        seqs = h36m.load_sequences(h / "positions_3d_10hz.npz", subjects=["S9"])
+        cams = h36m.load_cameras(h / "cameras.h5")["S9"]
+        pos = np.concatenate([s.positions for s in seqs])
+        cam3d, pix = h36m.camera_views(pos, cams)
+        np.savez(data, x2d=pix.reshape(-1, 2, 17).astype(np.float32),
+                 gt=cam3d.reshape(-1, 3, 17).astype(np.float32))
+    if not dpath.exists():
+        from sdm_jax.data import h36m
+        from sdm_jax.learn import learn_dictionary, prepare_training_poses
+        tr = np.concatenate([s.positions for s in h36m.load_sequences(
+            h / "positions_3d_10hz.npz", subjects=["S1"])])
+        D, info = prepare_training_poses(tr)
+        d, _ = learn_dictionary(D, K=258, steps=steps, progress=False, skeleton="h36m17",
+                                metadata={"normalisation": info, "training_set": "H36M S1"})
+        d.save(dpath)
+    return data, dpath
+
+
+def frames(n, seed=0):
+    z = np.load(CACHE / "s9.npz")
+    x, gt = z["x2d"], z["gt"]
+    rng = np.random.default_rng(seed)
+    idx = rng.permutation(len(x))
+    if n > len(x):
+        idx = np.concatenate([idx, rng.choice(len(x), n - len(x))])
+    return x[idx[:n]], gt[idx[:n]]
+
+
+def _pa_mm(pred, gt):
+    from sdm_jax.metrics import pa_mpjpe
+    out = []
+    for i in range(0, len(pred), 20000):
+        out.append(np.asarray(pa_mpjpe(pred[i:i + 20000], gt[i:i + 20000])))
+    return float(np.mean(np.concatenate(out)) * 1000.0)
+
+
+def _dictionary():
+    from sdm_jax import Dictionary
+    return Dictionary.load(CACHE / "h36m17_sdm258.npz", dtype="float32")
+
+
+def _kw():
+    return dict(alpha=ALPHA, beta=BETA, tol=TOL, max_iter=MAX_ITER, inner_max_iter=INNER,
+                dtype="float32")
+
+
+# -- cases (each runs in its own process) ---------------------------------------------------
+def case_jax(n, repeats, batch_size, block):
+    from sdm_jax import lift
+    d = _dictionary()
+    x, gt = frames(n)
+    times = []
+    res = None
+    t0 = time.perf_counter()
+    for _ in range(repeats + 1):
+        t = time.perf_counter()
+        res = lift(x, d, batch_size=batch_size, block=block, **_kw())
+        times.append(time.perf_counter() - t)
+    cold, warm = times[0], float(np.median(times[1:]))
+    del t0
+    return dict(frames=n, fps=n / warm, seconds=warm, seconds_all=times,
+                compile_s=max(cold - warm, 0.0), peak_rss_mb=_maxrss_mb(),
+                iterations_mean=float(res.iterations.mean()),
+                iterations_max=int(res.iterations.max()),
+                converged=float(res.converged.mean()),
+                objective_mean=float(res.objective.mean()), pa_mpjpe_mm=_pa_mm(res.pose3d, gt))
+
+
+def case_stream(n, chunk, batch_size, block):
+    from sdm_jax._scheduler import lift_stream
+    d = _dictionary()
+    x, gt = frames(n)
+    chunks = (x[i:i + chunk] for i in range(0, n, chunk))
+    its, objs, pa = [], [], []
+    t = time.perf_counter()
+    for i, r in enumerate(lift_stream(chunks, d, total=n, batch_size=batch_size, block=block,
+                                      **_kw())):
+        its.append(r.iterations)
+        objs.append(r.objective)
+        pa.append(_pa_mm(r.pose3d, gt[i * chunk:(i + 1) * chunk]) * len(r.iterations))
+    sec = time.perf_counter() - t
+    its = np.concatenate(its)
+    return dict(frames=n, chunk=chunk, fps=n / sec, seconds=sec, peak_rss_mb=_maxrss_mb(),
+                iterations_mean=float(its.mean()), objective_mean=float(np.concatenate(objs).mean()),
+                pa_mpjpe_mm=float(np.sum(pa) / n), note="includes compile (first chunk)")
+
+
+def _normalised(x):
+    from sdm_jax.lift import _normalise
+    X = x.astype(np.float64)
+    return _normalise(X, np.ones((X.shape[0], X.shape[2])))
+
+
+def case_numpy_batch(n):
+    from benchmarks import reference_numpy as ref
+    d = _dictionary()
+    x, gt = frames(n)
+    Xn, _, s = _normalised(x)
+    t = time.perf_counter()
+    out = ref.solve_batch(Xn.astype(np.float32), np.asarray(d.Bu), np.asarray(d.Bv), ALPHA, BETA,
+                          max_iter=MAX_ITER, tol=TOL, inner_iter=INNER, inner_tol=1e-6,
+                          dtype=np.float32)
+    sec = time.perf_counter() - t
+    pose = out["Y"] * s[:, None, None]
+    return dict(frames=n, fps=n / sec, seconds=sec, peak_rss_mb=_maxrss_mb(),
+                iterations_mean=float(out["iterations"].mean()),
+                objective_mean=float(out["objective"].mean()), pa_mpjpe_mm=_pa_mm(pose, gt))
+
+
+def case_numpy_frame(n):
+    from benchmarks import reference_numpy as ref
+    d = _dictionary()
+    x, gt = frames(n)
+    Xn, _, s = _normalised(x)
+    Bu, Bv = np.asarray(d.Bu, np.float64), np.asarray(d.Bv, np.float64)
+    t = time.perf_counter()
+    outs = [ref.solve_frame(Xn[i], Bu, Bv, ALPHA, BETA, max_iter=MAX_ITER, tol=TOL,
+                            rotation_starts="local") for i in range(n)]
+    sec = time.perf_counter() - t
+    pose = np.stack([o["Y"] for o in outs]) * s[:, None, None]
+    return dict(frames=n, fps=n / sec, seconds=sec, peak_rss_mb=_maxrss_mb(),
+                iterations_mean=float(np.mean([o["iterations"] for o in outs])),
+                objective_mean=float(np.mean([o["objective"] for o in outs])),
+                pa_mpjpe_mm=_pa_mm(pose, gt))
+
+
+def case_waste(n, batch_size, block):
+    """Outer iterations executed by the scheduler and by vmap(while_loop), vs those needed."""
+    import jax
+    import jax.numpy as jnp
+
+    from sdm_jax import _scheduler as sch
+    from sdm_jax.solvers import alternating as alt
+    d = _dictionary()
+    x, _ = frames(n)
+    Xn, _, _ = _normalised(x)
+    Xn = Xn.astype(np.float32)
+    atoms = alt.Atoms.build(jnp.asarray(d.Bu), jnp.asarray(d.Bv))
+    cfg = alt.Config(max_iter=MAX_ITER, tol=TOL, inner_max_iter=INNER, inner_tol=1e-6)
+    a, b = jnp.float32(ALPHA), jnp.float32(BETA)
+    stats = {}
+    w = np.ones((n, 17), np.float32)
+    sch.schedule(Xn, w, atoms, a, b, cfg, np.float32, batch_size, block, False, stats=stats)
+    t = time.perf_counter()
+    st = sch.schedule(Xn, w, atoms, a, b, cfg, np.float32, batch_size, block, False, stats=stats)
+    t_sched = time.perf_counter() - t
+    B = min(batch_size, 1024)
+    naive = jax.jit(jax.vmap(lambda X: alt.solve(X, None, atoms, a, b, cfg)))
+    jax.block_until_ready(naive(jnp.asarray(Xn[:B])))
+    t = time.perf_counter()
+    for i in range(0, n, B):
+        jax.block_until_ready(naive(jnp.asarray(Xn[i:i + B])))
+    t_naive = time.perf_counter() - t
+    need = int(st.iterations.sum())
+    return dict(frames=n, needed=need, scheduler_executed=stats["slot_iterations"],
+                naive_executed=sch.naive_slot_iterations(st.iterations, B), naive_batch=B,
+                scheduler_s=t_sched, naive_s=t_naive)
+
+
+def case_flops(n):
+    """Mean inner (FISTA) iterations per outer iteration and per frame, from an instrumented
+    copy of ``outer_step``, and the matmul FLOPs per frame they imply."""
+    import jax
+    import jax.numpy as jnp
+
+    from sdm_jax.solvers import alternating as alt
+    from sdm_jax.solvers.rotation import moments, rotation_step
+    d = _dictionary()
+    x, _ = frames(n)
+    Xn, _, _ = _normalised(x)
+    atoms = alt.Atoms.build(jnp.asarray(d.Bu), jnp.asarray(d.Bv))
+    cfg = alt.Config(max_iter=MAX_ITER, tol=TOL, inner_max_iter=INNER, inner_tol=1e-6)
+
+    def solve(X):
+        def body(c):
+            s, inner = c
+            cu, cv, it = alt.coefficient_step(X, None, s.R, atoms, ALPHA, BETA, s.cu, cfg)
+            C, N = moments(X, alt.shape(atoms, cu, cv), None)
+            R = rotation_step(C, N, s.R)
+            f = alt.objective(X, None, R, cu, cv, atoms, ALPHA, BETA)
+            conv = jnp.abs(s.objective - f) <= TOL * jnp.maximum(jnp.abs(f), 1e-38)
+            return alt.State(R, cu, cv, f, s.objective, s.iterations + 1, conv), inner + it
+        s0 = alt.init_state(atoms, jnp.float32)
+        return jax.lax.while_loop(lambda c: (~c[0].converged) & (c[0].iterations < MAX_ITER),
+                                  body, (s0, jnp.zeros((), jnp.int32)))
+
+    st, inner = jax.jit(jax.vmap(solve))(jnp.asarray(Xn, jnp.float32))
+    outer, inner = np.asarray(st.iterations, float), np.asarray(inner, float)
+    K, Kv, P = 258, 258, 17
+    m, n3 = 2 * P, 3 * P
+    per_fista = 2 * (2 * K * n3) + 2 * m * m + 2 * 2 * 2 * 3 * P
+    per_outer = (2 * (2 * 4 * 9 * P * P)          # two projected Grams
+                 + 2 * m ** 3 + 2 * m ** 3         # Gauss-Jordan inverse, M @ Gu_t
+                 + 2 * (2 * m ** 3)                # two squarings in the lambda_max bound
+                 + 2 * (2 * K * n3)                # h = Au^T M b, and the final Au cu
+                 + 2 * Kv * n3 + 2 * m * m         # cv
+                 + 2 * (2 * (K + Kv) * n3)         # Y for the rotation and the objective
+                 + 3 * 8 * 600)                    # rotation: 3 starts x 8 Newton steps
+    flops = outer * per_outer + inner * per_fista
+    return dict(frames=n, outer_mean=float(outer.mean()), inner_per_frame_mean=float(inner.mean()),
+                inner_per_outer=float(inner.sum() / outer.sum()), flops_per_fista_iter=per_fista,
+                flops_per_outer_fixed=per_outer, flops_per_frame=float(flops.mean()))
+
+
+def case_peak():
+    import jax
+    import jax.numpy as jnp
+    n = 2048
+    a = jnp.asarray(np.random.default_rng(0).standard_normal((n, n)), jnp.float32)
+    f = jax.jit(lambda a, b: a @ b)
+    f(a, a).block_until_ready()
+    ts = []
+    for _ in range(9):
+        t = time.perf_counter()
+        f(a, a).block_until_ready()
+        ts.append(time.perf_counter() - t)
+    return dict(n=n, gflops_median=2 * n ** 3 / np.median(ts) / 1e9,
+                gflops_best=2 * n ** 3 / min(ts) / 1e9)
+
+
+CASES = dict(jax=case_jax, stream=case_stream, numpy_batch=case_numpy_batch,
+             numpy_frame=case_numpy_frame, waste=case_waste, flops=case_flops, peak=case_peak)
+
+
+def _sub(name, timeout=None, **kw):
+    cmd = [sys.executable, __file__, "--case", name, "--args", json.dumps(kw)]
+    print("  $", " ".join(cmd[1:]), flush=True)
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=REPO)
+    if p.returncode:
+        print(p.stderr[-3000:], file=sys.stderr)
+        return {"error": p.stderr[-500:]}
+    out = json.loads(p.stdout.strip().splitlines()[-1])
+    print("   ", out, flush=True)
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--case", choices=sorted(CASES))
+    ap.add_argument("--args", default="{}")
+    ap.add_argument("--with-100k", action="store_true")
+    ap.add_argument("--sizes", type=int, nargs="*", default=[1000, 10000])
+    ap.add_argument("--batch-size", type=int, default=1024)
+    ap.add_argument("--block", type=int, default=10)
+    ap.add_argument("--numpy-batch-frames", type=int, default=1000)
+    ap.add_argument("--numpy-frame-frames", type=int, default=20)
+    ap.add_argument("--stream-frames", type=int, default=0,
+                    help="also stream this many frames in chunks (--with-100k sets 100000)")
+    ap.add_argument("--chunk", type=int, default=10_000)
+    ap.add_argument("--waste-frames", type=int, default=1000)
+    ap.add_argument("--flops-frames", type=int, default=256)
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "throughput.json"))
+    a = ap.parse_args(argv)
+    if a.case:
+        print(json.dumps(CASES[a.case](**json.loads(a.args))))
+        return
+    prepare()
+    bs, blk = a.batch_size, a.block
+    res = dict(machine=dict(platform=platform.platform(), processor=platform.processor(),
+                            cpus=os.cpu_count(), python=sys.version.split()[0]),
+               setting=dict(K=258, Kv=258, P=17, dtype="float32", alpha=ALPHA, beta=BETA,
+                            tol=TOL, max_iter=MAX_ITER, inner_max_iter=INNER, batch_size=bs,
+                            block=blk, data="H36M S9 GT 2D, 4 cameras, 10 Hz"))
+    import jax
+    res["machine"]["jax"] = jax.__version__
+    res["peak"] = _sub("peak")
+    res["jax"] = {str(n): _sub("jax", n=n, repeats=a.repeats if n <= 1000 else 1, batch_size=bs,
+                               block=blk) for n in a.sizes}
+    n_stream = 100_000 if a.with_100k else a.stream_frames
+    if n_stream:
+        res["stream"] = _sub("stream", n=n_stream, chunk=a.chunk, batch_size=bs, block=blk)
+    res["numpy_batch"] = _sub("numpy_batch", n=a.numpy_batch_frames)
+    res["numpy_frame"] = _sub("numpy_frame", n=a.numpy_frame_frames)
+    res["waste"] = _sub("waste", n=a.waste_frames, batch_size=bs, block=blk)
+    res["flops"] = _sub("flops", n=a.flops_frames)
+    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(a.out).write_text(json.dumps(res, indent=1))
+    print("wrote", a.out)
+
+
+if __name__ == "__main__":
+    main()
