@@ -113,7 +113,7 @@ def add_learn_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--method", choices=["sdm", "sr"], default="sdm")
     p.add_argument("--steps", type=int, default=2000)
     p.add_argument("--batch-size", type=int, default=512)
-    p.add_argument("--lr", type=float, default=1e-2, help="peak Adam step")
+    p.add_argument("--lr", type=float, default=3e-3, help="peak Adam step")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--allow-pickle", action="store_true",
                    help="allow reading pickled inputs (the HumanEva 3D file); trusted files only")

@@ -385,7 +385,7 @@ def _array_hash(D) -> str:
     return "sha256:" + hashlib.sha256(np.ascontiguousarray(D, np.float32).tobytes()).hexdigest()
 
 
-def default_optimizer(steps: int, learning_rate: float = 1e-2):
+def default_optimizer(steps: int, learning_rate: float = 3e-3):
     """Adam with a cosine decay of the step to 1 % over ``steps`` (a short linear warm-up)."""
     warm = max(1, min(100, steps // 20))
     sched = optax.warmup_cosine_decay_schedule(
@@ -397,7 +397,7 @@ def default_optimizer(steps: int, learning_rate: float = 1e-2):
 def learn_dictionary(D, *, K: int = 158, Kv: int | None = None, gamma: float = 0.01,
                      eta: float = 1.0, method: str = "sdm", steps: int = 2000,
                      batch_size: int = 256, seed: int = 0, optimizer=None,
-                     learning_rate: float = 1e-2, init: str = "data", code_iter: int = 50,
+                     learning_rate: float = 3e-3, init: str = "data", code_iter: int = 50,
                      code_tol: float = 1e-5, eval_every: int | None = None,
                      eval_size: int = 2048, progress: bool = True, skeleton: str = "unknown",
                      metadata: dict | None = None):
@@ -414,7 +414,10 @@ def learn_dictionary(D, *, K: int = 158, Kv: int | None = None, gamma: float = 0
         besides the persistent ``(N, K)`` codes).
       seed: seeds the initial atoms and the minibatch order; runs are bit-reproducible.
       optimizer: an ``optax.GradientTransformation`` for ``(Bu, Bv)``; default
-        :func:`default_optimizer` ``(steps, learning_rate)``.
+        :func:`default_optimizer` ``(steps, learning_rate)``. Adam's element-wise step moves
+        rarely used atoms by a full ``learning_rate`` per step on noise, so a peak above ~3e-3
+        made the objective *rise* with gamma >= 0.3 on Human3.6M (SGD with momentum, or Adam
+        at 1e-3, decreased it); 3e-3 was best at gamma = 0.01 on CMU.
       init: ``"data"`` (atoms = random training poses, unit norm) or ``"random"`` (Gaussian).
       code_iter, code_tol: FISTA cap and tolerance per step (warm-started, so few are used).
       eval_every: steps between evaluations of the full objective on a fixed subset of
