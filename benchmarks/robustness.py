@@ -1,6 +1,6 @@
 """Robustness of lifting to missing joints and 2D noise: weighted vs unweighted solving.
 
-    python benchmarks/robustness.py [--frames 200] [--noise 5] [--seed 0]
+    python benchmarks/robustness.py [--frames 100] [--noise 5] [--seed 0] [--init multistart]
 
 Protocol (CMU, the paper's orbit camera): the CMU test split (``sdm_jax.data.cmu``, cmu15),
 ``--frames`` frames sampled evenly over all test sequences, projected orthographically by
@@ -19,8 +19,8 @@ i.i.d. Gaussian noise of ``--noise`` px is added to every coordinate. Three ways
 * ``zero``: unweighted, missing joints left at the detector's ``(0, 0)``.
 
 Lifting: ``sdm_jax.lift`` with the shipped default SDM dictionary (``Dictionary.default("sdm")``,
-learned on the CMU train split), ``alpha=0.1, beta=1`` (the ``sdm demo`` defaults), default
-solver settings. Error: PA-MPJPE in mm of the camera-frame estimate against the ground truth,
+learned on the CMU train split; its sha256 is recorded), ``init="multistart"``, ``alpha=0.1,
+beta=10`` (the ``sdm demo`` / ``sdm lift`` defaults), default solver settings. Error: PA-MPJPE in mm of the camera-frame estimate against the ground truth,
 averaged over all 15 joints (``all``) and over the removed joints only (``missing``).
 Writes ``benchmarks/results/robustness.{json,md,png}``.
 """
@@ -59,6 +59,15 @@ def test_frames(n_frames: int):
     poses = np.concatenate([s.positions for s in seqs]).astype(np.float64) * 1000.0
     idx = np.linspace(0, poses.shape[0] - 1, n_frames).round().astype(int)
     return poses[idx], len(seqs), poses.shape[0]
+
+
+def dictionary_sha256() -> str:
+    """Which shipped dictionary the numbers belong to (it is relearned now and then)."""
+    import hashlib
+    from importlib import resources
+
+    ref = resources.files("sdm_jax") / "assets" / "cmu15_sdm.npz"
+    return hashlib.sha256(ref.read_bytes()).hexdigest()
 
 
 def mean_shape(n_frames: int = 2000, iters: int = 5):
@@ -107,11 +116,12 @@ def corrupt(x2d, k: int, fill: str, rng):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--frames", type=int, default=200)
+    ap.add_argument("--frames", type=int, default=100)
     ap.add_argument("--noise", type=float, default=5.0, help="2D noise std in px (0.4 px/mm)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--alpha", type=float, default=0.1)
-    ap.add_argument("--beta", type=float, default=1.0)
+    ap.add_argument("--beta", type=float, default=10.0)
+    ap.add_argument("--init", default="multistart", choices=("multistart", "identity", "convex"))
     ap.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "robustness"))
     args = ap.parse_args(argv)
 
@@ -137,7 +147,7 @@ def main(argv=None) -> int:
     F = args.frames
     t0 = time.perf_counter()
     res = lift(np.concatenate(xs), d, alpha=args.alpha, beta=args.beta, method="sdm",
-               weights=np.concatenate(ws), batch_size=4096)
+               init=args.init, weights=np.concatenate(ws), batch_size=4096)
     wall = time.perf_counter() - t0
     gt_all = np.concatenate([gt_cam] * len(conds))
     from sdm_jax.metrics import pa_mpjpe
@@ -156,7 +166,8 @@ def main(argv=None) -> int:
                      "frames_used": F, "camera": "orbit_orthographic (azimuth 360 i / F)",
                      "pixels": f"u = {CENTRE_PX} + {PX_PER_MM} * x_mm",
                      "noise_px": args.noise, "seed": args.seed,
-                     "dictionary": repr(d), "alpha": args.alpha, "beta": args.beta,
+                     "dictionary": repr(d), "dictionary_sha256": dictionary_sha256(),
+                     "init": args.init, "alpha": args.alpha, "beta": args.beta,
                      "metric": "PA-MPJPE mm, mean over frames of the mean over 15 joints"},
         "results": conds,
         "reference_mean_shape_mm": prior_only,
@@ -184,7 +195,8 @@ def _cell(results, noise, k, fill, key="pa_mpjpe_mm"):
 def markdown(out) -> str:
     p, res = out["protocol"], out["results"]
     intro = (f"PA-MPJPE (mm) on {p['frames_used']} CMU test frames (orbit camera), shipped SDM "
-             f"dictionary, alpha={p['alpha']}, beta={p['beta']}; `k` random joints missing per "
+             f"dictionary, init={p.get('init', 'identity')}, alpha={p['alpha']}, beta={p['beta']}; "
+             "`k` random joints missing per "
              "frame. In brackets: the error on the missing joints alone.")
     header = ("| 2D noise | missing k | weighted (w=0) | unweighted, centroid fill | "
               "unweighted, (0,0) fill |")
