@@ -17,7 +17,7 @@ Per protocol it
    values need not transfer;
 4. runs every method with the paper's hyperparameters and with the tuned ones: SR (K), SR (2K),
    PMP (Ramakrishna et al.), convex relaxation (Zhou et al.), SDM identity init ("Ours"), SDM +
-   convex init ("Ours+refined"), SDM multistart (8 yaw starts), plus two diagnostics (SDM from
+   convex init ("Ours+refined"), SDM multistart (4 yaw starts), plus two diagnostics (SDM from
    the ground-truth camera; the dictionary's 3D reconstruction error of the test poses);
 5. Fig. 3 (alpha / beta sensitivity, SDM identity init, the paper's ranges, on validation
    frames), and for CMU Fig. 4c (error vs Gaussian 2D noise);
@@ -54,25 +54,28 @@ PROTOCOL_NAMES = ("h36m", "humaneva", "cmu")
 SETTINGS = {
     "h36m": {"alpha": 0.4, "beta": 20.0, "K": 258, "train_file": "h36m/positions_3d_10hz.npz",
              "train_every": 1, "sens_beta": 18.0, "sens_alpha": 0.15,
-             "test": {"stride": 1, "max_frames": 240, "views": None},
+             "test": {"stride": 1, "max_frames": 100, "views": None},
              "val_subjects": ["S8"]},
     "humaneva": {"alpha": 0.1, "beta": 10.0, "K": 168,
                  "train_file": "humaneva/data_3d_humaneva15.npz", "train_every": 1,
                  "sens_beta": 10.0, "sens_alpha": 0.1,
-                 "test": {"stride": 1, "max_frames": 240, "views": None},
+                 "test": {"stride": 1, "max_frames": 100, "views": None},
                  "val_subjects": ["Train/S1", "Train/S2", "Train/S3"]},
     "cmu": {"alpha": 1.5, "beta": 20.0, "K": 158, "train_file": "cmu/positions_3d.npz",
             "train_every": 4, "sens_beta": 8.0, "sens_alpha": 1.0,
-            "test": {"stride": 1, "max_frames": 240, "views": None},
+            "test": {"stride": 1, "max_frames": 100, "views": None},
             "val_subjects": ["train"]},
 }
 LEARN = {"gamma": 0.01, "eta": 1.0, "steps": 300, "batch_size": 512, "seed": 0,
          "learning_rate": 1e-2}
-TUNE_GRID = {"alpha": (0.03, 0.1, 0.3), "beta": (0.3, 1.0, 3.0), "sr_alpha": (0.01, 0.03, 0.1, 0.3),
-             "convex_lam": (0.1, 0.3, 1.0)}
-SENS_ALPHAS = (0.0, 0.1, 0.25, 0.5, 1.0, 2.0, 5.0)
-SENS_BETAS = (0.01, 1.0, 2.0, 5.0, 10.0, 20.0)   # 0.01 stands in for the range's 0 (beta = 0
-NOISE_STD_MM = (0.0, 10.0, 20.0, 40.0)            # leaves the dense codes unregularised)
+# Sized for the shared 2-core machine (the solver runs ~10 frames/s for H36M's 516 atoms there).
+TUNE_GRID = {"alpha": (0.03, 0.1), "beta": (1.0, 3.0), "sr_alpha": (0.03, 0.1),
+             "convex_lam": (0.1, 0.3)}
+SENS_ALPHAS = (0.0, 0.5, 1.5, 5.0)
+SENS_BETAS = (0.01, 5.0, 20.0)        # 0.01 stands in for the range's 0 (beta = 0 leaves the
+NOISE_STD_MM = (0.0, 20.0, 40.0)      # dense codes unregularised)
+MAX_ITER = 300                        # outer iterations (tol 1e-6); the converged share is reported
+N_STARTS = 4                          # multistart yaw starts (90 degrees apart)
 
 # The paper's numbers (mm). Table 1 = N-MPJPE of the camera-frame pose, Table 2 = PA-MPJPE.
 PAPER = {
@@ -211,8 +214,15 @@ def run(ps, dic, method, alpha, beta, init="identity", lift_options=None):
     """:func:`sdm_jax.protocols.evaluate` -> (JSON-ready summary, per-frame PA-MPJPE (F,))."""
     from sdm_jax.protocols import evaluate
 
-    r = evaluate(ps, dic, method, alpha, beta, init, lift_options=lift_options,
+    opts = {}
+    if method in ("sdm", "sr"):   # convex/pmp read max_iter as their own (ADMM) budget
+        opts["max_iter"] = MAX_ITER
+        if isinstance(init, str) and init == "multistart":
+            opts["n_starts"] = N_STARTS
+    opts.update(lift_options or {})
+    r = evaluate(ps, dic, method, alpha, beta, init, lift_options=opts,
                  return_per_frame=True)
+    r["lift_options"] = opts
     pf = r.pop("per_frame")
     r.pop("settings", None)
     r["alpha"], r["beta"], r["method"] = float(alpha), float(beta), method
@@ -241,7 +251,7 @@ def tune(val, dics, grid, log):
         for b in grid["beta"]:
             r_id, _ = run(val, dics["sdm"], "sdm", a, b, "identity")
             r_ms, _ = run(val, dics["sdm"], "sdm", a, b, "multistart",
-                          lift_options={"n_starts": 4})
+                          lift_options={"n_starts": 4})  # = N_STARTS by default
             out["sdm"].append({"alpha": a, "beta": b, "identity_pa": r_id["pa_mpjpe_mm"],
                                "multistart4_pa": r_ms["pa_mpjpe_mm"]})
             log(f"  tune sdm alpha={a} beta={b}: identity {r_id['pa_mpjpe_mm']:.1f}, "
@@ -373,7 +383,7 @@ def run_protocol(protocol, args) -> dict:
          f"{diag['dictionary_3d_fit_mm']}")
 
     t = time.perf_counter()
-    sens_curves = (sensitivity(sens, dics["sdm"], s, SENS_ALPHAS[::3], SENS_BETAS[::5])
+    sens_curves = (sensitivity(sens, dics["sdm"], s, SENS_ALPHAS[::3], SENS_BETAS[::2])
                    if args.quick else sensitivity(sens, dics["sdm"], s))
     timings["sensitivity_s"] = time.perf_counter() - t
 
@@ -382,7 +392,7 @@ def run_protocol(protocol, args) -> dict:
         t = time.perf_counter()
         noise = {"std_mm": list(NOISE_STD_MM), "frames": None, "pa": {}}
         nf = args.noise_frames
-        levels = NOISE_STD_MM[::3] if args.quick else NOISE_STD_MM
+        levels = NOISE_STD_MM[::2] if args.quick else NOISE_STD_MM
         noise["std_mm"] = list(levels)
         for std in levels:
             nps = build_set("cmu", args.data_root, stride=test_kw["stride"],
@@ -627,11 +637,11 @@ def parse_args(argv=None):
                          "1-point tuning grid, 2-point sensitivity curves, 2 noise levels")
     ap.add_argument("--stride", type=int, default=None, help="frame stride per sequence")
     ap.add_argument("--max-frames", type=int, default=None,
-                    help="test frames per protocol, evenly spaced (default 240)")
+                    help="test frames per protocol, evenly spaced (default 100)")
     ap.add_argument("--views", nargs="+", default=None, help="h36m cameras (1..4; default all)")
-    ap.add_argument("--val-frames", type=int, default=60, help="validation frames for tuning")
+    ap.add_argument("--val-frames", type=int, default=30, help="validation frames for tuning")
     ap.add_argument("--sens-frames", type=int, default=100, help="Fig. 3 frames")
-    ap.add_argument("--noise-frames", type=int, default=100, help="Fig. 4c frames (CMU)")
+    ap.add_argument("--noise-frames", type=int, default=60, help="Fig. 4c frames (CMU)")
     ap.add_argument("--K", type=int, default=None, help="override the paper's K")
     ap.add_argument("--steps", type=int, default=None, help="learning steps (default 300)")
     ap.add_argument("--no-allow-pickle", dest="allow_pickle", action="store_false",
