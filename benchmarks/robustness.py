@@ -61,6 +61,16 @@ def test_frames(n_frames: int):
     return poses[idx], len(seqs), poses.shape[0]
 
 
+def git_commit() -> str | None:
+    import subprocess
+
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True,
+                              text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return None
+
+
 def dictionary_sha256() -> str:
     """Which shipped dictionary the numbers belong to (it is relearned now and then)."""
     import hashlib
@@ -173,6 +183,7 @@ def main(argv=None) -> int:
         "reference_mean_shape_mm": prior_only,
         "lift_wall_s": wall, "frames_lifted": F * len(conds),
         "platform": platform.platform(), "python": platform.python_version(),
+        "git_commit": os.environ.get("SDM_GIT_COMMIT") or git_commit(),
     }
     base = Path(args.out)
     base.parent.mkdir(parents=True, exist_ok=True)
