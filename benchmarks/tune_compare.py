@@ -133,7 +133,7 @@ def part_unroll(args):
     cfg = alt.Config(max_iter=3000, tol=1e-14, inner_max_iter=300, inner_tol=1e-14)
 
     def make(mode, n):
-        def loss(alpha, beta, Bu):
+        def loss(alpha, beta, Bu, x2d, gt):
             f = lambda x: solve_differentiable(x, Bu, d.Bv, alpha, beta, config=cfg, mode=mode,  # noqa: E731
                                                n_unroll=n, n_inner=args.n_inner).pose3d_camera
             return jnp.mean(pa_mpjpe(jax.vmap(f)(x2d), gt))
@@ -144,15 +144,15 @@ def part_unroll(args):
     ref = None
     for mode, n in [("implicit", 0)] + [("unrolled", n) for n in args.unroll]:
         fn = make(mode, max(n, 1))
-        lowered = fn.lower(a, b, d.Bu)
+        lowered = fn.lower(a, b, d.Bu, x2d, gt)
         t0 = time.perf_counter()
         comp = lowered.compile()
         t_compile = time.perf_counter() - t0
         mem = comp.memory_analysis()
         temp = None if mem is None else int(mem.temp_size_in_bytes)
-        jax.block_until_ready(comp(a, b, d.Bu))
+        jax.block_until_ready(comp(a, b, d.Bu, x2d, gt))
         t0 = time.perf_counter()
-        val, grads = jax.block_until_ready(comp(a, b, d.Bu))
+        val, grads = jax.block_until_ready(comp(a, b, d.Bu, x2d, gt))
         t_run = time.perf_counter() - t0
         flat = np.concatenate([np.ravel(np.asarray(g)) for g in grads])
         if ref is None:
