@@ -170,14 +170,18 @@ def learn_or_load(protocol, D, info, skeleton, desc, *, method, K, Kv, learn, ca
 # -- test and validation sets -------------------------------------------------------------------
 def build_set(protocol: str, data_root: Path, *, stride: int, max_frames: int | None,
               views=None, subjects=None, split=None, noise_std: float = 0.0,
-              allow_pickle: bool = False):
-    """A :class:`sdm_jax.protocols.ProtocolSet` (test set by default, or training subjects)."""
+              allow_pickle: bool = False, h36m_file: Path | None = None):
+    """A :class:`sdm_jax.protocols.ProtocolSet` (test set by default, or training subjects).
+
+    ``h36m_file``: another Human3.6M positions file in the same format (for example one that
+    holds S11), with ``cameras.h5`` next to it; ``subjects`` then picks its test subjects.
+    """
     from sdm_jax import protocols as P
 
     if protocol == "h36m":
         kw = {} if subjects is None else {"subjects": subjects}
-        return P.build_h36m(data_root / "h36m" / "positions_3d_10hz.npz", views=views,
-                            stride=stride, max_frames=max_frames, **kw)
+        path = h36m_file or data_root / "h36m" / "positions_3d_10hz.npz"
+        return P.build_h36m(path, views=views, stride=stride, max_frames=max_frames, **kw)
     if protocol == "humaneva":
         kw = {} if subjects is None else {"subjects": tuple(subjects)}
         return P.build_humaneva(data_root / "humaneva" / "data_3d_humaneva15.npz", stride=stride,
@@ -333,7 +337,10 @@ def run_protocol(protocol, args) -> dict:
         test_kw["views"] = args.views
     if protocol != "h36m":
         test_kw.pop("views")
+    if protocol == "h36m":
+        test_kw.update(h36m_file=args.h36m_test_file, subjects=args.test_subjects)
     test = build_set(protocol, args.data_root, allow_pickle=allow_pickle, **test_kw)
+    test_kw = {k: (str(v) if isinstance(v, Path) else v) for k, v in test_kw.items()}
     val_full = build_set(protocol, args.data_root, stride=1, max_frames=None,
                          subjects=None if protocol == "cmu" else s["val_subjects"],
                          split="train" if protocol == "cmu" else None, allow_pickle=allow_pickle)
@@ -639,6 +646,10 @@ def parse_args(argv=None):
     ap.add_argument("--max-frames", type=int, default=None,
                     help="test frames per protocol, evenly spaced (default 100)")
     ap.add_argument("--views", nargs="+", default=None, help="h36m cameras (1..4; default all)")
+    ap.add_argument("--h36m-test-file", type=Path, default=None,
+                    help="h36m: test positions file in the same format (default the shared one)")
+    ap.add_argument("--test-subjects", nargs="+", default=None,
+                    help="h36m: test subjects (default S9, and S11 when the file has it)")
     ap.add_argument("--val-frames", type=int, default=30, help="validation frames for tuning")
     ap.add_argument("--sens-frames", type=int, default=100, help="Fig. 3 frames")
     ap.add_argument("--noise-frames", type=int, default=60, help="Fig. 4c frames (CMU)")

@@ -111,3 +111,12 @@ def test_quick_reproduction_on_cmu_writes_complete_results(shared_dir, tmp_path)
     assert "47.3" in md and "Ours+refined" in md and "Table 4" in md
     assert (out / "reproduce_cmu_quick.png").stat().st_size > 0
     assert (out / "reproduce_cmu_quick_fig5.png").stat().st_size > 0
+
+
+def test_h36m_test_set_follows_the_given_file_and_subjects(shared_dir):
+    root = shared_dir / "data"
+    ps = rp.build_set("h36m", root, stride=5, max_frames=6, subjects=["S8"],
+                      h36m_file=root / "h36m" / "positions_3d_10hz.npz")
+    assert ps.num_frames == 6 and ps.settings["subjects"] == ["S8"]
+    assert ps.x2d.shape == (6, 2, 17) and ps.gt3d.shape == (6, 3, 17)
+    assert all(str(k).startswith("S8/") for k in ps.keys)
