@@ -11,25 +11,26 @@ try:
 except PackageNotFoundError:  # running from a source tree that was not installed
     __version__ = "0.0.0+local"
 
+from sdm_jax import data, io, metrics
+from sdm_jax.dictionary import Dictionary
+from sdm_jax.implicit import DiffSolution, solve_differentiable
+from sdm_jax.learn import (align_to_reference, encode, learn_dictionary, prepare_training_poses,
+                           reconstruction_error)
+from sdm_jax.lift import LiftResult, lift
+from sdm_jax.metrics import mpjpe, n_mpjpe, pa_mpjpe
+from sdm_jax.nn import SDMLayer
+from sdm_jax.objective import compose, sdm_objective, sr_objective
+from sdm_jax.protocols import build_protocol, evaluate
+from sdm_jax.skeletons import SKELETONS, Skeleton, convert, from_coco17, get_skeleton
 from sdm_jax.solvers.convex import ConvexResult, convex_init, convex_relaxation, prox_spectral_norm
 from sdm_jax.solvers.pmp import PMPResult, pmp
-from sdm_jax import metrics
-from sdm_jax.dictionary import Dictionary
-from sdm_jax.lift import LiftResult, lift
-from sdm_jax.objective import compose, sdm_objective, sr_objective
-from sdm_jax.skeletons import Skeleton, convert, from_coco17, get_skeleton
 
 __all__ = [
-    "Dictionary",
-    "LiftResult",
-    "Skeleton",
-    "__version__",
-    "compose",
-    "convert",
-    "from_coco17",
-    "get_skeleton",
-    "lift",
-    "metrics",
-    "sdm_objective",
-    "sr_objective",
+    "Dictionary", "LiftResult", "lift", "compose", "sdm_objective", "sr_objective",
+    "Skeleton", "SKELETONS", "get_skeleton", "convert", "from_coco17",
+    "metrics", "mpjpe", "n_mpjpe", "pa_mpjpe", "data", "io",
+    "ConvexResult", "convex_init", "convex_relaxation", "prox_spectral_norm", "PMPResult", "pmp",
+    "learn_dictionary", "prepare_training_poses", "align_to_reference", "encode",
+    "reconstruction_error", "DiffSolution", "solve_differentiable", "SDMLayer",
+    "build_protocol", "evaluate", "__version__",
 ]
