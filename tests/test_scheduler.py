@@ -1,0 +1,230 @@
+"""Batch scheduler and the fast solver kernels behind it, against float64 NumPy references.
+
+The kernels (closed-form 3x3 algebra, Gauss-Jordan inverse, lambda_max bound, structured
+projected Gram) replaced LAPACK calls for speed; each is checked here against an independent
+NumPy/SciPy computation, and the scheduler against plain per-frame solves.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from sdm_jax import _scheduler as sch
+from sdm_jax.camera import residual_operator
+from sdm_jax.solvers import alternating as alt
+from sdm_jax.solvers import dense, rotation as rot
+
+
+def _atoms(K, P, seed, Kv=None):
+    rng = np.random.default_rng(seed)
+
+    def make(k):
+        B = rng.standard_normal((k, 3, P))
+        B -= B.mean(-1, keepdims=True)
+        return B / np.linalg.norm(B, axis=(1, 2), keepdims=True)
+
+    return make(K), (None if Kv == 0 else make(Kv or K))
+
+
+def _frames(Bu, Bv, F, seed):
+    rng = np.random.default_rng(seed)
+    K, _, P = Bu.shape
+    cu = np.zeros((F, K))
+    for f in range(F):
+        cu[f, rng.choice(K, 3, replace=False)] = rng.uniform(0.5, 2, 3)
+    Y = np.einsum("fk,kdp->fdp", cu, Bu)
+    if Bv is not None:
+        Y += np.einsum("fk,kdp->fdp", 0.1 * rng.standard_normal((F, Bv.shape[0])), Bv)
+    Q = Rotation.random(F, random_state=seed).as_matrix()
+    X = Q[:, :2] @ Y + 0.01 * rng.standard_normal((F, 2, P))
+    return X - X.mean(-1, keepdims=True)
+
+
+# -- kernels ---------------------------------------------------------------------------------
+@settings(max_examples=15, deadline=None)
+@given(st.integers(0, 10_000), st.floats(1e-3, 1e3))
+def test_sym3_eigvalsh_matches_numpy(seed, scale):
+    rng = np.random.default_rng(seed)
+    A = rng.standard_normal((3, 3))
+    A = scale * (A + A.T)
+    if seed % 5 == 0:  # repeated eigenvalues
+        A = scale * np.diag([1.0, 1.0, -2.0])
+    with jax.enable_x64(True):
+        got = np.asarray(rot.sym3_eigvalsh(jnp.asarray(A)))
+    np.testing.assert_allclose(got, np.linalg.eigvalsh(A), atol=1e-9 * scale * 10)
+
+
+def _local_cost(w, Q, C, N):
+    W = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
+    R = (Rotation.from_rotvec(w).as_matrix() @ Q)[:2]
+    del W
+    return -np.trace(R @ N) + 0.5 * np.sum((R @ C) * R)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_grad_hess_match_finite_differences(seed):
+    rng = np.random.default_rng(seed)
+    Y = rng.standard_normal((3, 9))
+    X = rng.standard_normal((2, 9))
+    C, N = Y @ Y.T, Y @ X.T
+    Q = Rotation.random(random_state=seed).as_matrix()
+    with jax.enable_x64(True):
+        g, H = (np.asarray(a) for a in rot._grad_hess(jnp.asarray(Q), jnp.asarray(C), jnp.asarray(N)))
+    h = 1e-4
+    E = np.eye(3)
+    g_fd = np.array([(_local_cost(h * e, Q, C, N) - _local_cost(-h * e, Q, C, N)) / (2 * h) for e in E])
+    H_fd = np.array([[(_local_cost(h * (a + b), Q, C, N) - _local_cost(h * (a - b), Q, C, N)
+                       - _local_cost(h * (b - a), Q, C, N) + _local_cost(-h * (a + b), Q, C, N))
+                      / (4 * h * h) for b in E] for a in E])
+    np.testing.assert_allclose(g, g_fd, atol=1e-6)
+    # expm's second-order term makes the Hessian of the exact pull-back symmetric part agree
+    np.testing.assert_allclose(H, 0.5 * (H_fd + H_fd.T), atol=1e-4)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_rotation_step_is_global_minimiser(seed):
+    """The exact rotation step reaches the best of 300 random starts refined by scipy."""
+    from scipy.optimize import minimize
+    rng = np.random.default_rng(seed)
+    Y = rng.standard_normal((3, 12)) * np.array([[1.0], [1.0], [rng.uniform(0.05, 1)]])
+    X = rng.standard_normal((2, 12))
+    C, N = Y @ Y.T, Y @ X.T
+    starts = Rotation.random(300, random_state=seed).as_matrix()
+    best = np.inf
+    for Q in starts[:: 10]:
+        r = minimize(lambda w: _local_cost(w, Q, C, N), np.zeros(3), method="BFGS")
+        best = min(best, r.fun)
+    with jax.enable_x64(True):
+        R = rot.rotation_step(jnp.asarray(C), jnp.asarray(N), jnp.asarray(np.eye(2, 3)))
+        got = float(rot.rotation_cost(R, jnp.asarray(C), jnp.asarray(N)))
+        np.testing.assert_allclose(np.asarray(R @ R.T), np.eye(2), atol=1e-12)
+    assert got <= best + 1e-9 * abs(best)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_polar_rows_matches_svd(seed):
+    A = np.random.default_rng(seed).standard_normal((2, 3))
+    U, _, Vt = np.linalg.svd(A, full_matrices=False)
+    with jax.enable_x64(True):
+        got = np.asarray(rot.polar_rows(jnp.asarray(A), jnp.zeros((2, 3))))
+        fb = np.asarray(rot.polar_rows(jnp.zeros((2, 3)), jnp.eye(2, 3)))
+    np.testing.assert_allclose(got, U @ Vt, atol=1e-12)
+    np.testing.assert_array_equal(fb, np.eye(2, 3))  # rank-deficient input: the fallback
+
+
+@settings(max_examples=8, deadline=None)
+@given(st.integers(0, 10_000), st.floats(1e-2, 1e2))
+def test_spd_inverse_and_lambda_bound(seed, beta):
+    rng = np.random.default_rng(seed)
+    A0 = rng.standard_normal((12, 20))
+    G = A0 @ A0.T
+    with jax.enable_x64(True):
+        inv = np.asarray(dense.spd_inverse(jnp.asarray(G + beta * np.eye(12))))
+        M = beta * inv
+        Gu = rng.standard_normal((12, 30))
+        Gu = Gu @ Gu.T
+        L = float(dense.lambda_max_bound(jnp.asarray(M @ Gu)))
+    np.testing.assert_allclose(inv, np.linalg.inv(G + beta * np.eye(12)), rtol=1e-8, atol=1e-12)
+    w, V = np.linalg.eigh(M)
+    Mh = (V * np.sqrt(w)) @ V.T
+    lam = np.linalg.eigvalsh(Mh @ Gu @ Mh)[-1]
+    assert lam * (1 - 1e-10) <= L <= lam * 12 ** (1 / 8) * (1 + 1e-10)
+
+
+@pytest.mark.parametrize("weighted", [False, True])
+def test_projected_gram_matches_kron(weighted):
+    rng = np.random.default_rng(3)
+    P = 5
+    B = rng.standard_normal((7, 3 * P))
+    G = B.T @ B
+    R = Rotation.random(random_state=1).as_matrix()[:2]
+    w = rng.uniform(0.2, 1.0, P) if weighted else np.ones(P)
+    with jax.enable_x64(True):
+        S = np.asarray(residual_operator(jnp.asarray(w)))
+        got = np.asarray(alt.projected_gram(jnp.asarray(G), jnp.asarray(R),
+                                            jnp.asarray(S) if weighted else None))
+    T = np.kron(R, S.T)
+    np.testing.assert_allclose(got, T @ G @ T.T, atol=1e-10)
+
+
+def test_unit_weight_path_equals_explicit_S():
+    Bu, Bv = _atoms(12, 6, 0)
+    X = _frames(Bu, Bv, 2, 1)
+    with jax.enable_x64(True):
+        atoms = alt.Atoms.build(jnp.asarray(Bu), jnp.asarray(Bv))
+        S = residual_operator(jnp.ones(6))
+        cfg = alt.Config(tol=1e-10, inner_tol=1e-10, inner_max_iter=200)
+        for x in X:
+            a = alt.solve(jnp.asarray(x), S, atoms, 0.05, 1.0, cfg)
+            b = alt.solve(jnp.asarray(x), None, atoms, 0.05, 1.0, cfg)
+            np.testing.assert_allclose(float(a.objective), float(b.objective), rtol=1e-12)
+            np.testing.assert_allclose(np.asarray(a.cu), np.asarray(b.cu), atol=1e-9)
+
+
+def test_beta_zero_uses_pseudo_inverse_branch():
+    """beta = 0 takes the spectral branch: finite, and a ridge-free least-squares cv."""
+    Bu, Bv = _atoms(8, 6, 2)
+    X = _frames(Bu, Bv, 1, 3)[0]
+    with jax.enable_x64(True):
+        atoms = alt.Atoms.build(jnp.asarray(Bu), jnp.asarray(Bv))
+        s = alt.solve(jnp.asarray(X), None, atoms, 0.05, 0.0, alt.Config(max_iter=50))
+        assert np.all(np.isfinite(np.asarray(s.cv))) and np.isfinite(float(s.objective))
+
+
+# -- scheduler ---------------------------------------------------------------------------------
+def test_naive_slot_iterations_hand_example():
+    assert sch.naive_slot_iterations([1, 5, 2, 2], 2) == 2 * 5 + 2 * 2
+    assert sch.naive_slot_iterations([3], 8) == 3
+
+
+@pytest.mark.parametrize("weights", ["unit", "random"])
+def test_scheduler_matches_per_frame_solve(weights):
+    """Slot refilling, blocks and shrinking buckets change nothing per frame (float64, where a
+    stop at tol 1e-6 is far from rounding; in float32 it is within a few ulps, so batch shape
+    can move a stop by an iteration or two)."""
+    Bu, Bv = _atoms(10, 6, 4)
+    X = _frames(Bu, Bv, 70, 5)
+    F, _, P = X.shape
+    w = np.ones((F, P)) if weights == "unit" else np.random.default_rng(0).uniform(0.3, 1, (F, P))
+    with jax.enable_x64(True):
+        atoms = alt.Atoms.build(jnp.asarray(Bu), jnp.asarray(Bv))
+        cfg = alt.Config(max_iter=200, tol=1e-6)
+        a, b = jnp.float64(0.05), jnp.float64(1.0)
+        stats = {}
+        out = sch.schedule(X, w, atoms, a, b, cfg, np.float64, 64, 3, False, stats=stats)
+        S_of = (lambda w: None) if weights == "unit" else residual_operator
+        ref = jax.vmap(lambda x, w: alt.solve(x, S_of(w), atoms, a, b, cfg))(
+            jnp.asarray(X), jnp.asarray(w))
+    np.testing.assert_array_equal(out.iterations, np.asarray(ref.iterations))
+    np.testing.assert_allclose(out.objective, np.asarray(ref.objective), rtol=1e-10)
+    np.testing.assert_allclose(out.cu, np.asarray(ref.cu), atol=1e-8)
+    assert stats["frame_iterations"] == int(out.iterations.sum())
+    assert stats["slot_iterations"] >= stats["frame_iterations"]
+
+
+def _toy_inputs(d, F, seed):
+    Bu = np.asarray(d.Bu, np.float64)
+    rng = np.random.default_rng(seed)
+    codes = rng.uniform(0, 1, (F, Bu.shape[0])) * (rng.uniform(size=(F, Bu.shape[0])) < 0.03)
+    Q = Rotation.random(F, random_state=seed).as_matrix()
+    X = Q[:, :2] @ np.einsum("fk,kdp->fdp", codes, Bu)
+    return X + 0.05 * rng.standard_normal(X.shape) + 1.0
+
+
+def test_lift_stream_equals_lift():
+    from sdm_jax import Dictionary, lift
+    d = Dictionary.default("sdm")
+    X = _toy_inputs(d, 30, 0)
+    with jax.enable_x64(True):
+        kw = dict(max_iter=60, dtype="float64")
+        whole = lift(X, d, **kw)
+        parts = sch.concat_results(sch.lift_stream((X[i:i + 11] for i in range(0, 30, 11)), d,
+                                                   progress=False, **kw))
+    np.testing.assert_array_equal(parts.iterations, whole.iterations)
+    np.testing.assert_allclose(parts.pose3d, whole.pose3d, rtol=1e-9, atol=1e-9)

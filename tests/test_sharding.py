@@ -1,0 +1,33 @@
+"""Multi-core lifting: frames split over worker processes give the one-process result.
+
+float64, where per-frame trajectories do not depend on batch shape beyond ~1e-15 (in float32 a
+stop at tol 1e-6 is within a few ulps and can move by an iteration with the batch size).
+"""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from sdm_jax import Dictionary, lift
+from sdm_jax._scheduler import lift_parallel
+
+
+def test_two_processes_equal_one():
+    d = Dictionary.default("sdm")
+    Bu = np.asarray(d.Bu, np.float64)
+    P = Bu.shape[2]
+    rng = np.random.default_rng(1)
+    F = 40
+    codes = rng.uniform(0, 1, (F, Bu.shape[0])) * (rng.uniform(size=(F, Bu.shape[0])) < 0.03)
+    Q = Rotation.random(F, random_state=1).as_matrix()
+    X = Q[:, :2] @ np.einsum("fk,kdp->fdp", codes, Bu) + 0.05 * rng.standard_normal((F, 2, P))
+    w = rng.uniform(0.5, 1.0, (F, P))
+    kw = dict(max_iter=60, dtype="float64", weights=w)
+    with jax.enable_x64(True):
+        one = lift(X, d, **kw)
+    two = lift_parallel(X, d, n_workers=2, **kw)
+    np.testing.assert_array_equal(two.iterations, one.iterations)
+    np.testing.assert_allclose(two.objective, one.objective, rtol=1e-10)
+    np.testing.assert_allclose(two.pose3d, one.pose3d, rtol=1e-8, atol=1e-10)
