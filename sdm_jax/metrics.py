@@ -88,7 +88,8 @@ def _check_pair(pred, gt):
     if pred.shape[2] < 1:
         raise ValueError("poses have no joints (P = 0)")
     for name, a in (("pred", pred), ("gt", gt)):
-        if not isinstance(a, jax.core.Tracer) and not bool(jnp.all(jnp.isfinite(a))):
+        # NumPy, not jnp: inside a jit trace even a concrete array's jnp.isfinite is a tracer
+        if not isinstance(a, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(a))):
             raise ValueError(f"{name} contains NaN or inf")
     dtype = jnp.result_type(pred.dtype, gt.dtype, jnp.float32)
     return pred.astype(dtype), gt.astype(dtype)

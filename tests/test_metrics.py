@@ -154,3 +154,17 @@ def test_per_action_and_cdf():
         M.per_action(v, labels[:2])
     cdf = np.asarray(M.error_cdf(v, [0.5, 2.0, 3.0, 100.0]))
     np.testing.assert_allclose(cdf, [0.0, 0.4, 0.6, 1.0])
+
+
+def test_concrete_ground_truth_closed_over_inside_jit():
+    """A NumPy ground truth captured by a jitted loss must not trip the finiteness check."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from sdm_jax.metrics import pa_mpjpe
+
+    gt = np.random.default_rng(0).normal(size=(4, 3, 15))
+    pred = gt * 2.0 + 0.3
+    val = jax.jit(lambda p: pa_mpjpe(p, gt).mean())(jnp.asarray(pred, jnp.float32))
+    assert float(val) < 1e-4
