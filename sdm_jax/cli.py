@@ -62,19 +62,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sdm", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     _add_demo(sub)
-    from sdm_jax import _cli_learn, _cli_lift
+    from sdm_jax import _cli_learn, _cli_lift, _cli_tune, protocols
 
     _cli_lift.add_lift_parser(sub)
     _cli_lift.add_show_parser(sub)
+    protocols.add_eval_parser(sub)
     _cli_learn.add_learn_parser(sub)
-    for mod, fn in (("sdm_jax.protocols", "add_eval_parser"), ("sdm_jax._cli_tune", "add_tune_parser")):
-        try:
-            module = __import__(mod, fromlist=[fn])
-        except ModuleNotFoundError as exc:  # optional until every module has landed
-            if exc.name != mod:
-                raise
-            continue
-        getattr(module, fn)(sub)
+    _cli_tune.add_tune_parser(sub)
     return parser
 
 
