@@ -202,7 +202,7 @@ def _lift_baseline(method, Xn, w, d, alpha, scale, centre, dtype, batch_size, ma
         centre=centre.astype(dtype))
 
 
-def lift(x2d, dictionary: Dictionary, *, alpha: float = 0.1, beta: float = 1.0,
+def lift(x2d, dictionary: Dictionary, *, alpha: float = 0.1, beta: float = 10.0,
          method: str = "sdm", init: str = "identity", weights=None, max_iter: int = 1000,
          tol: float = 1e-6, inner_max_iter: int = 50, inner_tol: float = 1e-6,
          rotation: str = "exact", normalize: bool = True, dtype=None, batch_size: int = 4096,
