@@ -211,21 +211,3 @@ def run_show(args) -> int:
     save_poses_figure(args.out, poses, frames=frames, max_frames=args.max_frames, fps=args.fps)
     print(f"wrote {args.out}")
     return 0
-
-
-def main(argv=None) -> int:
-    """Stand-alone entry (``python -m sdm_jax._cli_lift lift ...``) until ``sdm`` wires us in."""
-    parser = argparse.ArgumentParser(prog="sdm")
-    sub = parser.add_subparsers(dest="command", required=True)
-    add_lift_parser(sub)
-    add_show_parser(sub)
-    args = parser.parse_args(argv)
-    try:
-        return int(args.func(args) or 0)
-    except (ValueError, FileNotFoundError) as exc:
-        print(f"sdm {args.command}: error: {exc}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":
-    sys.exit(main())

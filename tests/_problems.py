@@ -24,3 +24,25 @@ def planted(rng, K=24, Kv=12, P=12, n_active=3, noise=0.0):
     Y = np.tensordot(cu, Bu, 1) + np.tensordot(cv, Bv, 1)
     X = Q[:2] @ Y + noise * rng.normal(size=(2, P))
     return dict(X=X, Bu=Bu, Bv=Bv, cu=cu, cv=cv, R=Q[:2], Y=Y)
+
+
+def synthetic_frames(seed=0, K=8, Kv=3, P=9, F=8, noise=0.02):
+    """Frames from a known dictionary: ``(x2d (F,2,P), gt3d (F,3,P), Bu, Bv)``; 2 active atoms,
+    small dense part, a random rotation per frame."""
+    rng = np.random.default_rng(seed)
+
+    def atoms(n):
+        B = rng.standard_normal((n, 3, P))
+        B -= B.mean(2, keepdims=True)
+        return B / np.linalg.norm(B, axis=(1, 2), keepdims=True)
+
+    Bu, Bv = atoms(K), atoms(Kv)
+    gt = []
+    for f in range(F):
+        cu = np.zeros(K)
+        cu[rng.choice(K, 2, replace=False)] = 2 + rng.standard_normal(2)
+        Y = np.einsum("k,kdp->dp", cu, Bu) + 0.3 * np.einsum("k,kdp->dp",
+                                                              rng.standard_normal(Kv), Bv)
+        gt.append(Rotation.random(random_state=seed * 100 + f).as_matrix() @ Y)
+    gt = np.stack(gt)
+    return gt[:, :2] + noise * rng.standard_normal((F, 2, P)), gt, Bu, Bv

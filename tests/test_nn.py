@@ -7,31 +7,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
 from sdm_jax import Dictionary
 from sdm_jax.camera import complete_rotation
 from sdm_jax.nn import SDMLayer, fit, pa_mpjpe_loss
-
-
-def _synthetic(seed=0, K=8, Kv=3, P=9, F=8, noise=0.02):
-    rng = np.random.default_rng(seed)
-
-    def atoms(n):
-        B = rng.standard_normal((n, 3, P))
-        B -= B.mean(2, keepdims=True)
-        return B / np.linalg.norm(B, axis=(1, 2), keepdims=True)
-
-    Bu, Bv = atoms(K), atoms(Kv)
-    gt = []
-    for f in range(F):
-        cu = np.zeros(K)
-        cu[rng.choice(K, 2, replace=False)] = 2 + rng.standard_normal(2)
-        Y = np.einsum("k,kdp->dp", cu, Bu) + 0.3 * np.einsum("k,kdp->dp",
-                                                              rng.standard_normal(Kv), Bv)
-        gt.append(Rotation.random(random_state=seed * 100 + f).as_matrix() @ Y)
-    gt = np.stack(gt)
-    return gt[:, :2] + noise * rng.standard_normal((F, 2, P)), gt, Bu, Bv
+from tests._problems import synthetic_frames as _synthetic
 
 
 def test_layer_shapes_outputs_and_gradients():
