@@ -28,9 +28,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from sdm_jax._cli_learn import load_training_poses  # noqa: E402
-from sdm_jax.learn import (  # noqa: E402
-    align_to_reference, encode, learn_dictionary, prepare_training_poses)
+from sdm_jax._cli_learn import load_training_poses
+from sdm_jax.learn import align_to_reference, encode, learn_dictionary, prepare_training_poses
 
 
 def _maxrss_mb() -> float:
@@ -129,7 +128,7 @@ def main(argv=None) -> int:
 
     res = {"machine": f"{platform.node()} {platform.processor() or platform.machine()}, "
                       f"{os.cpu_count()} CPUs (shared)",
-           "training_set": desc, "num_train": int(len(D)), "num_test_S9": int(len(test)),
+           "training_set": desc, "num_train": len(D), "num_test_S9": len(test),
            "prepare_s": prep_s, "K": args.K, "gamma": args.gamma, "eta": args.eta,
            "steps": args.steps, "batch_size": args.batch_size, "dictionaries": {}}
     Path(args.dict_dir).mkdir(parents=True, exist_ok=True)

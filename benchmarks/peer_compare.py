@@ -36,13 +36,13 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-import jax  # noqa: E402
+import jax
 
 jax.config.update("jax_enable_x64", True)  # a script, not a test module: float64 like the peer
 
-import jax.numpy as jnp  # noqa: E402
+import jax.numpy as jnp
 
-from sdm_jax.solvers.convex import convex_relaxation  # noqa: E402
+from sdm_jax.solvers.convex import convex_relaxation
 
 RESULTS = REPO / "benchmarks" / "results" / "peer_compare.json"
 

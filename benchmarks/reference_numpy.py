@@ -34,12 +34,12 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 __all__ = [
+    "coefficient_step",
     "objective",
     "rotation_objective",
     "rotation_step",
-    "coefficient_step",
-    "solve_frame",
     "solve_batch",
+    "solve_frame",
     "synthesize",
 ]
 

@@ -134,7 +134,7 @@ def part_unroll(args):
 
     def make(mode, n):
         def loss(alpha, beta, Bu, x2d, gt):
-            f = lambda x: solve_differentiable(x, Bu, d.Bv, alpha, beta, config=cfg, mode=mode,  # noqa: E731
+            f = lambda x: solve_differentiable(x, Bu, d.Bv, alpha, beta, config=cfg, mode=mode,
                                                n_unroll=n, n_inner=args.n_inner).pose3d_camera
             return jnp.mean(pa_mpjpe(jax.vmap(f)(x2d), gt))
         return jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2)))

@@ -14,8 +14,13 @@ except PackageNotFoundError:  # running from a source tree that was not installe
 from sdm_jax import data, io, metrics
 from sdm_jax.dictionary import Dictionary
 from sdm_jax.implicit import DiffSolution, solve_differentiable
-from sdm_jax.learn import (align_to_reference, encode, learn_dictionary, prepare_training_poses,
-                           reconstruction_error)
+from sdm_jax.learn import (
+    align_to_reference,
+    encode,
+    learn_dictionary,
+    prepare_training_poses,
+    reconstruction_error,
+)
 from sdm_jax.lift import LiftResult, lift
 from sdm_jax.metrics import mpjpe, n_mpjpe, pa_mpjpe
 from sdm_jax.nn import SDMLayer
@@ -26,11 +31,38 @@ from sdm_jax.solvers.convex import ConvexResult, convex_init, convex_relaxation,
 from sdm_jax.solvers.pmp import PMPResult, pmp
 
 __all__ = [
-    "Dictionary", "LiftResult", "lift", "compose", "sdm_objective", "sr_objective",
-    "Skeleton", "SKELETONS", "get_skeleton", "convert", "from_coco17",
-    "metrics", "mpjpe", "n_mpjpe", "pa_mpjpe", "data", "io",
-    "ConvexResult", "convex_init", "convex_relaxation", "prox_spectral_norm", "PMPResult", "pmp",
-    "learn_dictionary", "prepare_training_poses", "align_to_reference", "encode",
-    "reconstruction_error", "DiffSolution", "solve_differentiable", "SDMLayer",
-    "build_protocol", "evaluate", "__version__",
+    "SKELETONS",
+    "ConvexResult",
+    "Dictionary",
+    "DiffSolution",
+    "LiftResult",
+    "PMPResult",
+    "SDMLayer",
+    "Skeleton",
+    "__version__",
+    "align_to_reference",
+    "build_protocol",
+    "compose",
+    "convert",
+    "convex_init",
+    "convex_relaxation",
+    "data",
+    "encode",
+    "evaluate",
+    "from_coco17",
+    "get_skeleton",
+    "io",
+    "learn_dictionary",
+    "lift",
+    "metrics",
+    "mpjpe",
+    "n_mpjpe",
+    "pa_mpjpe",
+    "pmp",
+    "prepare_training_poses",
+    "prox_spectral_norm",
+    "reconstruction_error",
+    "sdm_objective",
+    "solve_differentiable",
+    "sr_objective",
 ]

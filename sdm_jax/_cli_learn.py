@@ -143,4 +143,4 @@ def run_learn(args) -> int:
     return 0
 
 
-__all__ = ["add_learn_parser", "run_learn", "load_training_poses", "PROTOCOLS"]
+__all__ = ["PROTOCOLS", "add_learn_parser", "load_training_poses", "run_learn"]

@@ -62,8 +62,14 @@ def add_tune_parser(subparsers) -> argparse.ArgumentParser:
 def run_tune(args) -> int:
     """Run ``sdm tune``; prints both optima and their validation and test errors."""
     from sdm_jax.dictionary import Dictionary
-    from sdm_jax.tune import GRID_ALPHAS, GRID_BETAS, cmu_frames, evaluate, grid_search, \
-        tune_gradient
+    from sdm_jax.tune import (
+        GRID_ALPHAS,
+        GRID_BETAS,
+        cmu_frames,
+        evaluate,
+        grid_search,
+        tune_gradient,
+    )
 
     data = args.data or _default_cmu()
     if data is None:

@@ -198,7 +198,7 @@ def _implicit(Xn, S, Bu_f, Bv_f, alpha, beta, config, polish, damping):
     if polish > 0:
         z, Q0 = _newton_polish(z, Q0, sg(theta), sg(S), mask, sign, int(polish), damping)
     Q0 = sg(Q0)
-    obj = lambda z, th: _restricted_objective(z, Q0, th, sg(S), mask, sign)  # noqa: E731
+    obj = lambda z, th: _restricted_objective(z, Q0, th, sg(S), mask, sign)
     z = attach_implicit_derivative(z, obj, theta, damping=damping)
     stationarity = jnp.linalg.norm(jax.grad(obj)(sg(z), sg(theta)))
     omega, cu, cv = _split(z, K)
@@ -417,5 +417,11 @@ def lasso_differentiable(A, b, alpha, *, M=None, max_iter: int = 5000, tol: floa
     return attach_implicit_derivative(x, obj, theta)
 
 
-__all__ = ["DiffSolution", "solve_differentiable", "lasso_differentiable",
-           "attach_implicit_derivative", "default_config", "MODES"]
+__all__ = [
+    "MODES",
+    "DiffSolution",
+    "attach_implicit_derivative",
+    "default_config",
+    "lasso_differentiable",
+    "solve_differentiable",
+]

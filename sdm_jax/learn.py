@@ -46,13 +46,13 @@ from sdm_jax.dictionary import Dictionary
 from sdm_jax.solvers.sparse import fista
 
 __all__ = [
-    "prepare_training_poses",
     "align_to_reference",
-    "learn_dictionary",
-    "encode",
-    "reconstruction_error",
-    "objective",
     "code_version",
+    "encode",
+    "learn_dictionary",
+    "objective",
+    "prepare_training_poses",
+    "reconstruction_error",
 ]
 
 _TINY = 1e-12
@@ -127,7 +127,7 @@ def _anatomical_rotation(mean_shape, left, right, hips, neck):
     the camera frame of a subject facing the camera upright (x right, y down, z into the
     scene), so lift's identity start ``R = [I | 0]`` is a frontal view.
     """
-    mean_of = lambda m: mean_shape @ (m / jnp.sum(m))  # noqa: E731
+    mean_of = lambda m: mean_shape @ (m / jnp.sum(m))
     y = mean_of(hips) - mean_of(neck)
     y = y / jnp.linalg.norm(y)
     x = mean_of(left) - mean_of(right)

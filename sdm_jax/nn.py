@@ -171,7 +171,7 @@ def fit(layer: SDMLayer, x2d, gt3d, *, steps: int = 30, learning_rate: float = 1
         updates, new_state = opt.update(grads, state, params)
         new = eqx.combine(optax.apply_updates(params, updates), static).project()
         new = eqx.partition(new, eqx.is_inexact_array)[0]
-        keep = lambda a, b: jnp.where(finite, a, b)  # noqa: E731
+        keep = lambda a, b: jnp.where(finite, a, b)
         return (jax.tree.map(keep, new, params), jax.tree.map(keep, new_state, state), loss)
 
     rng = np.random.default_rng(seed)

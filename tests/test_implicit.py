@@ -208,7 +208,7 @@ def test_vmap_matches_single_frames_and_lift():
         frames = [_problem(s, P=10)[0] for s in (10, 11, 12)]
         _, Bu, Bv = _problem(10, P=10)
         X = np.stack(frames)
-        solve = lambda x: solve_differentiable(x, Bu, Bv, 0.3, 0.5, config=TIGHT)  # noqa: E731
+        solve = lambda x: solve_differentiable(x, Bu, Bv, 0.3, 0.5, config=TIGHT)
         batched = jax.jit(jax.vmap(solve))(jnp.asarray(X))
         assert isinstance(batched, DiffSolution)
         assert batched.pose3d.shape == (3, 3, 10) and batched.cu.shape == (3, 12)

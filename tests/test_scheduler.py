@@ -18,7 +18,8 @@ from scipy.spatial.transform import Rotation
 from sdm_jax import _scheduler as sch
 from sdm_jax.camera import residual_operator
 from sdm_jax.solvers import alternating as alt
-from sdm_jax.solvers import dense, rotation as rot
+from sdm_jax.solvers import dense
+from sdm_jax.solvers import rotation as rot
 
 
 def _atoms(K, P, seed, Kv=None):

@@ -11,9 +11,7 @@ from hypothesis import strategies as st
 from scipy.optimize import minimize
 from scipy.spatial.transform import Rotation
 
-from sdm_jax.solvers.convex import (convex_init, convex_relaxation, prox_spectral_norm,
-                                    sync_rotation)
-
+from sdm_jax.solvers.convex import convex_init, convex_relaxation, prox_spectral_norm, sync_rotation
 
 # One compiled solver per (shape, settings) keeps the test file fast.
 _solve = jax.jit(convex_relaxation, static_argnames=("max_iter", "tol", "rho"))
@@ -98,7 +96,7 @@ def test_prox_degenerate_inputs_value_and_grad_finite(case):
         assert np.all(np.isfinite(np.asarray(g)))
         # Central differences where the prox is smooth (away from the case boundaries).
         if case in ("rank1", "tau0"):
-            f = lambda m: float(jnp.sum(prox_spectral_norm(jnp.asarray(m), tau) ** 2))  # noqa
+            f = lambda m: float(jnp.sum(prox_spectral_norm(jnp.asarray(m), tau) ** 2))
             h, num = 1e-6, np.zeros((2, 3))
             for idx in np.ndindex(2, 3):
                 E = np.zeros((2, 3))

@@ -48,7 +48,7 @@ def test_constrained_lsq_matches_scipy_slsqp(positive):
         c = np.asarray(constrained_lsq(jnp.asarray(A.T @ A), jnp.asarray(A.T @ b),
                                        jnp.asarray(D.T @ D), jnp.asarray(D.T @ e), e @ e, target))
     np.testing.assert_allclose(np.sum((D @ c + e) ** 2), target, rtol=1e-8)
-    f = lambda x: np.sum((A @ x - b) ** 2)  # noqa: E731
+    f = lambda x: np.sum((A @ x - b) ** 2)
     cons = {"type": "eq", "fun": lambda x: np.sum((D @ x + e) ** 2) - target}
     best = min((minimize(f, x0, constraints=[cons], method="SLSQP",
                          options={"ftol": 1e-14, "maxiter": 500})
