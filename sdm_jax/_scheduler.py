@@ -77,7 +77,7 @@ def schedule(Xn, w, atoms, alpha, beta, config, dtype, batch_size, block, progre
     own_bar = False
     if progress and bar is None:
         from tqdm.auto import tqdm
-        bar = tqdm(total=F, desc="lift", unit="frame")
+        bar = tqdm(total=F, desc="lift", unit="solve")
         own_bar = True
     slot_its = 0
     n_blocks = 0
