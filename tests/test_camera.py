@@ -33,7 +33,7 @@ def test_normalise_roundtrip_and_scale():
         np.testing.assert_allclose(np.asarray(Xn) * float(s) + np.asarray(c)[:, None], X, rtol=1e-12)
         np.testing.assert_allclose(np.mean(np.std(np.asarray(Xn), axis=1)), 1.0, rtol=1e-12)
         Y = rng.normal(size=(3, 15))
-        Yn, c3, s3 = normalise_3d(jnp.asarray(Y))
+        Yn, _, _ = normalise_3d(jnp.asarray(Y))
         np.testing.assert_allclose(np.sqrt(np.mean(np.asarray(Yn) ** 2)), 1.0, rtol=1e-12)
         np.testing.assert_allclose(np.asarray(Yn).mean(axis=1), 0.0, atol=1e-12)
 

@@ -19,6 +19,13 @@ def _linear(R, B, S):
     return np.einsum("ij,kjp,pq->kiq", R, B, S).reshape(B.shape[0], -1).T
 
 
+def _random_frame(rng, K=20, Kv=10, P=9):
+    """Random unit atoms, a random 2D frame, and the kernels' flat Atoms (float64 NumPy)."""
+    Bu, Bv = unit_atoms(rng, K, P), unit_atoms(rng, Kv, P)
+    X = rng.normal(size=(2, P))
+    return Bu, Bv, X, alt.Atoms.build(jnp.asarray(Bu), jnp.asarray(Bv))
+
+
 @pytest.fixture(scope="module")
 def step_fns():
     coef = jax.jit(lambda X, S, R, atoms, a, b, cu0: alt.coefficient_step(X, S, R, atoms, a, b,
@@ -33,13 +40,11 @@ def test_coefficient_step_is_exact(step_fns):
     with jax.enable_x64(True):
         for trial in range(4):
             K, Kv, P = 20, 10, 9
-            Bu, Bv = unit_atoms(rng, K, P), unit_atoms(rng, Kv, P)
-            X = rng.normal(size=(2, P))
+            Bu, Bv, X, atoms = _random_frame(rng, K, Kv, P)
             R = np.linalg.qr(rng.normal(size=(3, 3)))[0][:2]
             w = np.ones(P) if trial % 2 == 0 else rng.uniform(0.1, 2.0, P)
             S = np.asarray(residual_operator(jnp.asarray(w)))
             alpha, beta = 0.05 * (trial + 1), 0.5 + trial
-            atoms = alt.Atoms.build(jnp.asarray(Bu), jnp.asarray(Bv))
             cu, cv, _ = coef(jnp.asarray(X), jnp.asarray(S), jnp.asarray(R), atoms, alpha, beta,
                              jnp.zeros(K))
             cu, cv = np.asarray(cu), np.asarray(cv)
@@ -57,12 +62,9 @@ def test_outer_objective_never_increases(step_fns):
     _, outer = step_fns
     rng = np.random.default_rng(1)
     with jax.enable_x64(True):
-        for trial in range(3):
-            K, Kv, P = 20, 10, 9
-            Bu, Bv = unit_atoms(rng, K, P), unit_atoms(rng, Kv, P)
-            X = rng.normal(size=(2, P))
-            atoms = alt.Atoms.build(jnp.asarray(Bu), jnp.asarray(Bv))
-            S = residual_operator(jnp.ones(P))
+        for _ in range(3):
+            _, _, X, atoms = _random_frame(rng)
+            S = residual_operator(jnp.ones(X.shape[1]))
             st = alt.init_state(atoms, jnp.float64)
             prev = 0.5 * float(np.sum(np.asarray(jnp.asarray(X) @ S) ** 2))   # f at codes 0
             for _ in range(25):

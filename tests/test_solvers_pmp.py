@@ -90,7 +90,7 @@ def test_default_target_is_the_mean_and_is_enforced_under_vmap():
 
 def test_missing_joint_weight_zero_ignores_its_value():
     with jax.enable_x64(True):
-        X, B, mu, c, Y, Q, s = planted(5)
+        X, B, mu, c, Y, _Q, _s = planted(5)
         w = np.ones(X.shape[1])
         w[13] = 0.0
         Xbad = X.copy()
