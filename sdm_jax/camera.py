@@ -57,8 +57,8 @@ def normalise_3d(Y):
 
 
 def complete_rotation(R):
-    """Full rotation ``(3, 3)`` from a weak-perspective camera ``R`` ``(2, 3)``."""
-    return jnp.concatenate([R, jnp.cross(R[0], R[1])[None]], axis=0)
+    """Full rotation ``(3, 3, *b)`` from a weak-perspective camera ``R`` ``(2, 3, *b)``."""
+    return jnp.concatenate([R, jnp.cross(R[0], R[1], axis=0)[None]], axis=0)
 
 
 def project(R, Y):

@@ -6,6 +6,12 @@ and ``U V^T`` from the SVD of ``X S S^T Y^T`` is only an approximation. With
 ``C = Yt Yt^T`` (3, 3) and ``N = Yt Xt^T`` (3, 2), ``Yt = Y S``, ``Xt = X S``, the cost is
 ``-tr(R N) + 1/2 tr(R C R^T)`` up to a constant, so everything below works on those moments and
 costs O(1) per frame whatever the number of joints.
+
+Layout: the closed-form helpers take matrices with the matrix axes first and any number of
+batch axes last (``C`` ``(3, 3, *batch)``), so the same code serves one frame and, through
+:func:`rotation_step_batched`, a whole batch with each matrix entry a contiguous vector over
+frames. Under ``vmap`` the frame axis is leading instead, every entry a strided gather, which
+made the per-frame form about 10x slower on XLA CPU.
 """
 
 from __future__ import annotations
@@ -32,26 +38,37 @@ def moments(X, Y, S):
             jnp.sum(Yt[:, None, :] * Xt[None, :, :], axis=-1))
 
 
+def _eye(n, like):
+    """``I_n`` shaped ``(n, n, 1, ...)`` to broadcast against ``like``'s trailing batch axes."""
+    return jnp.eye(n, dtype=like.dtype).reshape((n, n) + (1,) * (like.ndim - 2))
+
+
+def _t(A):
+    """Transpose of the matrix axes only."""
+    return jnp.swapaxes(A, 0, 1)
+
+
 def rotation_cost(R, C, N):
     """``-tr(R N) + 1/2 tr(R C R^T)`` for ``R`` ``(2, 3)``: the rotation step's cost up to a constant."""
     return -jnp.trace(R @ N) + 0.5 * jnp.sum((R @ C) * R)
 
 
 def _hat(w):
-    z = jnp.zeros((), w.dtype)
-    return jnp.array([[z, -w[2], w[1]], [w[2], z, -w[0]], [-w[1], w[0], z]])
+    z = jnp.zeros_like(w[0])
+    return jnp.stack([jnp.stack([z, -w[2], w[1]]), jnp.stack([w[2], z, -w[0]]),
+                      jnp.stack([-w[1], w[0], z])])
 
 
 def expm_so3(w):
-    """Rodrigues' formula, safe (and differentiable) at ``w = 0``: ``(3,) -> (3, 3)``."""
-    th2 = jnp.sum(w * w)
+    """Rodrigues' formula, safe (and differentiable) at ``w = 0``: ``(3, *b) -> (3, 3, *b)``."""
+    th2 = w[0] * w[0] + w[1] * w[1] + w[2] * w[2]
     small = th2 < 1e-12
     th2_safe = jnp.where(small, 1.0, th2)
     th = jnp.sqrt(th2_safe)
     a = jnp.where(small, 1.0 - th2 / 6.0, jnp.sin(th) / th)
     b = jnp.where(small, 0.5 - th2 / 24.0, (1.0 - jnp.cos(th)) / th2_safe)
     W = _hat(w)
-    return jnp.eye(3, dtype=w.dtype) + a * W + b * (W @ W)
+    return _eye(3, W) + a * W + b * _mm(W, W)
 
 
 def orthonormalise_rows(A):
@@ -76,12 +93,24 @@ def rotation_ls(C, N):
 
 
 def _mm(a, b):
-    """Tiny matrix product as a broadcast-and-sum: ``(m, k), (k, n) -> (m, n)``.
+    """Tiny matrix product as a broadcast-and-sum: ``(m, k, *b), (k, n, *b) -> (m, n, *b)``.
 
     Under ``vmap`` a ``jnp.matmul`` of 3x3 operands becomes a batched dot that XLA CPU runs one
     small matrix at a time; this form is elementwise work that fuses across the batch.
     """
-    return jnp.sum(a[:, :, None] * b[None, :, :], axis=1)
+    m, k, n = a.shape[0], a.shape[1], b.shape[1]
+    # unrolled: a reduction over a leading axis compiles to a slow strided loop on XLA CPU
+    return jnp.stack([jnp.stack([sum(a[i, l] * b[l, j] for l in range(k)) for j in range(n)])
+                      for i in range(m)])
+
+
+def _sum2(A):
+    """Sum over the two leading (matrix) axes, unrolled (see :func:`_mm`)."""
+    return sum(A[i, j] for i in range(A.shape[0]) for j in range(A.shape[1]))
+
+
+def _tr(A):
+    return sum(A[i, i] for i in range(A.shape[0]))
 
 
 def _det3(A):
@@ -103,12 +132,12 @@ def sym3_eigvalsh(A):
     No LAPACK call, so it vectorises under ``vmap``; absolute accuracy ``O(eps ||A||)``, which is
     all the rotation step needs (it only sets a Levenberg shift).
     """
-    q = jnp.trace(A) / 3.0
+    q = _tr(A) / 3.0
     p1 = A[0, 1] ** 2 + A[0, 2] ** 2 + A[1, 2] ** 2
     p2 = (A[0, 0] - q) ** 2 + (A[1, 1] - q) ** 2 + (A[2, 2] - q) ** 2 + 2.0 * p1
     p = jnp.sqrt(p2 / 6.0)
     tiny = jnp.finfo(A.dtype).tiny
-    Bm = (A - q * jnp.eye(3, dtype=A.dtype)) / jnp.maximum(p, tiny ** 0.5)
+    Bm = (A - q * _eye(3, A)) / jnp.maximum(p, tiny ** 0.5)
     r = jnp.clip(0.5 * _det3(Bm), -1.0, 1.0)
     phi = jnp.arccos(r) / 3.0
     hi = q + 2.0 * p * jnp.cos(phi)
@@ -122,7 +151,7 @@ def polar_rows(A, fallback):
     Equal to :func:`orthonormalise_rows` (``U V^T`` of the SVD) when ``A`` has rank 2; for a
     rank-deficient ``A`` (no unique answer) ``fallback`` ``(2, 3)`` is returned instead.
     """
-    M = _mm(A, A.T)
+    M = _mm(A, _t(A))
     det = M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
     tr = M[0, 0] + M[1, 1]
     eps = jnp.finfo(A.dtype).eps
@@ -130,7 +159,7 @@ def polar_rows(A, fallback):
     s = jnp.sqrt(jnp.maximum(det, 0.0))
     t = jnp.sqrt(jnp.maximum(tr + 2.0 * s, jnp.finfo(A.dtype).tiny))
     # sqrt(M) = (M + s I) / t for 2x2 SPD M; its inverse by the 2x2 adjugate
-    Sq = (M + s * jnp.eye(2, dtype=A.dtype)) / t
+    Sq = (M + s * _eye(2, M)) / t
     dS = jnp.where(ok, Sq[0, 0] * Sq[1, 1] - Sq[0, 1] * Sq[1, 0], 1.0)
     inv = jnp.stack([jnp.stack([Sq[1, 1], -Sq[0, 1]]), jnp.stack([-Sq[1, 0], Sq[0, 0]])]) / dS
     return jnp.where(ok, _mm(inv, A), fallback)
@@ -142,14 +171,14 @@ def _rotation_ls_fast(C, N, fallback):
     ``N``'s columns lie in the range of ``C``, so the tiny ridge only stands in for the
     pseudo-inverse; the result is a Newton start, never the answer by itself.
     """
-    Cr = C + (1e-6 * jnp.trace(C) + jnp.finfo(C.dtype).tiny) * jnp.eye(3, dtype=C.dtype)
-    return polar_rows(_mm(N.T, _adj3(Cr)), fallback)  # adj = det * inverse: the scale drops out
+    Cr = C + (1e-6 * _tr(C) + jnp.finfo(C.dtype).tiny) * _eye(3, C)
+    return polar_rows(_mm(_t(N), _adj3(Cr)), fallback)  # adj = det * inverse: the scale drops out
 
 
 def _cost_q(Q, C, N):
     """:func:`rotation_cost` of ``Q[:2]`` written elementwise (``Q`` ``(3, 3)``)."""
     R = Q[:2]
-    return -jnp.sum(R * N.T) + 0.5 * jnp.sum(_mm(R, C) * R)
+    return -_sum2(R * _t(N)) + 0.5 * _sum2(_mm(R, C) * R)
 
 
 def _grad_hess(Q, C, N):
@@ -159,17 +188,24 @@ def _grad_hess(Q, C, N):
     is, to second order, ``const + tr(W G) + 1/2 tr(W^2 G) + 1/2 tr(W Cq W^T D)``, which gives
     ``g = vex-like(G)`` and ``H = sym(G) - tr(G) I + sum_{i<2} [e_i]^T Cq [e_i]`` below.
     """
-    Cq = _mm(_mm(Q, C), Q.T)
-    A = _mm(Q[:, :], jnp.concatenate([N, jnp.zeros((3, 1), N.dtype)], axis=1))
-    D = jnp.array([1.0, 1.0, 0.0], C.dtype)
-    G = Cq * D[None, :] - A
+    Cq = _mm(_mm(Q, C), _t(Q))
+    A = _mm(Q, jnp.concatenate([N, jnp.zeros_like(N[:, :1])], axis=1))
+    D = jnp.array([1.0, 1.0, 0.0], C.dtype).reshape((1, 3) + (1,) * (C.ndim - 2))
+    G = Cq * D - A
     g = jnp.stack([G[1, 2] - G[2, 1], G[2, 0] - G[0, 2], G[0, 1] - G[1, 0]])
-    z = jnp.zeros((), C.dtype)
+    z = jnp.zeros_like(Cq[0, 0])
     H2 = jnp.stack([jnp.stack([Cq[2, 2], z, -Cq[2, 0]]),
                     jnp.stack([z, Cq[2, 2], -Cq[2, 1]]),
                     jnp.stack([-Cq[0, 2], -Cq[1, 2], Cq[0, 0] + Cq[1, 1]])])
-    H = 0.5 * (G + G.T) - jnp.trace(G) * jnp.eye(3, dtype=C.dtype) + H2
-    return g, 0.5 * (H + H.T)
+    H = 0.5 * (G + _t(G)) - _tr(G) * _eye(3, G) + H2
+    return g, 0.5 * (H + _t(H))
+
+
+def _select(cands, costs):
+    """The candidate ``(n, 3, 3, *b)`` with the lowest cost ``(n, *b)`` (the first of ties)."""
+    best = jnp.arange(costs.shape[0]).reshape((-1,) + (1,) * (costs.ndim - 1)) == jnp.argmin(
+        costs, axis=0)
+    return sum(jnp.where(best[i][None, None], cands[i], 0.0) for i in range(cands.shape[0]))
 
 
 def _newton_refine(Q, C, N, n_steps):
@@ -181,9 +217,9 @@ def _newton_refine(Q, C, N, n_steps):
     line search keeps the best of five scales including 0, so the cost never increases.
     Everything is closed-form 3x3 algebra (no LAPACK), which vectorises under ``vmap``.
     """
-    scales = jnp.array([1.0, 0.5, 0.25, 0.0625, 0.0], C.dtype)
-    floor = 1e-6 * (jnp.trace(C) + jnp.finfo(C.dtype).tiny)
-    eye = jnp.eye(3, dtype=C.dtype)
+    scales = (1.0, 0.5, 0.25, 0.0625, 0.0)
+    floor = 1e-6 * (_tr(C) + jnp.finfo(C.dtype).tiny)
+    eye = _eye(3, C)
 
     def body(_, Q):
         g, H = _grad_hess(Q, C, N)
@@ -192,11 +228,11 @@ def _newton_refine(Q, C, N, n_steps):
         Hs = H + shift * eye
         det = _det3(Hs)
         det = jnp.where(jnp.abs(det) > jnp.finfo(C.dtype).tiny, det, jnp.finfo(C.dtype).tiny)
-        step = -jnp.sum(_adj3(Hs) * g[None, :], axis=1) / det
-        cands = jax.vmap(lambda s: _mm(expm_so3(s * step), Q))(scales)
-        costs = jax.vmap(lambda Qc: _cost_q(Qc, C, N))(cands)
-        best = jnp.arange(scales.shape[0]) == jnp.argmin(costs)
-        return jnp.sum(jnp.where(best[:, None, None], cands, 0.0), axis=0)
+        adj = _adj3(Hs)
+        step = -jnp.stack([sum(adj[i, j] * g[j] for j in range(3)) for i in range(3)]) / det
+        cands = jnp.stack([_mm(expm_so3(s * step), Q) for s in scales])
+        costs = jnp.stack([_cost_q(Qc, C, N) for Qc in cands])
+        return _select(cands, costs)
 
     return jax.lax.fori_loop(0, n_steps, body, Q)
 
@@ -205,15 +241,15 @@ def rotation_step(C, N, R_prev, *, method: str = "exact", n_newton: int = 8):
     """One rotation update from the moments.
 
     Args:
-      C: ``(3, 3)`` shape second moment ``Yt Yt^T``.
-      N: ``(3, 2)`` cross moment ``Yt Xt^T``.
-      R_prev: ``(2, 3)`` current camera (a candidate, so the cost never increases).
+      C: ``(3, 3, *b)`` shape second moment ``Yt Yt^T`` (``*b``: optional trailing batch axes).
+      N: ``(3, 2, *b)`` cross moment ``Yt Xt^T``.
+      R_prev: ``(2, 3, *b)`` current camera (a candidate, so the cost never increases).
       method: ``"exact"`` (Newton on SO(3) from the previous, SVD and least-squares starts, best
         kept), ``"svd"`` (Procrustes approximation) or ``"ls"`` (least squares then
         orthonormalise, as in the MonoCap code).
       n_newton: Newton steps per start for ``"exact"``.
     Returns:
-      ``(2, 3)`` camera with orthonormal rows. If the shape is degenerate (``C = 0``) the previous
+      ``(2, 3, *b)`` camera with orthonormal rows. If the shape is degenerate (``C = 0``) the previous
       camera is kept.
     """
     if method == "svd":
@@ -222,18 +258,32 @@ def rotation_step(C, N, R_prev, *, method: str = "exact", n_newton: int = 8):
         R = rotation_ls(C, N)
     elif method == "exact":
         # same three starts as before, in closed form; a rank-deficient start falls back to R_prev
+        # the three starts ride along one more trailing axis, so one Newton loop serves all
         starts = jnp.stack([complete_rotation(R_prev),
-                            complete_rotation(polar_rows(N.T, R_prev)),
-                            complete_rotation(_rotation_ls_fast(C, N, R_prev))])
-        refined = jax.vmap(lambda Q: _newton_refine(Q, C, N, n_newton))(starts)
-        costs = jax.vmap(lambda Q: _cost_q(Q, C, N))(refined)
+                            complete_rotation(polar_rows(_t(N), R_prev)),
+                            complete_rotation(_rotation_ls_fast(C, N, R_prev))], axis=-1)
+        refined = _newton_refine(starts, C[..., None], N[..., None], n_newton)
+        costs = _cost_q(refined, C[..., None], N[..., None])
         # argmin picks the first of ties, i.e. the previous camera when nothing is better.
-        best = jnp.arange(3) == jnp.argmin(costs)
-        R = jnp.sum(jnp.where(best[:, None, None], refined, 0.0), axis=0)[:2]
+        R = _select(jnp.moveaxis(refined, -1, 0), jnp.moveaxis(costs, -1, 0))[:2]
     else:
         raise ValueError(f"unknown rotation method {method!r}; use 'exact', 'svd' or 'ls'")
-    degenerate = jnp.trace(C) <= jnp.finfo(C.dtype).tiny
+    degenerate = _tr(C) <= jnp.finfo(C.dtype).tiny
     return jnp.where(degenerate, R_prev, R)
+
+
+def rotation_step_batched(C, N, R_prev, *, method: str = "exact", n_newton: int = 8):
+    """:func:`rotation_step` for a batch in the usual frame-leading layout: ``C (F, 3, 3)``,
+    ``N (F, 3, 2)``, ``R_prev (F, 2, 3)`` ``-> (F, 2, 3)``.
+
+    Moves the frame axis last so every matrix entry is a contiguous vector (the fast layout on
+    CPU; see the module docstring) and back. Same arithmetic as ``vmap(rotation_step)``.
+    """
+    if method != "exact":
+        return jax.vmap(lambda c, n, r: rotation_step(c, n, r, method=method))(C, N, R_prev)
+    last = lambda A: jnp.moveaxis(A, 0, -1)
+    R = rotation_step(last(C), last(N), last(R_prev), method=method, n_newton=n_newton)
+    return jnp.moveaxis(R, -1, 0)
 
 
 def riemannian_gradient(R, C, N):
