@@ -39,11 +39,15 @@ def _init(X, atoms, config):
 
 
 def _bucket(n, batch_size):
-    """Batch sizes come from a small set (powers of 4 times 64) so few programs get compiled."""
-    b = 64
+    """Batch sizes come from a small set (powers of 4 times 16) so few programs get compiled.
+
+    The smallest, 16, serves the tail of slow frames once the queue is drained (a smallest
+    bucket of 64 instead: 69.8 vs 78.9 frames/s on 1,000 Human3.6M frames, one core).
+    """
+    b = 16
     while b < n and b < batch_size:
         b *= 4
-    return min(b, batch_size) if n > 64 else b
+    return min(b, batch_size) if n > 16 else b
 
 
 def schedule(Xn, w, atoms, alpha, beta, config, dtype, batch_size, block, progress, init=None,

@@ -228,4 +228,6 @@ def test_lift_stream_equals_lift():
         parts = sch.concat_results(sch.lift_stream((X[i:i + 11] for i in range(0, 30, 11)), d,
                                                    progress=False, **kw))
     np.testing.assert_array_equal(parts.iterations, whole.iterations)
-    np.testing.assert_allclose(parts.pose3d, whole.pose3d, rtol=1e-9, atol=1e-9)
+    # chunks of 11 and the whole 30 run in different batch buckets (16 vs 64), whose batched
+    # products round differently; 60 alternations amplify that to about 1e-8
+    np.testing.assert_allclose(parts.pose3d, whole.pose3d, rtol=1e-6, atol=1e-7)

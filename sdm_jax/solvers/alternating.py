@@ -102,13 +102,15 @@ def _apply_St(Z, S):
 
 
 def _rmul(R, Y):
-    """``R Y`` for a ``(2, 3)`` or ``(3, 2)`` camera factor and ``(., P)`` joints, as broadcast-and-
-    sum (a batched tiny matmul runs matrix by matrix on XLA CPU)."""
-    return jnp.sum(R[:, :, None] * Y[None, :, :], axis=1)
+    """``R Y`` for a ``(2, 3)`` or ``(3, 2)`` camera factor and ``(., P)`` joints, unrolled into
+    row combinations: a batched tiny matmul runs matrix by matrix on XLA CPU, and a reduction
+    over the short axis compiles to a slow strided loop."""
+    return jnp.stack([sum(R[i, j] * Y[j] for j in range(R.shape[1])) for i in range(R.shape[0])])
 
 
 def _matvec(A, x):
-    return jnp.sum(A * x[None, :], axis=1)
+    # a batched (m, m) @ (m,) is a fast dot on XLA CPU (about 5x the broadcast-and-sum)
+    return A @ x
 
 
 def projected_gram(G, R, S):

@@ -7,11 +7,10 @@ and ``U V^T`` from the SVD of ``X S S^T Y^T`` is only an approximation. With
 ``-tr(R N) + 1/2 tr(R C R^T)`` up to a constant, so everything below works on those moments and
 costs O(1) per frame whatever the number of joints.
 
-Layout: the closed-form helpers take matrices with the matrix axes first and any number of
-batch axes last (``C`` ``(3, 3, *batch)``), so the same code serves one frame and, through
-:func:`rotation_step_batched`, a whole batch with each matrix entry a contiguous vector over
-frames. Under ``vmap`` the frame axis is leading instead, every entry a strided gather, which
-made the per-frame form about 10x slower on XLA CPU.
+Layout: the closed-form 3x3 helpers index matrix entries explicitly and accept optional trailing
+batch axes (``C`` ``(3, 3, *b)``); the three Newton starts ride along one such axis. Products
+and reductions are unrolled over the tiny matrix axes: on XLA CPU a reduction over a short axis
+compiles to a slow strided loop, which made this step 5x slower (56 vs 11 us per frame).
 """
 
 from __future__ import annotations
@@ -270,20 +269,6 @@ def rotation_step(C, N, R_prev, *, method: str = "exact", n_newton: int = 8):
         raise ValueError(f"unknown rotation method {method!r}; use 'exact', 'svd' or 'ls'")
     degenerate = _tr(C) <= jnp.finfo(C.dtype).tiny
     return jnp.where(degenerate, R_prev, R)
-
-
-def rotation_step_batched(C, N, R_prev, *, method: str = "exact", n_newton: int = 8):
-    """:func:`rotation_step` for a batch in the usual frame-leading layout: ``C (F, 3, 3)``,
-    ``N (F, 3, 2)``, ``R_prev (F, 2, 3)`` ``-> (F, 2, 3)``.
-
-    Moves the frame axis last so every matrix entry is a contiguous vector (the fast layout on
-    CPU; see the module docstring) and back. Same arithmetic as ``vmap(rotation_step)``.
-    """
-    if method != "exact":
-        return jax.vmap(lambda c, n, r: rotation_step(c, n, r, method=method))(C, N, R_prev)
-    last = lambda A: jnp.moveaxis(A, 0, -1)
-    R = rotation_step(last(C), last(N), last(R_prev), method=method, n_newton=n_newton)
-    return jnp.moveaxis(R, -1, 0)
 
 
 def riemannian_gradient(R, C, N):
