@@ -47,6 +47,12 @@ class LiftResult(NamedTuple):
     centre: np.ndarray
 
 
+def _nonneg_int(value, name: str) -> int:
+    if isinstance(value, bool) or int(value) != value or int(value) < 0:
+        raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
+    return int(value)
+
+
 def _resolve_dtype(dtype):
     if dtype is None:
         return jnp.dtype(jnp.result_type(float))
@@ -206,7 +212,7 @@ def lift(x2d, dictionary: Dictionary, *, alpha: float = 0.1, beta: float = 10.0,
          method: str = "sdm", init: str = "identity", weights=None, max_iter: int = 1000,
          tol: float = 1e-6, inner_max_iter: int = 50, inner_tol: float = 1e-6,
          rotation: str = "exact", normalize: bool = True, dtype=None, batch_size: int = 4096,
-         block: int = 10, n_starts: int = 8, n_bases: int = 10,
+         block: int = 10, n_starts: int = 8, n_bases: int = 10, working_set: int | None = None,
          progress: bool = False) -> LiftResult:
     """Lift 2D joints to 3D with the SDM (or the SR baseline).
 
@@ -227,6 +233,8 @@ def lift(x2d, dictionary: Dictionary, *, alpha: float = 0.1, beta: float = 10.0,
       weights: ``(F, P)`` or ``(P,)`` per-joint confidences >= 0 (0 = missing).
       max_iter, tol: outer iterations and relative objective tolerance (paper: 1e-6).
       inner_max_iter, inner_tol: FISTA budget per outer iteration.
+      working_set: atoms in the lasso's working set (default ``2P + 8``: FISTA on their small
+        Gram, 3x faster at K = 258 with the same accuracy); 0 runs FISTA on all atoms.
       rotation: ``"exact"``, ``"svd"`` or ``"ls"`` (see :mod:`sdm_jax.solvers.rotation`).
       normalize: centre and scale each frame (undone on output). With ``False`` the objective
         is solved on ``x2d`` exactly as given.
@@ -271,7 +279,9 @@ def lift(x2d, dictionary: Dictionary, *, alpha: float = 0.1, beta: float = 10.0,
     d = dictionary.astype(dtype)
     atoms = alt.Atoms.build(d.Bu, d.Bv if method == "sdm" else None)
     config = alt.Config(max_iter=int(max_iter), tol=float(tol), inner_max_iter=int(inner_max_iter),
-                        inner_tol=float(inner_tol), rotation=rotation)
+                        inner_tol=float(inner_tol), rotation=rotation,
+                        working_set=None if working_set is None else _nonneg_int(working_set,
+                                                                                 "working_set"))
     if rotation not in ("exact", "svd", "ls"):
         raise ValueError(f"unknown rotation {rotation!r}; use 'exact', 'svd' or 'ls'")
     if method in ("convex", "pmp"):

@@ -95,7 +95,9 @@ def test_multistart_never_worse_than_any_start(problem):
     ms = lift(problem["X"], d, alpha=0.05, beta=0.5, init="multistart", n_starts=4, max_iter=200)
     for R0 in yaw_starts(4):
         single = lift(problem["X"], d, alpha=0.05, beta=0.5, init=R0, max_iter=200)
-        assert np.all(ms.objective <= single.objective * (1 + 1e-6) + 1e-7)
+        # the same start in a different batch rounds differently in float32, and the stopping
+        # rule (relative change 1e-6) fixes the final objective only to about 1e-5
+        assert np.all(ms.objective <= single.objective * (1 + 1e-5) + 1e-7)
 
 
 def test_sr_method_uses_one_dictionary(problem):

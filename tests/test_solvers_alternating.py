@@ -58,6 +58,42 @@ def test_coefficient_step_is_exact(step_fns):
             assert viol < 1e-7
 
 
+@pytest.mark.parametrize("weighted", [False, True])
+def test_working_set_lasso_reaches_the_full_lasso(weighted):
+    """With K far above the working set (2P + 8 = 26 of 150 atoms), repeated coefficient steps
+    from codes 0 (as the outer loop makes them) reach the full lasso's optimality conditions and
+    the same codes as FISTA on all atoms; each step never increases the objective."""
+    rng = np.random.default_rng(7)
+    K, Kv, P = 150, 40, 9
+    ws = jax.jit(lambda X, S, R, atoms, cu0: alt.coefficient_step(X, S, R, atoms, 0.05, 0.5,
+                                                                  cu0, CFG))
+    full_cfg = CFG._replace(working_set=0)
+    full = jax.jit(lambda X, S, R, atoms, cu0: alt.coefficient_step(X, S, R, atoms, 0.05, 0.5,
+                                                                    cu0, full_cfg))
+    with jax.enable_x64(True):
+        Bu, Bv, X, atoms = _random_frame(rng, K, Kv, P)
+        assert alt.working_set_size(CFG, P) == 2 * P + 8 < K
+        R = np.linalg.qr(rng.normal(size=(3, 3)))[0][:2]
+        w = rng.uniform(0.1, 2.0, P) if weighted else np.ones(P)
+        S = jnp.asarray(residual_operator(jnp.asarray(w)))
+        args = (jnp.asarray(X), S, jnp.asarray(R), atoms)
+        f = lambda cu, cv: float(alt.objective(*args[:3], cu, cv, atoms, 0.05, 0.5))
+        cu = jnp.zeros(K)
+        prev = np.inf
+        for _ in range(8):
+            cu, cv, _ = ws(*args, cu)
+            assert f(cu, cv) <= prev * (1 + 1e-12)
+            prev = f(cu, cv)
+        Au, Av, b = _linear(R, Bu, np.asarray(S)), _linear(R, Bv, np.asarray(S)), (
+            X @ np.asarray(S)).reshape(-1)
+        viol = float(lasso_kkt_violation(jnp.asarray(Au), jnp.asarray(b - Av @ np.asarray(cv)),
+                                         cu, 0.05))
+        assert viol < 1e-8
+        ref, _, _ = full(*args, jnp.zeros(K))
+        np.testing.assert_allclose(np.asarray(cu), np.asarray(ref), atol=1e-7)
+        assert 0 < int(np.sum(np.asarray(cu) != 0)) <= 2 * P
+
+
 def test_outer_objective_never_increases(step_fns):
     _, outer = step_fns
     rng = np.random.default_rng(1)

@@ -56,6 +56,8 @@ class Config(NamedTuple):
     inner_tol: float = 1e-6
     rotation: str = "exact"
     n_newton: int = 8
+    # atoms in the lasso's working set (see _working_set_lasso); None: 2P + 8; 0: FISTA on all K
+    working_set: int | None = None
 
 
 class State(NamedTuple):
@@ -158,13 +160,52 @@ def _metric(Gv_t, beta, Gv):
     return jax.lax.cond(fast_ok, fast, exact, Gv_t)
 
 
+def working_set_size(config: Config, num_joints: int) -> int:
+    """Atoms in the lasso working set: ``config.working_set``, or ``2P + 8`` when ``None``.
+
+    ``2P`` because a lasso solution has at most ``rank A = 2P`` nonzeros; the 8 spare slots let
+    atoms enter even when the support is full. 0 selects FISTA on all atoms.
+    """
+    return 2 * num_joints + 8 if config.working_set is None else int(config.working_set)
+
+
+def _working_set_lasso(b, R, S, atoms: Atoms, alpha, metric, grad, c0, config: Config):
+    """The reduced lasso solved on a working set of ``m`` atoms (:func:`working_set_size`).
+
+    The set is the support of the warm start ``c0`` ``(K,)`` topped up with the zero atoms of
+    largest gradient magnitude (the likeliest to enter). On it the problem is
+    ``min 1/2 x^T H x - g^T x + alpha ||x||_1`` with the ``(m, m)`` Gram ``H = A_W^T M A_W``,
+    formed once, so each FISTA iteration costs ``m^2`` instead of two ``(K, 3P)`` products. The
+    support rarely moves between outer iterations, and an atom left out is picked up by the
+    next outer iteration's gradient, so at convergence the codes satisfy the full lasso's
+    optimality conditions (benchmarks/throughput.py checks them). If ``c0`` has more than ``m``
+    nonzeros (not a lasso solution: those have at most ``2P``), the smallest are dropped.
+
+    Returns:
+      ``(c (K,), fista_iterations ())``.
+    """
+    K, P = atoms.Bu.shape[0], atoms.num_joints
+    m = min(working_set_size(config, P), K)
+    g = grad(c0)
+    big = jnp.asarray(jnp.finfo(c0.dtype).max / 4, c0.dtype)
+    _, idx = jax.lax.top_k(jnp.where(c0 != 0, big, jnp.abs(g)), m)
+    Aw = jax.vmap(lambda y: _apply_S(_rmul(R, y.reshape(3, P)), S).reshape(-1))(atoms.Bu[idx])
+    MA = jax.vmap(metric)(Aw)                       # (m, 2P); rows M a_k
+    H = MA @ Aw.T
+    hw = MA @ b
+    res = fista(lambda x: H @ x - hw, c0[idx], alpha, lambda_max_bound(H),
+                max_iter=config.inner_max_iter, tol=config.inner_tol)
+    return jnp.zeros_like(c0).at[idx].set(res.x), res.iterations
+
+
 def coefficient_step(X, S, R, atoms: Atoms, alpha, beta, cu0, config: Config):
     """Exact joint minimiser over ``(cu, cv)`` for a fixed camera.
 
     Eliminates ``cv`` in closed form (a ``2P x 2P`` inverse) and runs FISTA on the reduced lasso
-    in ``cu`` with the metric ``M`` (docs/ALGORITHM.md). ``L`` is a guaranteed upper bound on
-    ``lambda_max(A_u^T M A_u)`` (:func:`~sdm_jax.solvers.dense.lambda_max_bound`), typically 1 %
-    above it.
+    in ``cu`` with the metric ``M`` (docs/ALGORITHM.md): on a working set of atoms
+    (:func:`_working_set_lasso`, the default) or on all ``K``. FISTA's step is ``1 / L`` with
+    ``L`` a guaranteed upper bound on the largest eigenvalue of the lasso Hessian
+    (:func:`~sdm_jax.solvers.dense.lambda_max_bound`), typically 1 % above it.
 
     Args:
       X: ``(2, P)``; S: ``(P, P)`` residual operator, or ``None`` for unit weights (the
@@ -175,26 +216,29 @@ def coefficient_step(X, S, R, atoms: Atoms, alpha, beta, cu0, config: Config):
     """
     P = atoms.num_joints
     b = _apply_S(X, S).reshape(-1)
-    Gu_t = projected_gram(atoms.Gu, R, S)
     Au = lambda c: _apply_S(_rmul(R, (c @ atoms.Bu).reshape(3, P)), S).reshape(-1)   # (K,)->(2P,)
     AuT = lambda r: atoms.Bu @ _rmul(R.T, _apply_St(r.reshape(2, P), S)).reshape(-1)  # (2P,)->(K,)
     if atoms.Bv.shape[0] > 0:
         M, Ainv = _metric(projected_gram(atoms.Gv, R, S), beta, atoms.Gv)
-        L = lambda_max_bound(M @ Gu_t)
         metric = lambda r: _matvec(M, r)
     else:
-        L = lambda_max_bound(Gu_t)
+        M = None
         metric = lambda r: r
     h = AuT(metric(b))  # the constant part of the gradient, once per outer step
-    res = fista(lambda c: AuT(metric(Au(c))) - h, cu0, alpha, L,
-                max_iter=config.inner_max_iter, tol=config.inner_tol)
-    cu = res.x
+    grad = lambda c: AuT(metric(Au(c))) - h
+    if working_set_size(config, P) > 0:
+        cu, iters = _working_set_lasso(b, R, S, atoms, alpha, metric, grad, cu0, config)
+    else:
+        Gu_t = projected_gram(atoms.Gu, R, S)
+        L = lambda_max_bound(Gu_t if M is None else M @ Gu_t)
+        res = fista(grad, cu0, alpha, L, max_iter=config.inner_max_iter, tol=config.inner_tol)
+        cu, iters = res.x, res.iterations
     if atoms.Bv.shape[0] > 0:
         r = _matvec(Ainv, b - Au(cu))
         cv = atoms.Bv @ _rmul(R.T, _apply_St(r.reshape(2, P), S)).reshape(-1)
     else:
         cv = jnp.zeros((0,), X.dtype)
-    return cu, cv, res.iterations
+    return cu, cv, iters
 
 
 def shape(atoms: Atoms, cu, cv):
