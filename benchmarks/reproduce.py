@@ -55,7 +55,14 @@ SETTINGS = {
     "h36m": {"alpha": 0.4, "beta": 20.0, "K": 258, "train_file": "h36m/positions_3d_10hz.npz",
              "train_every": 1, "sens_beta": 18.0, "sens_alpha": 0.15,
              "test": {"stride": 1, "max_frames": 100, "views": None},
-             "val_subjects": ["S8"]},
+             "val_subjects": ["S8"],
+             # gamma 0.1 (not the paper's 0.01) and Adam peak 3e-3: with unit-RMS poses and
+             # unit-norm atoms, gamma 0.01 gives ~32-100 active atoms per pose and a 2 mm 3D fit,
+             # a model so expressive that the 2D lifting is ambiguous; gamma 0.1 gives ~4 (SDM)
+             # and lifts better on S8 validation and S9 (benchmarks/results/h36m_gap.md).
+             "learn": {"gamma": 0.1, "learning_rate": 3e-3},
+             "tune_grid": {"alpha": (0.03, 0.1), "beta": (1.0, 3.0, 10.0),
+                           "sr_alpha": (0.03, 0.1, 0.3), "convex_lam": (0.03, 0.1, 0.3)}},
     "humaneva": {"alpha": 0.1, "beta": 10.0, "K": 168,
                  "train_file": "humaneva/data_3d_humaneva15.npz", "train_every": 1,
                  "sens_beta": 10.0, "sens_alpha": 0.1,
@@ -316,7 +323,9 @@ def run_protocol(protocol, args) -> dict:
         raise ValueError("the HumanEva files are pickled dicts; run with --allow-pickle (the "
                          "default of this script, for the trusted ../shared files)")
     K = args.K or s["K"]
-    learn = dict(LEARN, steps=args.steps or LEARN["steps"])
+    learn = dict(LEARN, **s.get("learn", {}))
+    learn["steps"] = args.steps or learn["steps"]
+    grid = s.get("tune_grid", TUNE_GRID)
 
     t = time.perf_counter()
     D, info, skeleton, desc = training_set(protocol, args.data_root, s["train_every"],
@@ -349,8 +358,8 @@ def run_protocol(protocol, args) -> dict:
     _log(f"{protocol}: test {test.num_frames} frames, validation {val.num_frames}")
 
     t = time.perf_counter()
-    tuned, tune_points = tune(val, dics, TUNE_GRID if not args.quick else
-                              {k: v[1:2] for k, v in TUNE_GRID.items()}, _log)
+    tuned, tune_points = tune(val, dics, grid if not args.quick else
+                              {k: v[1:2] for k, v in grid.items()}, _log)
     timings["tuning_s"] = time.perf_counter() - t
     _log(f"{protocol}: tuned {tuned} ({timings['tuning_s']:.0f} s)")
 
@@ -424,8 +433,9 @@ def run_protocol(protocol, args) -> dict:
         "paper": PAPER[protocol],
         "paper_hyperparameters": {"alpha": s["alpha"], "beta": s["beta"], "K": s["K"],
                                   "gamma": LEARN["gamma"], "eta": LEARN["eta"]},
+        "learning": learn,
         "tuned_hyperparameters": tuned,
-        "tuning": {"grid": TUNE_GRID, "validation": val.settings, "points": tune_points,
+        "tuning": {"grid": grid, "validation": val.settings, "points": tune_points,
                    "rule": "SDM: min over the grid of identity + multistart(4 starts) PA-MPJPE; "
                            "SR alpha and convex lambda: min PA-MPJPE"},
         "test_set": test.settings,
@@ -446,6 +456,16 @@ def run_protocol(protocol, args) -> dict:
     out["diagnostics"].pop("ms_objective_vs_identity")
     fig5 = (per_frame[("tuned", "Ours multistart")], test)
     return out, fig5
+
+
+def _learning_line(res) -> str:
+    """Markdown line with the dictionary-learning settings (older JSON files lack them)."""
+    ln = res.get("learning")
+    if not ln:
+        return ""
+    return (f"Dictionary learning: gamma = {ln['gamma']:g} (paper "
+            f"{res['paper_hyperparameters']['gamma']:g}), eta = {ln['eta']:g}, {ln['steps']} Adam "
+            f"steps of {ln['batch_size']} poses, peak step {ln['learning_rate']:g}.  ")
 
 
 def machine_info() -> dict:
@@ -493,6 +513,7 @@ def markdown(res: dict) -> str:
              f"(subsampling {json.dumps(res['subsampling']['test'])}; "
              f"{res['test_set'].get('sequences')} sequences).  ",
              f"Training: {res['training_set']}.  ",
+             _learning_line(res),
              f"Paper: {res['paper']['note']}.", "",
              "Hyperparameters: paper alpha = {alpha}, beta = {beta} (SR alpha and convex lambda = "
              "alpha); tuned on {n} validation frames: alpha = {ta}, beta = {tb}, SR alpha = {sa}, "
