@@ -93,31 +93,65 @@ def _dictionary():
     return Dictionary.load(CACHE / "h36m17_sdm258.npz", dtype="float32")
 
 
-def _kw():
+def _kw(working_set=None):
+    """lift's settings; ``working_set=None`` is lift's default lasso (2P + 8 atoms), 0 is FISTA
+    on all K atoms, the algorithm the NumPy baselines implement."""
     return dict(alpha=ALPHA, beta=BETA, tol=TOL, max_iter=MAX_ITER, inner_max_iter=INNER,
-                dtype="float32")
+                dtype="float32", working_set=working_set)
+
+
+def _kkt(x, res, n=256):
+    """Largest full-lasso optimality violation of the final codes over ``n`` frames, relative to
+    alpha (``|g_k| <= alpha`` off the support, ``g_k = alpha sign(c_k)`` on it)."""
+    import jax
+    import jax.numpy as jnp
+
+    from sdm_jax.solvers import alternating as alt
+    from sdm_jax.solvers.sparse import lasso_kkt_violation
+    d = _dictionary()
+    Xn, _, _ = _normalised(x[:n])
+    P = Xn.shape[2]
+    atoms = alt.Atoms.build(jnp.asarray(d.Bu), jnp.asarray(d.Bv))
+    C = jnp.eye(P) - 1.0 / P
+
+    def one(X, R, cu):
+        T = jnp.kron(R, C)                                  # vec(R Y C) = T vec(Y), row-major
+        Au, Av = T @ atoms.Bu.T, T @ atoms.Bv.T
+        M = BETA * jnp.linalg.inv(Av @ Av.T + BETA * jnp.eye(2 * P))
+        return lasso_kkt_violation(Au, (X @ C).reshape(-1), cu, ALPHA, M) / ALPHA
+
+    v = jax.jit(jax.vmap(one))(jnp.asarray(Xn, jnp.float32), jnp.asarray(res.rotation[:n]),
+                               jnp.asarray(res.coef_sparse[:n]))
+    return float(jnp.max(v)), float(jnp.median(v))
 
 
 # -- cases (each runs in its own process) ---------------------------------------------------
-def case_jax(n, repeats, batch_size, block):
+def case_jax(n, repeats, batch_size, block, working_set=None, workers=1):
+    """``lift`` (``workers > 1``: ``lift_parallel``, one process per core). The first call
+    includes compilation; ``fps`` is from the repeats after it."""
     from sdm_jax import lift
+    from sdm_jax._scheduler import lift_parallel
     d = _dictionary()
     x, gt = frames(n)
     times = []
     res = None
-    t0 = time.perf_counter()
     for _ in range(repeats + 1):
         t = time.perf_counter()
-        res = lift(x, d, batch_size=batch_size, block=block, **_kw())
+        if workers > 1:
+            res = lift_parallel(x, d, n_workers=workers, batch_size=batch_size, block=block,
+                                **_kw(working_set))
+        else:
+            res = lift(x, d, batch_size=batch_size, block=block, **_kw(working_set))
         times.append(time.perf_counter() - t)
-    cold, warm = times[0], float(np.median(times[1:]))
-    del t0
-    return dict(frames=n, fps=n / warm, seconds=warm, seconds_all=times,
-                compile_s=max(cold - warm, 0.0), peak_rss_mb=_maxrss_mb(),
-                iterations_mean=float(res.iterations.mean()),
+    cold, warm = times[0], float(np.median(times[1:])) if repeats else times[0]
+    kkt_max, kkt_median = _kkt(x, res)
+    return dict(frames=n, working_set=working_set, workers=workers, fps=n / warm, seconds=warm,
+                seconds_all=times, compile_s=max(cold - warm, 0.0) if repeats else None,
+                peak_rss_mb=_maxrss_mb(), iterations_mean=float(res.iterations.mean()),
                 iterations_max=int(res.iterations.max()),
                 converged=float(res.converged.mean()),
-                objective_mean=float(res.objective.mean()), pa_mpjpe_mm=_pa_mm(res.pose3d, gt))
+                objective_mean=float(res.objective.mean()), pa_mpjpe_mm=_pa_mm(res.pose3d, gt),
+                kkt_max_rel=kkt_max, kkt_median_rel=kkt_median)
 
 
 def case_stream(n, chunk, batch_size, block):
@@ -211,7 +245,7 @@ def case_waste(n, batch_size, block):
                 scheduler_s=t_sched, naive_s=t_naive)
 
 
-def case_flops(n):
+def case_flops(n, working_set=None):
     """Mean inner (FISTA) iterations per outer iteration and per frame, from an instrumented
     copy of ``outer_step``, and the matmul FLOPs per frame they imply."""
     import jax
@@ -223,7 +257,8 @@ def case_flops(n):
     x, _ = frames(n)
     Xn, _, _ = _normalised(x)
     atoms = alt.Atoms.build(jnp.asarray(d.Bu), jnp.asarray(d.Bv))
-    cfg = alt.Config(max_iter=MAX_ITER, tol=TOL, inner_max_iter=INNER, inner_tol=1e-6)
+    cfg = alt.Config(max_iter=MAX_ITER, tol=TOL, inner_max_iter=INNER, inner_tol=1e-6,
+                     working_set=working_set)
 
     def solve(X):
         def body(c):
@@ -242,16 +277,28 @@ def case_flops(n):
     outer, inner = np.asarray(st.iterations, float), np.asarray(inner, float)
     K, Kv, P = 258, 258, 17
     m, n3 = 2 * P, 3 * P
-    per_fista = 2 * (2 * K * n3) + 2 * m * m + 2 * 2 * 2 * 3 * P
-    per_outer = (2 * (2 * 4 * 9 * P * P)          # two projected Grams
-                 + 2 * m ** 3 + 2 * m ** 3         # Gauss-Jordan inverse, M @ Gu_t
-                 + 2 * (2 * m ** 3)                # two squarings in the lambda_max bound
-                 + 2 * (2 * K * n3)                # h = Au^T M b, and the final Au cu
-                 + 2 * Kv * n3 + 2 * m * m         # cv
-                 + 2 * (2 * (K + Kv) * n3)         # Y for the rotation and the objective
-                 + 3 * 8 * 600)                    # rotation: 3 starts x 8 Newton steps
+    w = alt.working_set_size(cfg, P)
+    common = (2 * 4 * 9 * P * P                   # projected Gram of Bv
+              + 2 * m ** 3                         # Gauss-Jordan inverse (metric)
+              + 2 * (2 * K * n3) + 2 * m * m       # h = Au^T M b
+              + 2 * (K * n3) + 2 * m * m           # the final Au cu and the ridge solve
+              + 2 * Kv * n3                        # cv
+              + 2 * (2 * (K + Kv) * n3)            # Y for the rotation and the objective
+              + 3 * 8 * 600)                       # rotation: 3 starts x 8 Newton steps
+    if w > 0:      # working set: one full gradient, the (w, w) Gram, FISTA on it
+        per_fista = 2 * w * w + 8 * w
+        per_outer = (common + 2 * (2 * K * n3) + 2 * m * m  # gradient at the warm start
+                     + 2 * w * 6 * P                 # project the gathered atoms
+                     + 2 * w * m * m + 2 * w * w * m  # M A_W^T and the Gram
+                     + 2 * w ** 3)                   # one squaring in the lambda_max bound
+    else:          # FISTA on all K atoms: two (K x 3P) products per iteration
+        per_fista = 2 * (2 * K * n3) + 2 * m * m + 2 * 2 * 2 * 3 * P
+        per_outer = (common + 2 * 4 * 9 * P * P     # projected Gram of Bu
+                     + 2 * m ** 3                    # M @ Gu_t
+                     + 2 * (2 * m ** 3))             # two squarings in the lambda_max bound
     flops = outer * per_outer + inner * per_fista
-    return dict(frames=n, outer_mean=float(outer.mean()), inner_per_frame_mean=float(inner.mean()),
+    return dict(frames=n, working_set=w, outer_mean=float(outer.mean()),
+                inner_per_frame_mean=float(inner.mean()),
                 inner_per_outer=float(inner.sum() / outer.sum()), flops_per_fista_iter=per_fista,
                 flops_per_outer_fixed=per_outer, flops_per_frame=float(flops.mean()))
 
@@ -304,6 +351,8 @@ def main(argv=None):
     ap.add_argument("--waste-frames", type=int, default=1000)
     ap.add_argument("--flops-frames", type=int, default=256)
     ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--workers", type=int, default=2,
+                    help="also run the largest size with lift_parallel on this many processes")
     ap.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "throughput.json"))
     a = ap.parse_args(argv)
     if a.case:
@@ -321,6 +370,12 @@ def main(argv=None):
     res["peak"] = _sub("peak")
     res["jax"] = {str(n): _sub("jax", n=n, repeats=a.repeats if n <= 1000 else 1, batch_size=bs,
                                block=blk) for n in a.sizes}
+    # the same algorithm as the NumPy baselines: FISTA on all K atoms
+    res["jax_full_fista"] = {str(n): _sub("jax", n=n, repeats=a.repeats, batch_size=bs, block=blk,
+                                          working_set=0) for n in a.sizes[:1]}
+    if a.workers > 1:
+        res["jax_parallel"] = {str(n): _sub("jax", n=n, repeats=1, batch_size=bs, block=blk,
+                                            workers=a.workers) for n in a.sizes[-1:]}
     n_stream = 100_000 if a.with_100k else a.stream_frames
     if n_stream:
         res["stream"] = _sub("stream", n=n_stream, chunk=a.chunk, batch_size=bs, block=blk)
@@ -328,6 +383,7 @@ def main(argv=None):
     res["numpy_frame"] = _sub("numpy_frame", n=a.numpy_frame_frames)
     res["waste"] = _sub("waste", n=a.waste_frames, batch_size=bs, block=blk)
     res["flops"] = _sub("flops", n=a.flops_frames)
+    res["flops_full_fista"] = _sub("flops", n=a.flops_frames, working_set=0)
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(res, indent=1))
     print("wrote", a.out)

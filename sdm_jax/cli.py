@@ -72,9 +72,30 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _compilation_cache():
+    """Keep XLA programs between runs (``$SDM_JAX_CACHE``, default ``~/.cache/sdm_jax/xla``;
+    ``SDM_JAX_CACHE=off`` disables it). A command compiles several programs of about 8 s each;
+    measured here, ``sdm demo --frames 40`` took 28.3 s cold and 11.6 s with the cache. Left
+    alone when the caller has already configured JAX's own cache."""
+    import os
+
+    import jax
+
+    where = os.environ.get("SDM_JAX_CACHE", os.path.join(
+        os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache")), "sdm_jax", "xla"))
+    if where.lower() in ("off", "0", "none", "") or jax.config.jax_compilation_cache_dir:
+        return
+    try:
+        os.makedirs(where, exist_ok=True)
+    except OSError:
+        return  # read-only home: run without the cache
+    jax.config.update("jax_compilation_cache_dir", where)
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    _compilation_cache()
     try:
         return int(args.func(args) or 0)
     except (ValueError, FileNotFoundError) as exc:

@@ -193,7 +193,8 @@ def _working_set_lasso(b, R, S, atoms: Atoms, alpha, metric, grad, c0, config: C
     MA = jax.vmap(metric)(Aw)                       # (m, 2P); rows M a_k
     H = MA @ Aw.T
     hw = MA @ b
-    res = fista(lambda x: H @ x - hw, c0[idx], alpha, lambda_max_bound(H),
+    # power 2: one m x m squaring; at most m^(1/4) loose, and iterations are cheap here
+    res = fista(lambda x: H @ x - hw, c0[idx], alpha, lambda_max_bound(H, power=2),
                 max_iter=config.inner_max_iter, tol=config.inner_tol)
     return jnp.zeros_like(c0).at[idx].set(res.x), res.iterations
 
