@@ -10,11 +10,14 @@ Dictionary: learned with ``sdm_jax.learn.learn_dictionary`` on S1 training poses
 300 steps), cached under /tmp/sdm_throughput (Human3.6M-derived: never committed).
 
 Each timed case runs in a fresh subprocess, so its peak RSS (``ru_maxrss``) and compile time are
-its own. The NumPy baselines (benchmarks/reference_numpy.py) run the same algorithm at the same
-outer stopping rule (tol 1e-6, max 1000 outer iterations, the same 50-iteration FISTA budget):
+its own. The NumPy baselines (benchmarks/reference_numpy.py) run Algorithm 1 at the same outer
+stopping rule (tol 1e-6, max 1000 outer iterations, the same 50-iteration FISTA budget):
 ``solve_batch`` vectorised over frames (float32) and ``solve_frame`` one frame at a time
-(float64, its exact coefficient step, the same three rotation starts). The CPU is shared with
-other users, so every number is a median of repeats where affordable and is noisy.
+(float64, its exact coefficient step, the same three rotation starts). Their lasso is FISTA on
+all K atoms, which ``lift(working_set=0)`` also runs (the ``jax_full_fista`` case); ``lift``'s
+default working-set lasso reaches the same objectives (each case reports the objective,
+PA-MPJPE and the final lasso optimality violation). The CPU may be shared with other users: pin
+the run to a core (``taskset -c 0``) for stable numbers.
 """
 
 from __future__ import annotations
@@ -135,6 +138,13 @@ def case_jax(n, repeats, batch_size, block, working_set=None, workers=1):
     x, gt = frames(n)
     times = []
     res = None
+    if workers > 1:
+        # fresh worker processes compile again on every call unless they share a persistent
+        # cache: with one, the first call compiles and fills it and the repeats measure solving
+        import tempfile
+
+        import jax
+        jax.config.update("jax_compilation_cache_dir", tempfile.mkdtemp(prefix="sdm_tp_xla_"))
     for _ in range(repeats + 1):
         t = time.perf_counter()
         if workers > 1:
@@ -143,7 +153,8 @@ def case_jax(n, repeats, batch_size, block, working_set=None, workers=1):
         else:
             res = lift(x, d, batch_size=batch_size, block=block, **_kw(working_set))
         times.append(time.perf_counter() - t)
-    cold, warm = times[0], float(np.median(times[1:])) if repeats else times[0]
+    cold = times[0]
+    warm = float(np.median(times[1:])) if repeats else times[0]
     kkt_max, kkt_median = _kkt(x, res)
     return dict(frames=n, working_set=working_set, workers=workers, fps=n / warm, seconds=warm,
                 seconds_all=times, compile_s=max(cold - warm, 0.0) if repeats else None,

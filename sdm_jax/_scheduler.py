@@ -42,7 +42,8 @@ def _bucket(n, batch_size):
     """Batch sizes come from a small set (powers of 4 times 16) so few programs get compiled.
 
     The smallest, 16, serves the tail of slow frames once the queue is drained (a smallest
-    bucket of 64 instead: 69.8 vs 78.9 frames/s on 1,000 Human3.6M frames, one core).
+    bucket of 64 instead: 69.8 vs 78.9 frames/s on 1,000 Human3.6M frames, one core); see
+    :func:`schedule` for when it is used.
     """
     b = 16
     while b < n and b < batch_size:
@@ -74,6 +75,8 @@ def schedule(Xn, w, atoms, alpha, beta, config, dtype, batch_size, block, progre
     out = None
     pending = 0
     B = _bucket(F, batch_size)
+    # shrinking a batch of 64 to 16 would compile one more program (about 8 s) to save less
+    floor = 16 if B >= 256 else B
     slot_frame = np.full(B, -1)
     Xs = np.zeros((B,) + Xn.shape[1:], dtype)
     ws = np.ones((B, Xn.shape[2]), dtype)
@@ -129,7 +132,7 @@ def schedule(Xn, w, atoms, alpha, beta, config, dtype, batch_size, block, progre
             break
         # shrink the batch once the queue is drained
         if pending == F:
-            nb = _bucket(n_live, batch_size)
+            nb = max(_bucket(n_live, batch_size), floor)
             if nb < B:
                 live = np.flatnonzero(slot_frame >= 0)
                 keep = np.concatenate([live, np.flatnonzero(slot_frame < 0)[: nb - live.size]])
@@ -192,9 +195,11 @@ _SINGLE_CORE_FLAGS = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_th
 
 
 def _worker(args):
-    x2d, dict_path, kwargs = args
+    x2d, dict_path, kwargs, cache_dir = args
     if str(kwargs.get("dtype")) == "float64":
         jax.config.update("jax_enable_x64", True)  # this worker's own process
+    if cache_dir:  # the parent's persistent compilation cache: workers then skip compiling
+        jax.config.update("jax_compilation_cache_dir", cache_dir)
     from sdm_jax.dictionary import Dictionary
     from sdm_jax.lift import lift
 
@@ -212,6 +217,10 @@ def lift_parallel(x2d, dictionary, *, n_workers: int | None = None, weights=None
     benchmarks/results/throughput.md for what was measured. Each frame's iterates do not depend
     on the other frames, so the result equals one process's up to float rounding of batched
     products (the tests check it).
+
+    Each worker compiles its own programs (tens of seconds) unless JAX's persistent compilation
+    cache is configured in this process (``jax_compilation_cache_dir``; the ``sdm`` CLI sets
+    one), which the workers then share.
 
     Returns:
       one :class:`~sdm_jax.lift.LiftResult` for all frames, in input order.
@@ -239,7 +248,7 @@ def lift_parallel(x2d, dictionary, *, n_workers: int | None = None, weights=None
             kw = dict(lift_kwargs)
             if wts is not None:
                 kw["weights"] = wts[p] if wts.ndim == 2 else wts
-            jobs.append((x[p], str(path), kw))
+            jobs.append((x[p], str(path), kw, jax.config.jax_compilation_cache_dir))
         old = os.environ.get("XLA_FLAGS")
         # children read XLA_FLAGS when they import jax; spawn gives each a fresh interpreter
         os.environ["XLA_FLAGS"] = ((old + " ") if old else "") + _SINGLE_CORE_FLAGS

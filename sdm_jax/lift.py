@@ -211,7 +211,7 @@ def _lift_baseline(method, Xn, w, d, alpha, scale, centre, dtype, batch_size, ma
 def lift(x2d, dictionary: Dictionary, *, alpha: float = 0.1, beta: float = 10.0,
          method: str = "sdm", init: str = "identity", weights=None, max_iter: int = 1000,
          tol: float = 1e-6, inner_max_iter: int = 50, inner_tol: float = 1e-6,
-         rotation: str = "exact", normalize: bool = True, dtype=None, batch_size: int = 4096,
+         rotation: str = "exact", normalize: bool = True, dtype=None, batch_size: int | None = None,
          block: int = 10, n_starts: int = 8, n_bases: int = 10, working_set: int | None = None,
          progress: bool = False) -> LiftResult:
     """Lift 2D joints to 3D with the SDM (or the SR baseline).
@@ -239,7 +239,9 @@ def lift(x2d, dictionary: Dictionary, *, alpha: float = 0.1, beta: float = 10.0,
       normalize: centre and scale each frame (undone on output). With ``False`` the objective
         is solved on ``x2d`` exactly as given.
       dtype: float32 (default) or float64 (needs ``jax_enable_x64``).
-      batch_size: frames solved at once; block: outer iterations between scheduler checks.
+      batch_size: frames solved at once (default: 256 on CPU, where smaller batches let the
+        scheduler refill slots sooner (1,000 Human3.6M frames: 195 frames/s at 256 vs 147 at
+        1024), and 4096 on accelerators); block: outer iterations between scheduler checks.
       n_starts: cameras tried by ``init="multistart"``; n_bases: atoms chosen by ``"pmp"``.
       progress: show a progress bar.
     Returns:
@@ -249,6 +251,8 @@ def lift(x2d, dictionary: Dictionary, *, alpha: float = 0.1, beta: float = 10.0,
     alpha = nonneg_scalar(alpha, "alpha")
     beta = nonneg_scalar(beta, "beta")
     positive_int(max_iter, "max_iter")
+    if batch_size is None:
+        batch_size = 256 if jax.default_backend() == "cpu" else 4096
     positive_int(batch_size, "batch_size")
     positive_int(block, "block")
     if method not in METHODS:

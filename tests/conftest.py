@@ -12,6 +12,10 @@ from pathlib import Path
 
 import pytest
 
+# the CLI's persistent XLA cache would otherwise write to ~/.cache during the tests
+# (tests/test_cli.py checks it in a temporary folder)
+os.environ.setdefault("SDM_JAX_CACHE", "off")
+
 
 def find_shared() -> Path | None:
     """Return the shared folder if it exists (``$SDM_SHARED`` first, then ``../shared``)."""

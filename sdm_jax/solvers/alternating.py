@@ -174,7 +174,7 @@ def _working_set_lasso(b, R, S, atoms: Atoms, alpha, metric, grad, c0, config: C
 
     The set is the support of the warm start ``c0`` ``(K,)`` topped up with the zero atoms of
     largest gradient magnitude (the likeliest to enter). On it the problem is
-    ``min 1/2 x^T H x - g^T x + alpha ||x||_1`` with the ``(m, m)`` Gram ``H = A_W^T M A_W``,
+    ``min 1/2 x^T H x - h_W^T x + alpha ||x||_1`` with the ``(m, m)`` Gram ``H = A_W^T M A_W``,
     formed once, so each FISTA iteration costs ``m^2`` instead of two ``(K, 3P)`` products. The
     support rarely moves between outer iterations, and an atom left out is picked up by the
     next outer iteration's gradient, so at convergence the codes satisfy the full lasso's
@@ -206,7 +206,7 @@ def coefficient_step(X, S, R, atoms: Atoms, alpha, beta, cu0, config: Config):
     in ``cu`` with the metric ``M`` (docs/ALGORITHM.md): on a working set of atoms
     (:func:`_working_set_lasso`, the default) or on all ``K``. FISTA's step is ``1 / L`` with
     ``L`` a guaranteed upper bound on the largest eigenvalue of the lasso Hessian
-    (:func:`~sdm_jax.solvers.dense.lambda_max_bound`), typically 1 % above it.
+    (:func:`~sdm_jax.solvers.dense.lambda_max_bound`), a few percent above it.
 
     Args:
       X: ``(2, P)``; S: ``(P, P)`` residual operator, or ``None`` for unit weights (the

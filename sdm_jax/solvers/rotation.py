@@ -92,13 +92,13 @@ def rotation_ls(C, N):
 
 
 def _mm(a, b):
-    """Tiny matrix product as a broadcast-and-sum: ``(m, k, *b), (k, n, *b) -> (m, n, *b)``.
+    """Tiny matrix product, unrolled entry by entry: ``(m, k, *b), (k, n, *b) -> (m, n, *b)``.
 
     Under ``vmap`` a ``jnp.matmul`` of 3x3 operands becomes a batched dot that XLA CPU runs one
-    small matrix at a time; this form is elementwise work that fuses across the batch.
+    small matrix at a time, and a broadcast-and-sum reduces over a short axis in a slow strided
+    loop; the unrolled sums are elementwise work that fuses across the batch.
     """
     m, k, n = a.shape[0], a.shape[1], b.shape[1]
-    # unrolled: a reduction over a leading axis compiles to a slow strided loop on XLA CPU
     return jnp.stack([jnp.stack([sum(a[i, l] * b[l, j] for l in range(k)) for j in range(n)])
                       for i in range(m)])
 
