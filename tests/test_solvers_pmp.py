@@ -65,7 +65,7 @@ def test_planted_pose_recovered(with_mean):
         run = jax.jit(lambda x: pmp(x, B, PARENTS, mean=mu, n_bases=4,
                                     limb_sq_target=limb_sq(Y)))
         r = jax.tree.map(np.asarray, run(X))
-    chosen = set(int(i) for i in r.selected[: r.n_selected])
+    chosen = {int(i) for i in r.selected[: r.n_selected]}
     assert set(np.nonzero(c)[0]) <= chosen
     np.testing.assert_allclose(r.coef, c, atol=1e-6)
     np.testing.assert_allclose(r.scale * r.rotation @ r.Y, s * Q @ Y, atol=1e-6)
