@@ -96,11 +96,12 @@ def _dictionary():
     return Dictionary.load(CACHE / "h36m17_sdm258.npz", dtype="float32")
 
 
-def _kw(working_set=None):
+def _kw(working_set=None, anderson=3):
     """lift's settings; ``working_set=None`` is lift's default lasso (2P + 8 atoms), 0 is FISTA
-    on all K atoms, the algorithm the NumPy baselines implement."""
+    on all K atoms; ``anderson=0`` is plain alternation. ``working_set=0, anderson=0`` is the
+    algorithm the NumPy baselines implement."""
     return dict(alpha=ALPHA, beta=BETA, tol=TOL, max_iter=MAX_ITER, inner_max_iter=INNER,
-                dtype="float32", working_set=working_set)
+                dtype="float32", working_set=working_set, anderson=anderson)
 
 
 def _kkt(x, res, n=256):
@@ -128,8 +129,27 @@ def _kkt(x, res, n=256):
     return float(jnp.max(v)), float(jnp.median(v))
 
 
+def _rotation_gradient(x, res, n=256):
+    """Median and largest Riemannian gradient of the rotation cost at the final camera and
+    codes over ``n`` frames, relative to the cost's scale ``tr(C)``: 0 at an exact rotation step."""
+    import jax
+    import jax.numpy as jnp
+
+    from sdm_jax.solvers.rotation import moments, riemannian_gradient
+    Xn, _, _ = _normalised(x[:n])
+    Y = res.pose3d[:n] / res.scale[:n, None, None]
+
+    def one(X, R, Y):
+        C, N = moments(X, Y, None)
+        return jnp.max(jnp.abs(riemannian_gradient(R, C, N))) / jnp.trace(C)
+
+    g = jax.jit(jax.vmap(one))(jnp.asarray(Xn, jnp.float32), jnp.asarray(res.rotation[:n]),
+                               jnp.asarray(Y, jnp.float32))
+    return float(jnp.max(g)), float(jnp.median(g))
+
+
 # -- cases (each runs in its own process) ---------------------------------------------------
-def case_jax(n, repeats, batch_size, block, working_set=None, workers=1):
+def case_jax(n, repeats, batch_size, block, working_set=None, workers=1, anderson=3):
     """``lift`` (``workers > 1``: ``lift_parallel``, one process per core). The first call
     includes compilation; ``fps`` is from the repeats after it."""
     from sdm_jax import lift
@@ -149,20 +169,23 @@ def case_jax(n, repeats, batch_size, block, working_set=None, workers=1):
         t = time.perf_counter()
         if workers > 1:
             res = lift_parallel(x, d, n_workers=workers, batch_size=batch_size, block=block,
-                                **_kw(working_set))
+                                **_kw(working_set, anderson))
         else:
-            res = lift(x, d, batch_size=batch_size, block=block, **_kw(working_set))
+            res = lift(x, d, batch_size=batch_size, block=block, **_kw(working_set, anderson))
         times.append(time.perf_counter() - t)
     cold = times[0]
     warm = float(np.median(times[1:])) if repeats else times[0]
     kkt_max, kkt_median = _kkt(x, res)
-    return dict(frames=n, working_set=working_set, workers=workers, fps=n / warm, seconds=warm,
+    rot_max, rot_median = _rotation_gradient(x, res)
+    return dict(frames=n, working_set=working_set, anderson=anderson, workers=workers,
+                fps=n / warm, seconds=warm,
                 seconds_all=times, compile_s=max(cold - warm, 0.0) if repeats else None,
                 peak_rss_mb=_maxrss_mb(), iterations_mean=float(res.iterations.mean()),
                 iterations_max=int(res.iterations.max()),
                 converged=float(res.converged.mean()),
                 objective_mean=float(res.objective.mean()), pa_mpjpe_mm=_pa_mm(res.pose3d, gt),
-                kkt_max_rel=kkt_max, kkt_median_rel=kkt_median)
+                kkt_max_rel=kkt_max, kkt_median_rel=kkt_median,
+                rotation_grad_max_rel=rot_max, rotation_grad_median_rel=rot_median)
 
 
 def case_stream(n, chunk, batch_size, block):
@@ -256,35 +279,22 @@ def case_waste(n, batch_size, block):
                 scheduler_s=t_sched, naive_s=t_naive)
 
 
-def case_flops(n, working_set=None):
-    """Mean inner (FISTA) iterations per outer iteration and per frame, from an instrumented
-    copy of ``outer_step``, and the matmul FLOPs per frame they imply."""
+def case_flops(n, working_set=None, anderson=3):
+    """Mean inner (FISTA) iterations per outer iteration and per frame (``State.fista``), and
+    the matmul FLOPs per frame they imply."""
     import jax
     import jax.numpy as jnp
 
     from sdm_jax.solvers import alternating as alt
-    from sdm_jax.solvers.rotation import moments, rotation_step
     d = _dictionary()
     x, _ = frames(n)
     Xn, _, _ = _normalised(x)
     atoms = alt.Atoms.build(jnp.asarray(d.Bu), jnp.asarray(d.Bv))
     cfg = alt.Config(max_iter=MAX_ITER, tol=TOL, inner_max_iter=INNER, inner_tol=1e-6,
-                     working_set=working_set)
-
-    def solve(X):
-        def body(c):
-            s, inner = c
-            cu, cv, it = alt.coefficient_step(X, None, s.R, atoms, ALPHA, BETA, s.cu, cfg)
-            C, N = moments(X, alt.shape(atoms, cu, cv), None)
-            R = rotation_step(C, N, s.R)
-            f = alt.objective(X, None, R, cu, cv, atoms, ALPHA, BETA)
-            conv = jnp.abs(s.objective - f) <= TOL * jnp.maximum(jnp.abs(f), 1e-38)
-            return alt.State(R, cu, cv, f, s.objective, s.iterations + 1, conv), inner + it
-        s0 = alt.init_state(atoms, jnp.float32)
-        return jax.lax.while_loop(lambda c: (~c[0].converged) & (c[0].iterations < MAX_ITER),
-                                  body, (s0, jnp.zeros((), jnp.int32)))
-
-    st, inner = jax.jit(jax.vmap(solve))(jnp.asarray(Xn, jnp.float32))
+                     working_set=working_set, anderson=anderson)
+    st = jax.jit(jax.vmap(lambda X: alt.solve(X, None, atoms, ALPHA, BETA, cfg)))(
+        jnp.asarray(Xn, jnp.float32))
+    inner = st.fista
     outer, inner = np.asarray(st.iterations, float), np.asarray(inner, float)
     K, Kv, P = 258, 258, 17
     m, n3 = 2 * P, 3 * P
@@ -294,8 +304,9 @@ def case_flops(n, working_set=None):
               + 2 * (2 * K * n3) + 2 * m * m       # h = Au^T M b
               + 2 * (K * n3) + 2 * m * m           # the final Au cu and the ridge solve
               + 2 * Kv * n3                        # cv
-              + 2 * (2 * (K + Kv) * n3)            # Y for the rotation and the objective
-              + 3 * 8 * 600)                       # rotation: 3 starts x 8 Newton steps
+              + 2 * ((K + Kv) * n3)                # Y for the rotation and the objective
+              + 3 * cfg.n_newton * 600             # rotation: 3 starts x n_newton Newton steps
+              + (1200 if anderson else 0))         # Anderson: 8 log maps, a 3 x 3 fit
     if w > 0:      # working set: one full gradient, the (w, w) Gram, FISTA on it
         per_fista = 2 * w * w + 8 * w
         per_outer = (common + 2 * (2 * K * n3) + 2 * m * m  # gradient at the warm start
@@ -308,7 +319,7 @@ def case_flops(n, working_set=None):
                      + 2 * m ** 3                    # M @ Gu_t
                      + 2 * (2 * m ** 3))             # two squarings in the lambda_max bound
     flops = outer * per_outer + inner * per_fista
-    return dict(frames=n, working_set=w, outer_mean=float(outer.mean()),
+    return dict(frames=n, working_set=w, anderson=anderson, outer_mean=float(outer.mean()),
                 inner_per_frame_mean=float(inner.mean()),
                 inner_per_outer=float(inner.sum() / outer.sum()), flops_per_fista_iter=per_fista,
                 flops_per_outer_fixed=per_outer, flops_per_frame=float(flops.mean()))
@@ -381,9 +392,12 @@ def main(argv=None):
     res["peak"] = _sub("peak")
     res["jax"] = {str(n): _sub("jax", n=n, repeats=a.repeats if n <= 1000 else 1, batch_size=bs,
                                block=blk) for n in a.sizes}
-    # the same algorithm as the NumPy baselines: FISTA on all K atoms
+    # plain alternation (no Anderson mixing), and the NumPy baselines' algorithm: that and
+    # FISTA on all K atoms
+    res["jax_plain"] = {str(n): _sub("jax", n=n, repeats=a.repeats, batch_size=bs, block=blk,
+                                     anderson=0) for n in a.sizes[:1]}
     res["jax_full_fista"] = {str(n): _sub("jax", n=n, repeats=a.repeats, batch_size=bs, block=blk,
-                                          working_set=0) for n in a.sizes[:1]}
+                                          working_set=0, anderson=0) for n in a.sizes[:1]}
     if a.workers > 1:
         res["jax_parallel"] = {str(n): _sub("jax", n=n, repeats=1, batch_size=bs, block=blk,
                                             workers=a.workers) for n in a.sizes[-1:]}
@@ -394,7 +408,8 @@ def main(argv=None):
     res["numpy_frame"] = _sub("numpy_frame", n=a.numpy_frame_frames)
     res["waste"] = _sub("waste", n=a.waste_frames, batch_size=bs, block=blk)
     res["flops"] = _sub("flops", n=a.flops_frames)
-    res["flops_full_fista"] = _sub("flops", n=a.flops_frames, working_set=0)
+    res["flops_plain"] = _sub("flops", n=a.flops_frames, anderson=0)
+    res["flops_full_fista"] = _sub("flops", n=a.flops_frames, working_set=0, anderson=0)
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(res, indent=1))
     print("wrote", a.out)

@@ -34,8 +34,7 @@ def _block(state, X, w, atoms, alpha, beta, config, n_steps, unit=False):
 
 @partial(jax.jit, static_argnames=("config",))
 def _init(X, atoms, config):
-    del config
-    return jax.vmap(lambda x: alt.init_state(atoms, x.dtype))(X)
+    return jax.vmap(lambda x: alt.init_state(atoms, x.dtype, anderson=config.anderson))(X)
 
 
 def _bucket(n, batch_size):

@@ -40,11 +40,13 @@ def test_batch_equals_frame_by_frame(problem):
 
 
 def test_matches_numpy_reference(problem):
-    """An independent float64 NumPy implementation of Algorithm 1 gives the same answer."""
+    """An independent float64 NumPy implementation of Algorithm 1 gives the same answer
+    (``anderson=0``: the plain alternation the reference implements; the accelerated loop may
+    end in a different local minimum of this non-convex problem)."""
     with jax.enable_x64(True):
         d = _dict(problem)
         res = lift(problem["X"], d, alpha=0.05, beta=0.5, dtype="float64", normalize=False,
-                   **TIGHT)
+                   anderson=0, **TIGHT)
     for f in range(3):
         r = ref.solve_frame(problem["X"][f], problem["Bu"], problem["Bv"], 0.05, 0.5,
                             max_iter=500, tol=1e-12)
@@ -138,7 +140,8 @@ def test_bad_arguments(problem):
                       (dict(weights=np.ones(P - 1)), "weights"),
                       (dict(weights=np.eye(1, P).repeat(6, 0)), "fewer than 3"),
                       (dict(init=np.ones((2, 3))), "orthonormal"),
-                      (dict(rotation="nope"), "rotation")]:
+                      (dict(rotation="nope"), "rotation"), (dict(anderson=-1), "anderson"),
+                      (dict(anderson=1.5), "anderson"), (dict(working_set=-2), "working_set")]:
         with pytest.raises(ValueError, match=match):
             lift(X, d, **kw)
     with pytest.raises(TypeError, match="Dictionary"):

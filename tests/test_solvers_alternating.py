@@ -110,6 +110,60 @@ def test_outer_objective_never_increases(step_fns):
                 prev = f
 
 
+def test_anderson_reaches_a_stationary_point():
+    """The accelerated loop stops where plain alternation would: the codes are a fixed point of
+    the coefficient step at the final camera (the lasso's optimality conditions hold) and the
+    camera is a stationary point of the rotation step for those codes."""
+    from sdm_jax.solvers.rotation import moments, riemannian_gradient
+    rng = np.random.default_rng(11)
+    assert CFG.anderson == 3
+    solve = jax.jit(lambda X, S, atoms: alt.solve(X, S, atoms, 0.1, 1.0, CFG))
+    with jax.enable_x64(True):
+        for trial in range(3):
+            Bu, Bv, X, atoms = _random_frame(rng)
+            w = np.ones(X.shape[1]) if trial == 0 else rng.uniform(0.2, 1.5, X.shape[1])
+            S = residual_operator(jnp.asarray(w))
+            st = solve(jnp.asarray(X), S, atoms)
+            assert bool(st.converged)
+            R = np.asarray(st.R)
+            cu, cv, _ = alt.coefficient_step(jnp.asarray(X), S, st.R, atoms, 0.1, 1.0,
+                                             st.cu, CFG)
+            np.testing.assert_allclose(np.asarray(cu), np.asarray(st.cu), atol=1e-6)
+            Au, Av, b = _linear(R, Bu, np.asarray(S)), _linear(R, Bv, np.asarray(S)), (
+                X @ np.asarray(S)).reshape(-1)
+            viol = float(lasso_kkt_violation(jnp.asarray(Au), jnp.asarray(b - Av @ np.asarray(cv)),
+                                             st.cu, 0.1))
+            assert viol < 1e-6
+            C, N = moments(jnp.asarray(X), alt.shape(atoms, st.cu, st.cv), S)
+            assert float(jnp.max(jnp.abs(riemannian_gradient(st.R, C, N)))) < 1e-6
+
+
+def test_anderson_needs_fewer_outer_iterations(record_property):
+    """On planted problems from the identity start, safeguarded Anderson mixing takes far fewer
+    outer iterations than plain alternation (when written: 4.1x fewer) and mostly ends at the
+    same objective. Both paths are descent methods on a non-convex problem, so either may end
+    in another local minimum (when written: 1 of 12 lower with Anderson, 1 of 12 higher)."""
+    rng = np.random.default_rng(5)
+    plain_cfg = alt.Config(max_iter=2000, tol=1e-8, anderson=0)
+    aa_cfg = plain_cfg._replace(anderson=3)
+    its, objs = {0: [], 3: []}, {0: [], 3: []}
+    with jax.enable_x64(True):
+        problems = [planted(rng) for _ in range(12)]
+        X = jnp.asarray(np.stack([pr["X"] for pr in problems]))
+        atoms = jax.vmap(alt.Atoms.build)(jnp.asarray(np.stack([pr["Bu"] for pr in problems])),
+                                          jnp.asarray(np.stack([pr["Bv"] for pr in problems])))
+        for cfg in (plain_cfg, aa_cfg):
+            st = jax.jit(jax.vmap(lambda x, a, c=cfg: alt.solve(x, None, a, 0.01, 0.05, c)))(
+                X, atoms)
+            its[cfg.anderson] = np.asarray(st.iterations).tolist()
+            objs[cfg.anderson] = np.asarray(st.objective).tolist()
+    assert np.mean(its[3]) < 0.5 * np.mean(its[0]), its
+    f0, f3 = np.asarray(objs[0]), np.asarray(objs[3])
+    higher = int(np.sum(f3 > f0 * (1 + 1e-6)))
+    record_property("anderson_higher_lower", f"{higher}/{int(np.sum(f3 < f0 * (1 - 1e-6)))}")
+    assert higher <= 2, objs
+
+
 def test_planted_problem(record_property):
     """From the planted camera the solver reaches an objective no worse than the planted point.
     From the identity start this non-convex problem often falls into a worse minimum when the

@@ -6,6 +6,12 @@ Pure functions of arrays; batch with ``jax.vmap``. The loop is::
     R        <- exact rotation step for fixed Y      (Newton on SO(3), see rotation.py)
 
 until the relative objective change falls below ``tol``. See docs/ALGORITHM.md.
+
+The outer loop is a fixed-point iteration on the camera alone (the codes are a function of
+``R``), a map of SO(3) with three degrees of freedom. By default it is accelerated with
+safeguarded Anderson mixing on that map (:func:`_anderson_candidate`): a proposed camera is
+kept only if its objective is no worse than what the plain step had already reached, so the
+objective still never increases. ``Config(anderson=0)`` is the paper's plain alternation.
 """
 
 from __future__ import annotations
@@ -15,8 +21,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from sdm_jax.camera import complete_rotation
 from sdm_jax.solvers.dense import RidgeFactor, lambda_max_bound, spd_inverse
-from sdm_jax.solvers.rotation import moments, rotation_step
+from sdm_jax.solvers.rotation import _mm, _t, expm_so3, moments, rotation_step
 from sdm_jax.solvers.sparse import fista
 
 
@@ -55,14 +62,25 @@ class Config(NamedTuple):
     inner_max_iter: int = 50
     inner_tol: float = 1e-6
     rotation: str = "exact"
-    n_newton: int = 8
+    # Newton steps per rotation start: warm-started from the last camera, 4 reach the same
+    # objectives as 8 on Human3.6M at 3/4 of the cost of the step (benchmarks/throughput.py)
+    n_newton: int = 4
     # atoms in the lasso's working set (see _working_set_lasso); None: 2P + 8; 0: FISTA on all K
     working_set: int | None = None
+    # Anderson memory of the outer (camera) iteration; 0: plain alternation (Algorithm 1)
+    anderson: int = 3
 
 
 class State(NamedTuple):
-    """Per-frame solver state. R: (2,3); cu: (K,); cv: (Kv,); objective, prev: (); iterations:
-    () int32; converged: () bool."""
+    """Per-frame solver state.
+
+    R: (2,3) camera after the last rotation step; cu: (K,); cv: (Kv,) codes (optimal for the
+    camera they were computed at); objective, prev: () at ``(R, cu, cv)`` and one accepted step
+    before; iterations: () int32 outer iterations (rejected Anderson proposals included);
+    converged: () bool; fista: () int32 FISTA iterations so far (diagnostics); hist_q, hist_g:
+    (3, 3, m+1) the Anderson history, cameras the codes were computed at and the rotation steps
+    they gave (oldest first, ``m = Config.anderson``); n_hist: () int32 valid history entries.
+    """
 
     R: jax.Array
     cu: jax.Array
@@ -71,16 +89,25 @@ class State(NamedTuple):
     prev: jax.Array
     iterations: jax.Array
     converged: jax.Array
+    fista: jax.Array
+    hist_q: jax.Array
+    hist_g: jax.Array
+    n_hist: jax.Array
 
 
-def init_state(atoms: Atoms, dtype, R0=None, cu0=None, cv0=None) -> State:
-    """Identity start ``R = [I|0]``, ``cu = cv = 0`` unless given (the paper's "Ours")."""
+def init_state(atoms: Atoms, dtype, R0=None, cu0=None, cv0=None, anderson: int = 3) -> State:
+    """Identity start ``R = [I|0]``, ``cu = cv = 0`` unless given (the paper's "Ours").
+
+    ``anderson``: the history length of :class:`Config` (it sets the state's shapes).
+    """
     K, Kv = atoms.Bu.shape[0], atoms.Bv.shape[0]
     R = jnp.eye(2, 3, dtype=dtype) if R0 is None else jnp.asarray(R0, dtype)
     cu = jnp.zeros(K, dtype) if cu0 is None else jnp.asarray(cu0, dtype)
     cv = jnp.zeros(Kv, dtype) if cv0 is None else jnp.asarray(cv0, dtype)
     inf = jnp.asarray(jnp.inf, dtype)
-    return State(R, cu, cv, inf, inf, jnp.zeros((), jnp.int32), jnp.zeros((), bool))
+    zero = jnp.zeros((), jnp.int32)
+    hist = jnp.zeros((3, 3, int(anderson) + 1), dtype)
+    return State(R, cu, cv, inf, inf, zero, jnp.zeros((), bool), zero, hist, hist, zero)
 
 
 def _projector(R, S):
@@ -250,22 +277,96 @@ def shape(atoms: Atoms, cu, cv):
     return y.reshape(3, -1)
 
 
-def objective(X, S, R, cu, cv, atoms: Atoms, alpha, beta):
-    """The SDM objective of docs/ALGORITHM.md for one frame: ``()`` (``S = None``: unit weights)."""
-    r = _apply_S(X - _rmul(R, shape(atoms, cu, cv)), S)
+def objective(X, S, R, cu, cv, atoms: Atoms, alpha, beta, Y=None):
+    """The SDM objective of docs/ALGORITHM.md for one frame: ``()`` (``S = None``: unit weights).
+
+    ``Y``: the shape ``(3, P)`` of ``(cu, cv)`` if the caller has it already.
+    """
+    Y = shape(atoms, cu, cv) if Y is None else Y
+    r = _apply_S(X - _rmul(R, Y), S)
     return 0.5 * jnp.sum(r * r) + alpha * jnp.sum(jnp.abs(cu)) + 0.5 * beta * jnp.sum(cv * cv)
 
 
+def _log_so3(Q):
+    """Rotation vector ``(3, *b)`` of ``Q`` ``(3, 3, *b)`` (inverse of ``expm_so3`` for angles
+    below pi; near pi the result is inaccurate, which only makes a proposal get rejected)."""
+    c = jnp.clip(0.5 * (Q[0, 0] + Q[1, 1] + Q[2, 2] - 1.0), -1.0, 1.0)
+    th = jnp.arccos(c)
+    small = th < 1e-3
+    k = jnp.where(small, 0.5 + th * th / 12.0, th / (2.0 * jnp.sin(jnp.where(small, 1.0, th))))
+    return k * jnp.stack([Q[2, 1] - Q[1, 2], Q[0, 2] - Q[2, 0], Q[1, 0] - Q[0, 1]])
+
+
+_ANDERSON_RIDGE = 1e-6
+
+
+def _anderson_candidate(state: State):
+    """Type-II Anderson proposal ``(3, 3)`` for the camera map ``Q -> rotation_step(codes(Q))``.
+
+    Works in rotation-vector coordinates at the newest history camera ``Q_k``: with ``x_j``,
+    ``g_j`` the coordinates of the history cameras and of their rotation steps and
+    ``f_j = g_j - x_j``, it returns ``exp(g_k - dG gamma) Q_k`` with ``gamma`` the (slightly
+    regularised) least-squares fit of ``f_k`` by the differences ``dF``. With fewer than two
+    history entries it returns the plain step ``g_k`` (the current ``R``). A non-finite result
+    also falls back to the plain step.
+    """
+    m1 = state.hist_q.shape[-1]
+    G = complete_rotation(state.R)
+    if m1 < 2:
+        return G, jnp.zeros((), bool)
+    Qk = state.hist_q[..., -1]
+    xs = _log_so3(_mm(state.hist_q, Qk.T[..., None]))     # (3, m+1)
+    gs = _log_so3(_mm(state.hist_g, Qk.T[..., None]))
+    fs = gs - xs
+    valid = jnp.arange(m1 - 1) >= (m1 - state.n_hist)      # both ends of the difference valid
+    dF = jnp.where(valid, fs[:, 1:] - fs[:, :-1], 0.0)      # (3, m)
+    dG = jnp.where(valid, gs[:, 1:] - gs[:, :-1], 0.0)
+    A = dF.T @ dF
+    A = A + jnp.diag(jnp.where(valid, _ANDERSON_RIDGE * jnp.trace(A) + jnp.finfo(A.dtype).tiny,
+                               1.0))
+    gamma = spd_inverse(A) @ (dF.T @ fs[:, -1])
+    x = gs[:, -1] - dG @ gamma
+    use = (state.n_hist >= 2) & jnp.all(jnp.isfinite(x))
+    Qc = _mm(expm_so3(jnp.where(use, x, 0.0)), Qk)
+    return jnp.where(use, Qc, G), use
+
+
 def outer_step(state: State, X, S, atoms: Atoms, alpha, beta, config: Config) -> State:
-    """One iteration of Algorithm 1 (coefficients, then rotation) with the stopping test."""
-    cu, cv, _ = coefficient_step(X, S, state.R, atoms, alpha, beta, state.cu, config)
+    """One iteration of Algorithm 1 (coefficients, then rotation) with the stopping test.
+
+    With ``config.anderson > 0`` the coefficients are computed at the Anderson proposal instead
+    of the current camera; the step is kept only if it lowers the objective below the current
+    one (``state.objective``, the plain step's progress so far) by more than ``tol``, otherwise
+    the state is left as it was with the history cut to its newest entry, so the next step is a
+    plain one. Only plain steps can pass the stopping test.
+    """
+    Qc, proposed = _anderson_candidate(state) if config.anderson > 0 else (
+        complete_rotation(state.R), jnp.zeros((), bool))
+    cu, cv, fista_its = coefficient_step(X, S, Qc[:2], atoms, alpha, beta, state.cu, config)
     Y = shape(atoms, cu, cv)
     C, N = moments(X, Y, S)
-    R = rotation_step(C, N, state.R, method=config.rotation, n_newton=config.n_newton)
-    f = objective(X, S, R, cu, cv, atoms, alpha, beta)
+    R = rotation_step(C, N, Qc[:2], method=config.rotation, n_newton=config.n_newton)
+    f = objective(X, S, R, cu, cv, atoms, alpha, beta, Y)
+    # A plain step is always kept: it is Algorithm 1 (and it cannot increase the objective). A
+    # proposal must gain more than the stopping tolerance: one that merely ties would pass the
+    # stopping test without saying whether the plain step still makes progress, so stopping is
+    # decided by plain steps only, with the paper's rule.
     tiny = jnp.finfo(f.dtype).tiny
-    conv = jnp.abs(state.objective - f) <= config.tol * jnp.maximum(jnp.abs(f), tiny)
-    return State(R, cu, cv, f, state.objective, state.iterations + 1, conv)
+    small = jnp.abs(state.objective - f) <= config.tol * jnp.maximum(jnp.abs(f), tiny)
+    accept = ~proposed | ((f <= state.objective) & ~small)
+    conv = accept & small
+    new = State(R, cu, cv, f, state.objective, state.iterations + 1, conv,
+                state.fista + fista_its, state.hist_q, state.hist_g, state.n_hist)
+    if config.anderson > 0:
+        hq = jnp.concatenate([state.hist_q[..., 1:], Qc[..., None]], axis=-1)
+        hg = jnp.concatenate([state.hist_g[..., 1:], complete_rotation(R)[..., None]], axis=-1)
+        n = jnp.minimum(state.n_hist + 1, hq.shape[-1])
+        new = new._replace(hist_q=hq, hist_g=hg, n_hist=n)
+        rejected = state._replace(iterations=state.iterations + 1,
+                                  fista=state.fista + fista_its,
+                                  n_hist=jnp.minimum(state.n_hist, 1))
+        new = jax.tree.map(lambda a, b: jnp.where(accept, a, b), new, rejected)
+    return new
 
 
 def _active(state: State, config: Config):
@@ -298,7 +399,7 @@ def solve(X, S, atoms: Atoms, alpha, beta, config: Config | None = None, state: 
     """
     config = Config() if config is None else config
     if state is None:
-        state = init_state(atoms, X.dtype)
+        state = init_state(atoms, X.dtype, anderson=config.anderson)
     return jax.lax.while_loop(
         lambda s: _active(s, config),
         lambda s: outer_step(s, X, S, atoms, alpha, beta, config),
