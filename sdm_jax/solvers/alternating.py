@@ -10,8 +10,8 @@ until the relative objective change falls below ``tol``. See docs/ALGORITHM.md.
 The outer loop is a fixed-point iteration on the camera alone (the codes are a function of
 ``R``), a map of SO(3) with three degrees of freedom. By default it is accelerated with
 safeguarded Anderson mixing on that map (:func:`_anderson_candidate`): a proposed camera is
-kept only if its objective is no worse than what the plain step had already reached, so the
-objective still never increases. ``Config(anderson=0)`` is the paper's plain alternation.
+kept only if it lowers the objective by more than ``tol`` below what the plain steps had
+reached, so the objective still never increases and only plain steps can stop the loop. ``Config(anderson=0)`` is the paper's plain alternation.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ import jax.numpy as jnp
 
 from sdm_jax.camera import complete_rotation
 from sdm_jax.solvers.dense import RidgeFactor, lambda_max_bound, spd_inverse
-from sdm_jax.solvers.rotation import _mm, _t, expm_so3, moments, rotation_step
+from sdm_jax.solvers.rotation import _mm, expm_so3, moments, rotation_step
 from sdm_jax.solvers.sparse import fista
 
 
@@ -62,8 +62,8 @@ class Config(NamedTuple):
     inner_max_iter: int = 50
     inner_tol: float = 1e-6
     rotation: str = "exact"
-    # Newton steps per rotation start: warm-started from the last camera, 4 reach the same
-    # objectives as 8 on Human3.6M at 3/4 of the cost of the step (benchmarks/throughput.py)
+    # Newton steps per rotation start: warm-started from the last camera, 4 reached the same
+    # objectives as 8 on 2,000 Human3.6M frames, 13 % faster overall (README, Throughput)
     n_newton: int = 4
     # atoms in the lasso's working set (see _working_set_lasso); None: 2P + 8; 0: FISTA on all K
     working_set: int | None = None
@@ -297,6 +297,8 @@ def _log_so3(Q):
     return k * jnp.stack([Q[2, 1] - Q[1, 2], Q[0, 2] - Q[2, 0], Q[1, 0] - Q[0, 1]])
 
 
+# Ridge on the Anderson fit, relative to its trace: the differences become nearly collinear
+# near convergence. 1e-15 to 1e-3 gave the same iteration counts on Human3.6M (throughput.md).
 _ANDERSON_RIDGE = 1e-6
 
 
