@@ -119,23 +119,30 @@ def test_polar_rows_matches_svd(seed):
     np.testing.assert_array_equal(fb, np.eye(2, 3))  # rank-deficient input: the fallback
 
 
-@settings(max_examples=8, deadline=None)
-@given(st.integers(0, 10_000), st.floats(1e-2, 1e2))
-def test_spd_inverse_and_lambda_bound(seed, beta):
+@settings(max_examples=20, deadline=None)
+@given(st.integers(0, 10_000), st.floats(1e-2, 1e2), st.integers(1, 14), st.integers(1, 6),
+       st.sampled_from([1e-3, 1.0, 1e3]))
+def test_spd_inverse_and_lambda_bound(seed, beta, m, block, scale):
+    # sizes that are not multiples of the pivot block exercise the short last sweep; the scale
+    # catches a sweep that is not scale invariant (without its unit-diagonal scaling the block
+    # update lost 4 digits at A = 64 I)
     rng = np.random.default_rng(seed)
-    A0 = rng.standard_normal((12, 20))
+    A0 = rng.standard_normal((m, m + 8))
     G = A0 @ A0.T
+    G, beta = scale * G, scale * beta
     with jax.enable_x64(True):
-        inv = np.asarray(dense.spd_inverse(jnp.asarray(G + beta * np.eye(12))))
+        inv = np.asarray(dense.spd_inverse(jnp.asarray(G + beta * np.eye(m)), block=block))
         M = beta * inv
-        Gu = rng.standard_normal((12, 30))
+        Gu = rng.standard_normal((m, 30))
         Gu = Gu @ Gu.T
         L = float(dense.lambda_max_bound(jnp.asarray(M @ Gu)))
-    np.testing.assert_allclose(inv, np.linalg.inv(G + beta * np.eye(12)), rtol=1e-8, atol=1e-12)
+    ref = np.linalg.inv(G + beta * np.eye(m))
+    # relative to the matrix (backward-stable, not entrywise: small off-diagonals lose digits)
+    np.testing.assert_allclose(inv, ref, rtol=1e-8, atol=1e-10 * np.abs(ref).max())
     w, V = np.linalg.eigh(M)
     Mh = (V * np.sqrt(w)) @ V.T
     lam = np.linalg.eigvalsh(Mh @ Gu @ Mh)[-1]
-    assert lam * (1 - 1e-10) <= L <= lam * 12 ** (1 / 8) * (1 + 1e-10)
+    assert lam * (1 - 1e-10) <= L <= lam * m ** (1 / 8) * (1 + 1e-10)
 
 
 @pytest.mark.parametrize("weighted", [False, True])
@@ -160,10 +167,13 @@ def test_unit_weight_path_equals_explicit_S():
     with jax.enable_x64(True):
         atoms = alt.Atoms.build(jnp.asarray(Bu), jnp.asarray(Bv))
         S = residual_operator(jnp.ones(6))
-        # plain alternation: the two kernels follow the same iterates. With Anderson mixing a
-        # rounding-level difference can flip one accept/reject decision near the end, which
-        # moves the stopping point within the tolerance, so only the solutions must agree.
-        for anderson, rtol_f, atol_c in ((0, 1e-12, 1e-9), (3, 1e-9, 1e-5)):
+        # plain alternation: the two kernels follow the same iterates up to rounding, and the
+        # inner FISTA stops at inner_tol, so codes agree to ~1e-8 (CI's CPU differed by 2.7e-9
+        # from this machine's at 1e-9). With Anderson mixing a rounding-level difference can
+        # flip one accept/reject decision near the end, which moves the stopping point within
+        # the tolerance, so only the solutions must agree. (One joint weight 0.9 instead of 1
+        # moves these codes by 6e-3 to 1e-2.)
+        for anderson, rtol_f, atol_c in ((0, 1e-12, 1e-7), (3, 1e-9, 1e-5)):
             cfg = alt.Config(tol=1e-10, inner_tol=1e-10, inner_max_iter=200, anderson=anderson)
             for x in X:
                 a = alt.solve(jnp.asarray(x), S, atoms, 0.05, 1.0, cfg)

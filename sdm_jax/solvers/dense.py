@@ -52,30 +52,59 @@ def ridge(A, r, beta):
     return A.T @ RidgeFactor(A @ A.T, beta).solve(r)
 
 
-def spd_inverse(A):
-    """Inverse of a symmetric positive definite ``(m, m)`` matrix by Gauss-Jordan sweeps.
+def _gauss_jordan(A):
+    """In-place Gauss-Jordan inverse of a tiny SPD ``(b, b)`` block, one pivot at a time.
 
-    No pivoting is needed: every pivot is a Schur-complement diagonal of an SPD matrix, hence
-    positive (``>= beta`` for ``A = G + beta I``), and the method is backward stable like
-    Cholesky. It is written as ``m`` elementwise rank-one updates with static indices, so under
+    Each sweep is the single rank-one update ``A - u v^T`` with ``u = A[:, k] - e_k`` and
+    ``v = (A[k] + e_k) / A[k, k]``, which writes the pivot row and column too (no masked
+    selects over the matrix).
+    """
+    b = A.shape[-1]
+    ek = jnp.eye(b, dtype=A.dtype)
+    for k in range(b):
+        u = A[:, k] - ek[k]
+        v = (A[k] + ek[k]) / A[k, k]
+        A = A - u[:, None] * v[None, :]
+    return A
+
+
+# Pivot block size of spd_inverse: each sweep reads and writes the whole matrix once, so fewer,
+# wider sweeps win until the block's own inverse costs more; 4 measured fastest for m = 34
+# (4.1-4.8 us per frame under vmap, against 15-16 us one pivot at a time; 2: 5.0-6.7, 6: 5.6-6.1).
+_SPD_BLOCK = 4
+
+
+def spd_inverse(A, block: int = _SPD_BLOCK):
+    """Inverse of a symmetric positive definite ``(m, m)`` matrix by block Gauss-Jordan sweeps.
+
+    No pivoting is needed: every pivot block is a Schur-complement diagonal block of an SPD
+    matrix, hence SPD, and after scaling ``A`` to unit diagonal (done first, undone at the end)
+    its eigenvalues lie in ``(0, block]``, so the sweeps lose no more than a digit to
+    cancellation. Sweep ``K`` (``b = block`` consecutive indices, ``E = I[:, K]``)
+    is the rank-``b`` update ``A - (A[:, K] - E) P^-1 (A[K, :] + E^T)`` with ``P = A[K, K]``,
+    which also writes the pivot rows and columns. It is written with static indices, so under
     ``vmap`` it is fused vector work instead of one LAPACK call per frame (batched ``eigh`` of
-    34 x 34 costs about 300 us per matrix on XLA CPU; this about 10).
+    34 x 34 costs about 300 us per matrix on XLA CPU; this about 5).
 
     Args:
-      A: ``(m, m)`` SPD.
+      A: ``(m, m)`` SPD; block: pivot block size (>= 1).
     Returns:
       ``(m, m)`` symmetric ``A^-1``.
     """
     m = A.shape[-1]
-    idx = jnp.arange(m)
-    for k in range(m):
-        p = A[k, k]
-        row = A[k] / p
-        col = A[:, k]
-        upd = A - col[:, None] * row[None, :]
-        upd = jnp.where(idx[:, None] == k, row[None, :], upd)
-        upd = jnp.where(idx[None, :] == k, -col[:, None] / p, upd)
-        A = jnp.where((idx[:, None] == k) & (idx[None, :] == k), 1.0 / p, upd)
+    eye = jnp.eye(m, dtype=A.dtype)
+    # unit diagonal first: the update's "- E" and "+ E^T" are O(1), so at other scales the
+    # pivot entries would come out as differences of large numbers (A = 64 I lost 4 digits)
+    d = 1.0 / jnp.sqrt(jnp.diagonal(A))
+    A = A * d[:, None] * d[None, :]
+    for k in range(0, m, block):
+        K = slice(k, min(k + block, m))
+        E = eye[:, K]                                      # (m, b)
+        W = _gauss_jordan(A[K, K]) @ (A[K, :] + E.T)       # (b, m)
+        U = A[:, K] - E
+        # the b rank-one terms summed elementwise: one fused pass over A
+        A = A - sum(U[:, i, None] * W[i, None, :] for i in range(U.shape[1]))
+    A = A * d[:, None] * d[None, :]
     return 0.5 * (A + A.T)
 
 

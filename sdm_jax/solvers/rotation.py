@@ -216,9 +216,13 @@ def _newton_refine(Q, C, N, n_steps):
     line search keeps the best of five scales including 0, so the cost never increases.
     Everything is closed-form 3x3 algebra (no LAPACK), which vectorises under ``vmap``.
     """
-    scales = (1.0, 0.5, 0.25, 0.0625, 0.0)
+    # the five line-search scales ride along one more trailing axis, like the starts in
+    # rotation_step: one copy of the expm/cost algebra instead of five unrolled ones, which
+    # made the compiled solver 2x smaller (compile time) at the same speed
+    scales = jnp.asarray([1.0, 0.5, 0.25, 0.0625, 0.0], C.dtype)
     floor = 1e-6 * (_tr(C) + jnp.finfo(C.dtype).tiny)
     eye = _eye(3, C)
+    Cs, Ns = C[..., None], N[..., None]
 
     def body(_, Q):
         g, H = _grad_hess(Q, C, N)
@@ -229,9 +233,9 @@ def _newton_refine(Q, C, N, n_steps):
         det = jnp.where(jnp.abs(det) > jnp.finfo(C.dtype).tiny, det, jnp.finfo(C.dtype).tiny)
         adj = _adj3(Hs)
         step = -jnp.stack([sum(adj[i, j] * g[j] for j in range(3)) for i in range(3)]) / det
-        cands = jnp.stack([_mm(expm_so3(s * step), Q) for s in scales])
-        costs = jnp.stack([_cost_q(Qc, C, N) for Qc in cands])
-        return _select(cands, costs)
+        cands = _mm(expm_so3(step[..., None] * scales), Q[..., None])   # (3, 3, *b, 5)
+        costs = _cost_q(cands, Cs, Ns)                                   # (*b, 5)
+        return _select(jnp.moveaxis(cands, -1, 0), jnp.moveaxis(costs, -1, 0))
 
     return jax.lax.fori_loop(0, n_steps, body, Q)
 
