@@ -112,6 +112,9 @@ def _fd_check(x2d, Bu, Bv, alpha, beta, *, config=TIGHT, h=1e-6, seed=0, weights
     return errors, base
 
 
+# slow: about 80 s, nearly all compiling the linearised solver; the default suite keeps the
+# scalar finite-difference check of the same derivative (tests/test_tune.py)
+@pytest.mark.slow
 def test_fd_random_sdm():
     with jax.enable_x64(True):
         x2d, Bu, Bv = _problem(0)

@@ -30,6 +30,9 @@ def test_layer_shapes_outputs_and_gradients():
         assert np.all(np.isfinite(g)) and np.any(g != 0), name
 
 
+# slow: about 75 s of compiling (a fit step and the eager loss); the default suite keeps
+# test_fit_can_freeze_the_hyperparameters, which runs the same training step
+@pytest.mark.slow
 def test_fit_lowers_the_loss_and_keeps_the_atom_constraint():
     x2d, gt, Bu, Bv = _synthetic(1)
     rng = np.random.default_rng(5)

@@ -175,11 +175,13 @@ def test_unit_weight_path_equals_explicit_S():
         # moves these codes by 6e-3 to 1e-2.)
         for anderson, rtol_f, atol_c in ((0, 1e-12, 1e-7), (3, 1e-9, 1e-5)):
             cfg = alt.Config(tol=1e-10, inner_tol=1e-10, inner_max_iter=200, anderson=anderson)
-            for x in X:
-                a = alt.solve(jnp.asarray(x), S, atoms, 0.05, 1.0, cfg)
-                b = alt.solve(jnp.asarray(x), None, atoms, 0.05, 1.0, cfg)
-                np.testing.assert_allclose(float(a.objective), float(b.objective), rtol=rtol_f)
-                np.testing.assert_allclose(np.asarray(a.cu), np.asarray(b.cu), atol=atol_c)
+            # one compiled program per kernel (an eager solve per frame recompiles its loop)
+            run = jax.jit(jax.vmap(lambda x, S: alt.solve(x, S, atoms, 0.05, 1.0, cfg),
+                                   in_axes=(0, None)))
+            a, b = run(jnp.asarray(X), S), run(jnp.asarray(X), None)
+            np.testing.assert_allclose(np.asarray(a.objective), np.asarray(b.objective),
+                                       rtol=rtol_f)
+            np.testing.assert_allclose(np.asarray(a.cu), np.asarray(b.cu), atol=atol_c)
 
 
 def test_beta_zero_uses_pseudo_inverse_branch():
