@@ -97,8 +97,7 @@ def _dictionary():
 
 
 def _kw(working_set=None, anderson=3):
-    """lift's settings; ``working_set=None`` is lift's default lasso (P + 8 atoms, 2P + 8 for
-    the frames whose support fills that), 0 is FISTA
+    """lift's settings; ``working_set=None`` is lift's default lasso (2P + 8 atoms), 0 is FISTA
     on all K atoms; ``anderson=0`` is plain alternation. ``working_set=0, anderson=0`` is the
     algorithm the NumPy baselines implement."""
     return dict(alpha=ALPHA, beta=BETA, tol=TOL, max_iter=MAX_ITER, inner_max_iter=INNER,
@@ -176,11 +175,23 @@ def case_jax(n, repeats, batch_size, block, working_set=None, workers=1, anderso
         times.append(time.perf_counter() - t)
     cold = times[0]
     warm = float(np.median(times[1:])) if repeats else times[0]
+    marginal = None
+    if workers > 1:
+        # the same frames twice over: the extra time is solving only, without the workers'
+        # start-up (interpreter, jax import, loading the cached programs), which a call pays once
+        x2 = np.concatenate([x, x])
+        t = time.perf_counter()
+        lift_parallel(x2, d, n_workers=workers, batch_size=batch_size, block=block,
+                      **_kw(working_set, anderson))
+        t2 = time.perf_counter() - t
+        marginal = dict(seconds_2n=t2, fps=n / max(t2 - warm, 1e-9),
+                        startup_s=max(2 * warm - t2, 0.0))
     kkt_max, kkt_median = _kkt(x, res)
     rot_max, rot_median = _rotation_gradient(x, res)
     return dict(frames=n, working_set=working_set, anderson=anderson, workers=workers,
                 fps=n / warm, seconds=warm,
                 seconds_all=times, compile_s=max(cold - warm, 0.0) if repeats else None,
+                marginal=marginal,
                 peak_rss_mb=_maxrss_mb(), iterations_mean=float(res.iterations.mean()),
                 iterations_max=int(res.iterations.max()),
                 converged=float(res.converged.mean()),
@@ -282,8 +293,7 @@ def case_waste(n, batch_size, block):
 
 def case_flops(n, working_set=None, anderson=3):
     """Mean inner (FISTA) iterations per outer iteration and per frame (``State.fista``), and
-    the matmul FLOPs per frame they imply. ``working_set=None`` counts lift's default first
-    pass (P + 8 atoms); ``widened`` reports how many frames lift would solve again."""
+    the matmul FLOPs per frame they imply."""
     import jax
     import jax.numpy as jnp
 
@@ -294,8 +304,7 @@ def case_flops(n, working_set=None, anderson=3):
     atoms = alt.Atoms.build(jnp.asarray(d.Bu), jnp.asarray(d.Bv))
     P = atoms.num_joints
     cfg = alt.Config(max_iter=MAX_ITER, tol=TOL, inner_max_iter=INNER, inner_tol=1e-6,
-                     working_set=P + 8 if working_set is None else working_set,
-                     anderson=anderson)
+                     working_set=working_set, anderson=anderson)
     st = jax.jit(jax.vmap(lambda X: alt.solve(X, None, atoms, ALPHA, BETA, cfg)))(
         jnp.asarray(Xn, jnp.float32))
     inner = st.fista
@@ -303,9 +312,6 @@ def case_flops(n, working_set=None, anderson=3):
     K, Kv = atoms.Bu.shape[0], atoms.Bv.shape[0]
     m, n3 = 2 * P, 3 * P
     w = alt.working_set_size(cfg, P)
-    from sdm_jax.lift import _SPARE_SLOTS
-    widened = int(((np.asarray(st.cu) != 0).sum(axis=1) > w - _SPARE_SLOTS).sum()) if (
-        working_set is None) else 0
     common = (2 * 4 * 9 * P * P                   # projected Gram of Bv
               + 2 * m ** 3                         # Gauss-Jordan inverse (metric)
               + 2 * (2 * K * n3) + 2 * m * m       # h = Au^T M b
@@ -326,7 +332,7 @@ def case_flops(n, working_set=None, anderson=3):
                      + 2 * m ** 3                    # M @ Gu_t
                      + 2 * (2 * m ** 3))             # two squarings in the lambda_max bound
     flops = outer * per_outer + inner * per_fista
-    return dict(frames=n, working_set=w, widened=widened, anderson=anderson,
+    return dict(frames=n, working_set=w, anderson=anderson,
                 outer_mean=float(outer.mean()),
                 inner_per_frame_mean=float(inner.mean()),
                 inner_per_outer=float(inner.sum() / outer.sum()), flops_per_fista_iter=per_fista,

@@ -208,41 +208,6 @@ def _lift_baseline(method, Xn, w, d, alpha, scale, centre, dtype, batch_size, ma
         centre=centre.astype(dtype))
 
 
-# Free working-set slots a converged frame must keep to trust its small working set: with one
-# free slot the atom of largest gradient can already enter, the rest is margin for FISTA's
-# inexact inner solves.
-_SPARE_SLOTS = 4
-
-
-def _widen_saturated(st, X, w, atoms, alpha, beta, config, dtype, batch_size, block):
-    """Solve again, with the full ``2P + 8`` working set, the frames whose support filled the
-    small one (fewer than ``_SPARE_SLOTS`` free), warm-started from their result.
-
-    The small default set (``P + 8``) is what makes the lasso cheap: on 2,000 Human3.6M frames
-    (K = 258, alpha 0.1) ``lift`` ran 535 frames/s with it against 350 with ``2P + 8``, the
-    objectives equal to 1e-7 (median) and as often lower as higher. A support there had a median
-    of 11 atoms and at most 19, so nothing is solved twice; at alpha 0.03 (at most 28) some
-    frames are, which compiles one more program. Returns the merged :class:`~alt.State`
-    (iteration counts of both passes added).
-    """
-    P, K = X.shape[-1], atoms.Bu.shape[0]
-    m = min(alt.working_set_size(config, P), K)
-    if m >= min(2 * P + 8, K):
-        return st
-    redo = np.flatnonzero((st.cu != 0).sum(axis=1) > m - _SPARE_SLOTS)
-    if redo.size == 0:
-        return st
-    full = config._replace(working_set=None)
-    again = schedule(X[redo], w[redo], atoms, alpha, beta, full, dtype, batch_size, block, False,
-                     init=(st.R[redo], st.cu[redo], st.cv[redo]))
-    out = alt.State(*[np.array(a) for a in st])
-    for name in alt.State._fields:
-        getattr(out, name)[redo] = getattr(again, name)
-    out.iterations[redo] += st.iterations[redo]
-    out.fista[redo] += st.fista[redo]
-    return out
-
-
 def lift(x2d, dictionary: Dictionary, *, alpha: float = 0.1, beta: float = 10.0,
          method: str = "sdm", init: str = "identity", weights=None, max_iter: int = 1000,
          tol: float = 1e-6, inner_max_iter: int = 50, inner_tol: float = 1e-6,
@@ -268,10 +233,8 @@ def lift(x2d, dictionary: Dictionary, *, alpha: float = 0.1, beta: float = 10.0,
       weights: ``(F, P)`` or ``(P,)`` per-joint confidences >= 0 (0 = missing).
       max_iter, tol: outer iterations and relative objective tolerance (paper: 1e-6).
       inner_max_iter, inner_tol: FISTA budget per outer iteration.
-      working_set: atoms in the lasso's working set (FISTA on their small Gram; 0 runs FISTA
-        on all atoms). Default: ``P + 8``, and the frames whose support leaves fewer than 4 of
-        those slots free are solved again, warm-started, with ``2P + 8`` (the most a lasso
-        support can need); see :func:`_widen_saturated`.
+      working_set: atoms in the lasso's working set (default ``2P + 8``: FISTA on their small
+        Gram, 3x faster at K = 258 with the same accuracy); 0 runs FISTA on all atoms.
       anderson: memory of the safeguarded Anderson acceleration of the outer (camera)
         iteration (default 3: about 1.5x fewer outer iterations on Human3.6M, objectives as low
         or lower); 0 is the paper's plain alternation.
@@ -322,11 +285,10 @@ def lift(x2d, dictionary: Dictionary, *, alpha: float = 0.1, beta: float = 10.0,
     F = X.shape[0]
     d = dictionary.astype(dtype)
     atoms = alt.Atoms.build(d.Bu, d.Bv if method == "sdm" else None)
-    auto_ws = working_set is None
     config = alt.Config(max_iter=int(max_iter), tol=float(tol), inner_max_iter=int(inner_max_iter),
                         inner_tol=float(inner_tol), rotation=rotation,
-                        working_set=(X.shape[2] + 8 if auto_ws
-                                     else _nonneg_int(working_set, "working_set")),
+                        working_set=None if working_set is None else _nonneg_int(working_set,
+                                                                                 "working_set"),
                         anderson=_nonneg_int(anderson, "anderson"))
     if rotation not in ("exact", "svd", "ls"):
         raise ValueError(f"unknown rotation {rotation!r}; use 'exact', 'svd' or 'ls'")
@@ -353,10 +315,6 @@ def lift(x2d, dictionary: Dictionary, *, alpha: float = 0.1, beta: float = 10.0,
     st = schedule(Xj.astype(dtype), wj.astype(dtype), atoms, jnp.asarray(alpha, dtype),
                   jnp.asarray(beta, dtype), config, dtype, int(batch_size), int(block), progress,
                   init=start)
-    if auto_ws:
-        st = _widen_saturated(st, Xj.astype(dtype), wj.astype(dtype), atoms,
-                              jnp.asarray(alpha, dtype), jnp.asarray(beta, dtype), config, dtype,
-                              int(batch_size), int(block))
     if init == "multistart":
         best = st.objective.reshape(F, n_starts).argmin(axis=1) + n_starts * np.arange(F)
         st = alt.State(*[a[best] for a in st])

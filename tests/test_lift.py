@@ -54,26 +54,6 @@ def test_matches_numpy_reference(problem):
         np.testing.assert_allclose(res.pose3d[f], r["Y"], atol=1e-5)
 
 
-def test_saturated_small_working_set_is_widened():
-    """lift's default lasso runs on P + 8 atoms; frames whose support leaves fewer than 4 of
-    them free are solved again with 2P + 8, warm-started, and end no higher."""
-    rng = np.random.default_rng(0)
-    Pj, Kj, F = 6, 40, 12
-    Bu, Bv = unit_atoms(rng, Kj, Pj), unit_atoms(rng, 4, Pj)
-    d = Dictionary.from_arrays(Bu, Bv, skeleton="test")
-    Y = np.einsum("fk,kdp->fdp", rng.standard_normal((F, Kj)), Bu)   # dense codes: big supports
-    x = Y[:, :2] + 0.3 * rng.standard_normal((F, 2, Pj))
-    kw = dict(alpha=1e-4, beta=10.0, anderson=0)
-    small = lift(x, d, working_set=Pj + 8, **kw)
-    auto = lift(x, d, **kw)
-    saturated = (small.coef_sparse != 0).sum(axis=1) > Pj + 8 - 4
-    assert 0 < saturated.sum() < F, saturated   # both paths are exercised
-    # the second pass ran exactly on the saturated frames (its iterations are added)
-    np.testing.assert_array_equal(auto.iterations > small.iterations, saturated)
-    np.testing.assert_array_equal(auto.objective[~saturated], small.objective[~saturated])
-    assert np.all(auto.objective <= small.objective * (1 + 1e-5))
-
-
 def test_float32_agrees_with_float64(problem):
     d32 = _dict(problem, dtype=jnp.float32)
     r32 = lift(problem["X"], d32, alpha=0.05, beta=0.5, max_iter=500, tol=1e-7)
