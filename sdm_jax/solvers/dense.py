@@ -79,7 +79,7 @@ def spd_inverse(A, block: int = _SPD_BLOCK):
 
     No pivoting is needed: every pivot block is a Schur-complement diagonal block of an SPD
     matrix, hence SPD, and after scaling ``A`` to unit diagonal (done first, undone at the end)
-    its eigenvalues lie in ``(0, block]``, so the sweeps lose no more than a digit to
+    its eigenvalues lie in ``(0, block]``, so the sweeps lose only about a digit to
     cancellation. Sweep ``K`` (``b = block`` consecutive indices, ``E = I[:, K]``)
     is the rank-``b`` update ``A - (A[:, K] - E) P^-1 (A[K, :] + E^T)`` with ``P = A[K, K]``,
     which also writes the pivot rows and columns. It is written with static indices, so under

@@ -218,7 +218,8 @@ def _newton_refine(Q, C, N, n_steps):
     """
     # the five line-search scales ride along one more trailing axis, like the starts in
     # rotation_step: one copy of the expm/cost algebra instead of five unrolled ones, which
-    # made the compiled solver 2x smaller (compile time) at the same speed
+    # halved this step's program (6,383 -> 3,415 StableHLO lines) at the same speed (compile
+    # time barely moved)
     scales = jnp.asarray([1.0, 0.5, 0.25, 0.0625, 0.0], C.dtype)
     floor = 1e-6 * (_tr(C) + jnp.finfo(C.dtype).tiny)
     eye = _eye(3, C)
