@@ -10,12 +10,15 @@ from __future__ import annotations
 
 import jax
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
 
 from sdm_jax import Dictionary, lift
 from sdm_jax._scheduler import lift_parallel
 
 
+# slow: about 40 s, two spawned interpreters each importing jax and compiling lift
+@pytest.mark.slow
 def test_two_processes_equal_one():
     d = Dictionary.default("sdm")
     Bu = np.asarray(d.Bu, np.float64)

@@ -21,6 +21,9 @@ def _synthetic(seed=0, F=8):
     return x2d, gt, Dictionary.from_arrays(Bu, Bv)
 
 
+# slow: about 40 s of compiling the tuning loop; the default suite keeps the gradient's
+# finite-difference check below, which the loop's steps rely on
+@pytest.mark.slow
 def test_gradient_tuning_improves_on_a_poor_start():
     # alpha 1 (loss 0.42; the best alpha here is near 0.4, loss 0.30). From alpha 2 the sparse
     # codes of most frames are 0 or about to vanish, where the loss is flat in alpha or jumps,
