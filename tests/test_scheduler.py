@@ -168,11 +168,11 @@ def test_unit_weight_path_equals_explicit_S():
         atoms = alt.Atoms.build(jnp.asarray(Bu), jnp.asarray(Bv))
         S = residual_operator(jnp.ones(6))
         # plain alternation: the two kernels follow the same iterates up to rounding, and the
-        # inner FISTA stops at inner_tol, so codes agree to ~1e-8 (CI's CPU differed by 2.7e-9
-        # from this machine's at 1e-9). With Anderson mixing a rounding-level difference can
-        # flip one accept/reject decision near the end, which moves the stopping point within
-        # the tolerance, so only the solutions must agree. (One joint weight 0.9 instead of 1
-        # moves these codes by 6e-3 to 1e-2.)
+        # inner FISTA stops at inner_tol, so codes agree to ~1e-8 (on CI's CPU they differed by
+        # 2.7e-9, beyond an earlier 1e-9 tolerance). With Anderson mixing a rounding-level
+        # difference can flip one accept/reject decision near the end, which moves the stopping
+        # point within the tolerance, so only the solutions must agree. (One joint weight 0.9
+        # instead of 1 moves these codes by 6e-3 to 1e-2.)
         for anderson, rtol_f, atol_c in ((0, 1e-12, 1e-7), (3, 1e-9, 1e-5)):
             cfg = alt.Config(tol=1e-10, inner_tol=1e-10, inner_max_iter=200, anderson=anderson)
             # one compiled program per kernel (an eager solve per frame recompiles its loop)
