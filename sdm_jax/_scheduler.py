@@ -194,7 +194,11 @@ _SINGLE_CORE_FLAGS = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_th
 
 
 def _worker(args):
-    x2d, dict_path, kwargs, cache_dir = args
+    x2d, dict_path, kwargs, cache_dir, cpu = args
+    if cpu is not None:
+        # one core per worker: unpinned, the single-threaded workers share cores part of the
+        # time (2 workers, 2 cores: 649 frames/s at the margin unpinned, 725 pinned)
+        os.sched_setaffinity(0, {cpu})
     if str(kwargs.get("dtype")) == "float64":
         jax.config.update("jax_enable_x64", True)  # this worker's own process
     if cache_dir:  # the parent's persistent compilation cache: workers then skip compiling
@@ -208,7 +212,8 @@ def _worker(args):
 def lift_parallel(x2d, dictionary, *, n_workers: int | None = None, weights=None,
                   **lift_kwargs):
     """:func:`~sdm_jax.lift.lift` with the frames split into ``n_workers`` contiguous parts, each
-    run by its own process pinned to one XLA CPU thread (default: one per core).
+    run by its own process on one XLA CPU thread, pinned to its own core when there are enough
+    (default: one worker per core).
 
     Why processes and not ``jax.sharding`` over forced host devices: XLA CPU gets little from
     intra-op threads on these small per-frame ops (about 4 % beyond one core), and its
@@ -238,16 +243,18 @@ def lift_parallel(x2d, dictionary, *, n_workers: int | None = None, weights=None
         from sdm_jax.lift import lift
         return lift(x, dictionary, weights=weights, **lift_kwargs)
     parts = np.array_split(np.arange(x.shape[0]), n_workers)
+    cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
     wts = None if weights is None else np.asarray(weights)
     lift_kwargs = dict(lift_kwargs, progress=False)
     with tempfile.TemporaryDirectory() as tmp:
         path = dictionary.save(os.path.join(tmp, "dictionary.npz"))
         jobs = []
-        for p in parts:
+        for i, p in enumerate(parts):
             kw = dict(lift_kwargs)
             if wts is not None:
                 kw["weights"] = wts[p] if wts.ndim == 2 else wts
-            jobs.append((x[p], str(path), kw, jax.config.jax_compilation_cache_dir))
+            cpu = cpus[i] if len(cpus) >= n_workers else None
+            jobs.append((x[p], str(path), kw, jax.config.jax_compilation_cache_dir, cpu))
         old = os.environ.get("XLA_FLAGS")
         # children read XLA_FLAGS when they import jax; spawn gives each a fresh interpreter
         os.environ["XLA_FLAGS"] = ((old + " ") if old else "") + _SINGLE_CORE_FLAGS
