@@ -29,7 +29,7 @@ def test_two_processes_equal_one():
     Q = Rotation.random(F, random_state=1).as_matrix()
     X = Q[:, :2] @ np.einsum("fk,kdp->fdp", codes, Bu) + 0.05 * rng.standard_normal((F, 2, P))
     w = rng.uniform(0.5, 1.0, (F, P))
-    kw = dict(max_iter=60, dtype="float64", weights=w)
+    kw = {"max_iter": 60, "dtype": "float64", "weights": w}
     with jax.enable_x64(True):
         one = lift(X, d, **kw)
     two = lift_parallel(X, d, n_workers=2, **kw)
