@@ -690,6 +690,9 @@ def parse_args(argv=None):
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    from sdm_jax import configure_cpu
+
+    configure_cpu(warn=False)  # lift's threads: one XLA program per core
     if not args.data_root.is_dir():
         raise SystemExit(f"data root not found: {args.data_root}")
     args.out.mkdir(parents=True, exist_ok=True)

@@ -149,9 +149,11 @@ def _rotation_gradient(x, res, n=256):
 
 
 # -- cases (each runs in its own process) ---------------------------------------------------
-def case_jax(n, repeats, batch_size, block, working_set=None, workers=1, anderson=3):
-    """``lift`` (``workers > 1``: ``lift_parallel``, one process per core). The first call
-    includes compilation; ``fps`` is from the repeats after it."""
+def case_jax(n, repeats, batch_size, block, working_set=None, workers=1, anderson=3,
+             threads=None):
+    """``lift`` (``workers > 1``: ``lift_parallel``, one process per core; ``threads``: lift's
+    scheduler threads, default one per core). The first call includes compilation; ``fps`` is
+    from the repeats after it."""
     from sdm_jax import lift
     from sdm_jax._scheduler import lift_parallel
     d = _dictionary()
@@ -171,7 +173,8 @@ def case_jax(n, repeats, batch_size, block, working_set=None, workers=1, anderso
             res = lift_parallel(x, d, n_workers=workers, batch_size=batch_size, block=block,
                                 **_kw(working_set, anderson))
         else:
-            res = lift(x, d, batch_size=batch_size, block=block, **_kw(working_set, anderson))
+            res = lift(x, d, batch_size=batch_size, block=block, threads=threads,
+                       **_kw(working_set, anderson))
         times.append(time.perf_counter() - t)
     cold = times[0]
     warm = float(np.median(times[1:])) if repeats else times[0]
@@ -188,8 +191,10 @@ def case_jax(n, repeats, batch_size, block, working_set=None, workers=1, anderso
                         startup_s=max(2 * warm - t2, 0.0))
     kkt_max, kkt_median = _kkt(x, res)
     rot_max, rot_median = _rotation_gradient(x, res)
+    from sdm_jax._scheduler import default_threads
     return dict(frames=n, working_set=working_set, anderson=anderson, workers=workers,
-                fps=n / warm, seconds=warm,
+                threads=(threads or default_threads()) if workers == 1 else 1,
+                xla_flags=os.environ.get("XLA_FLAGS", ""), fps=n / warm, seconds=warm,
                 seconds_all=times, compile_s=max(cold - warm, 0.0) if repeats else None,
                 marginal=marginal,
                 peak_rss_mb=_maxrss_mb(), iterations_mean=float(res.iterations.mean()),
@@ -359,10 +364,13 @@ CASES = dict(jax=case_jax, stream=case_stream, numpy_batch=case_numpy_batch,
              numpy_frame=case_numpy_frame, waste=case_waste, flops=case_flops, peak=case_peak)
 
 
-def _sub(name, timeout=None, **kw):
+def _sub(name, timeout=None, xla_default=False, **kw):
+    """One case in a fresh interpreter. ``xla_default``: leave XLA's multi-threaded Eigen on
+    (the case process otherwise calls ``configure_cpu`` first, as the ``sdm`` CLI does)."""
     cmd = [sys.executable, __file__, "--case", name, "--args", json.dumps(kw)]
-    print("  $", " ".join(cmd[1:]), flush=True)
-    p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=REPO)
+    env = dict(os.environ, SDM_XLA_DEFAULT="1") if xla_default else None
+    print("  $", "SDM_XLA_DEFAULT=1" if xla_default else "", " ".join(cmd[1:]), flush=True)
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=REPO, env=env)
     if p.returncode:
         print(p.stderr[-3000:], file=sys.stderr)
         return {"error": p.stderr[-500:]}
@@ -392,6 +400,9 @@ def main(argv=None):
     ap.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "throughput.json"))
     a = ap.parse_args(argv)
     if a.case:
+        if not os.environ.get("SDM_XLA_DEFAULT"):  # the xla_default case measures without it
+            from sdm_jax import configure_cpu
+            configure_cpu()
         print(json.dumps(CASES[a.case](**json.loads(a.args))))
         return
     prepare()
@@ -403,9 +414,16 @@ def main(argv=None):
                             block=blk, data="H36M S9 GT 2D, 4 cameras, 10 Hz"))
     import jax
     res["machine"]["jax"] = jax.__version__
-    res["peak"] = _sub("peak")
+    # the machine's matmul peak with XLA's own threading (all cores), and one core's
+    res["peak"] = _sub("peak", xla_default=True)
+    res["peak_one_thread"] = _sub("peak")
     res["jax"] = {str(n): _sub("jax", n=n, repeats=a.repeats if n <= 1000 else 1, batch_size=bs,
                                block=blk) for n in a.sizes}
+    # one scheduler thread (one core's worth), and two threads with XLA's default threading
+    res["jax_one_thread"] = {str(n): _sub("jax", n=n, repeats=1, batch_size=bs, block=blk,
+                                          threads=1) for n in a.sizes[-1:]}
+    res["jax_xla_default"] = {str(n): _sub("jax", n=n, repeats=1, batch_size=bs, block=blk,
+                                           xla_default=True) for n in a.sizes[-1:]}
     # plain alternation (no Anderson mixing), and the NumPy baselines' algorithm: that and
     # FISTA on all K atoms
     res["jax_plain"] = {str(n): _sub("jax", n=n, repeats=a.repeats, batch_size=bs, block=blk,

@@ -12,6 +12,7 @@ except PackageNotFoundError:  # running from a source tree that was not installe
     __version__ = "0.0.0+local"
 
 from sdm_jax import data, io, metrics
+from sdm_jax._scheduler import configure_cpu, lift_parallel, lift_stream
 from sdm_jax.dictionary import Dictionary
 from sdm_jax.implicit import DiffSolution, solve_differentiable
 from sdm_jax.learn import (
@@ -43,6 +44,7 @@ __all__ = [
     "align_to_reference",
     "build_protocol",
     "compose",
+    "configure_cpu",
     "convert",
     "convex_init",
     "convex_relaxation",
@@ -54,6 +56,8 @@ __all__ = [
     "io",
     "learn_dictionary",
     "lift",
+    "lift_parallel",
+    "lift_stream",
     "metrics",
     "mpjpe",
     "n_mpjpe",

@@ -12,6 +12,7 @@ Also here: :func:`lift_stream` (inputs larger than memory, chunk by chunk, bound
 from __future__ import annotations
 
 import os
+import threading
 from collections.abc import Iterable, Iterator
 from functools import partial
 
@@ -50,100 +51,241 @@ def _bucket(n, batch_size):
     return min(b, batch_size) if n > 16 else b
 
 
+class _Queue:
+    """Frame indices handed out in order to the scheduler's threads (thread-safe)."""
+
+    def __init__(self, n):
+        self.n, self.next = n, 0
+        self.lock = threading.Lock()
+
+    def take(self, k):
+        with self.lock:
+            lo = self.next
+            self.next = min(self.n, lo + k)
+            return np.arange(lo, self.next)
+
+    def remaining(self):
+        with self.lock:
+            return self.n - self.next
+
+
+_CONCURRENT_FLAG = "--xla_cpu_multi_thread_eigen=false"
+
+
+def configure_cpu(warn: bool = True) -> bool:
+    """Let :func:`~sdm_jax.lift.lift`'s threads run one XLA program per core: turns off XLA's
+    multi-threaded Eigen for this process by adding ``--xla_cpu_multi_thread_eigen=false`` to
+    ``XLA_FLAGS``. Call it before JAX runs anything (the flag is read when the backend starts);
+    the ``sdm`` CLI and the benchmarks call it first thing.
+
+    Why: each program's Eigen calls would otherwise spread over all cores, and two threads'
+    programs then contend for them (10,000 Human3.6M frames on 2 cores, 2 threads: 413
+    frames/s with the flag unset, 642 with it; README, Throughput). The flag only changes how
+    single large matmuls use the cores, never results; large dense work elsewhere in the same
+    process gets one core per program, so leave it off if that is your main workload.
+
+    Args:
+      warn: warn when it comes too late (the CLI passes ``False``: under a test runner or a
+        notebook that already used JAX it just runs as configured).
+    Returns:
+      ``True`` if the flag is set for this process (now or already), ``False`` if the backend
+      had already started without it.
+    """
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_cpu_multi_thread_eigen" in flags:
+        return _CONCURRENT_FLAG in flags.split()
+    try:
+        from jax._src import xla_bridge
+        started = xla_bridge.backends_are_initialized()
+    except (ImportError, AttributeError):  # private API: assume the worst
+        started = True
+    if started:
+        if not warn:
+            return False
+        import warnings
+        warnings.warn("sdm_jax.configure_cpu() came after JAX started its backend; set "
+                      f"XLA_FLAGS={_CONCURRENT_FLAG} in the environment instead", stacklevel=2)
+        return False
+    os.environ["XLA_FLAGS"] = (flags + " " + _CONCURRENT_FLAG).strip()
+    return True
+
+
+def _in_callers_context(fn):
+    """``fn`` wrapped to run under the calling thread's JAX settings: ``jax.enable_x64``,
+    ``jax.default_device`` and ``jax.default_matmul_precision`` are thread-local, so a worker
+    thread would otherwise silently fall back to float32 under a caller's ``enable_x64``."""
+    import contextlib
+
+    x64 = jax.config.jax_enable_x64
+    device = jax.config.jax_default_device
+    precision = jax.config.jax_default_matmul_precision
+
+    def wrapped(*args):
+        with contextlib.ExitStack() as stack:
+            stack.enter_context(jax.enable_x64(x64))
+            if device is not None:
+                stack.enter_context(jax.default_device(device))
+            if precision is not None:
+                stack.enter_context(jax.default_matmul_precision(precision))
+            return fn(*args)
+
+    return wrapped
+
+
+def default_threads():
+    """Scheduler threads for :func:`schedule`: one per usable CPU core on the CPU backend (each
+    thread runs its own batch of slots, and XLA CPU executes the threads' programs concurrently),
+    one on accelerators (one device, already parallel inside each program)."""
+    if jax.default_backend() != "cpu":
+        return 1
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
+        os.cpu_count() or 1)
+
+
 def schedule(Xn, w, atoms, alpha, beta, config, dtype, batch_size, block, progress, init=None,
-             *, stats: dict | None = None, bar=None):
+             *, stats: dict | None = None, bar=None, threads: int = 1):
     """Run the solver over all frames with slot refilling: a finished frame's slot is handed to
     the next waiting frame, and the batch shrinks once the queue is empty, so the work per
     frame is close to its own iteration count rather than the slowest frame's.
 
+    With ``threads > 1`` that many threads each run their own batch of slots, refilled from one
+    shared queue. XLA's CPU programs on these small per-frame arrays use about one core each
+    (intra-op threads add about 4 %), so concurrent programs are how one process uses several
+    cores (benchmarks/results/throughput.md, "Multi-core"); a batch row's arithmetic does not
+    depend on the other rows, so the result equals one thread's at the same batch size. One
+    thread is used when ``beta`` is so small that the metric needs LAPACK (see below).
+
     Args:
       Xn: ``(F, 2, P)`` normalised 2D joints; w: ``(F, P)`` weights (all ones selects the
         unit-weight kernel, which never forms ``S``); atoms: :class:`~alt.Atoms`;
-      config: :class:`~alt.Config`; batch_size, block: slots and outer iterations per block.
+      config: :class:`~alt.Config`; batch_size, block: slots per thread and outer iterations
+        per block.
       init: optional per-frame start ``(R0 (F,2,3), cu0 (F,K), cv0 (F,Kv))`` (NumPy); the
         identity start of :func:`alt.init_state` otherwise.
       stats: if a dict, receives ``slot_iterations`` (outer iterations executed, padding and
-        frozen slots included), ``frame_iterations`` (the sum of the frames' own counts) and
-        ``blocks``.
+        frozen slots included), ``frame_iterations`` (the sum of the frames' own counts),
+        ``blocks`` and ``threads``.
       bar: an open tqdm bar to advance instead of making one (used by :func:`lift_stream`).
+      threads: scheduler threads (at most one per 16 frames; one when the metric needs LAPACK).
     Returns:
       :class:`~alt.State` with a leading frame axis ``F`` (NumPy arrays).
     """
     F = Xn.shape[0]
     unit = bool(np.all(w == 1))
-    out = None
-    pending = 0
-    B = _bucket(F, batch_size)
-    # shrinking a batch of 64 to 16 would compile one more program (about 8 s) to save less
-    floor = 16 if B >= 256 else B
-    slot_frame = np.full(B, -1)
-    Xs = np.zeros((B,) + Xn.shape[1:], dtype)
-    ws = np.ones((B, Xn.shape[2]), dtype)
-    state = None
+    threads = max(1, min(int(threads), -(-F // 16)))
+    if atoms.Bv.shape[0] and not bool(alt.gauss_jordan_metric(beta, atoms.Gv)):
+        # beta ~ 0: the metric calls LAPACK's eigh, whose batched kernel waits on XLA's
+        # intra-op pool from inside a pool worker; two threads' programs then wait on each
+        # other for good (seen here; throughput.md, "Multi-core")
+        threads = 1
+    queue = _Queue(F)
     own_bar = False
     if progress and bar is None:
         from tqdm.auto import tqdm
         bar = tqdm(total=F, desc="lift", unit="solve")
         own_bar = True
-    slot_its = 0
-    n_blocks = 0
-    while True:
-        # refill empty slots
-        empty = np.flatnonzero(slot_frame < 0)
-        n_new = min(len(empty), F - pending)
-        fresh = empty[:n_new]
-        if n_new:
-            idx = np.arange(pending, pending + n_new)
-            pending += n_new
-            slot_frame[fresh] = idx
-            Xs[fresh] = Xn[idx]
-            ws[fresh] = w[idx]
-        if state is None:
-            state = jax.device_get(_init(jnp.asarray(Xs), atoms, config))
-            state = alt.State(*[np.array(a) for a in state])
-            init_row = jax.tree.map(lambda a: a[0].copy(), state)
-        elif n_new:
-            for name, a in zip(alt.State._fields, state):
-                a[fresh] = getattr(init_row, name)
-        if n_new and init is not None:
-            state.R[fresh], state.cu[fresh], state.cv[fresh] = (a[idx] for a in init)
-        # padding slots are marked converged so they do no work
-        state.converged[slot_frame < 0] = True
-        if (slot_frame >= 0).sum() == 0:
-            break
-        new = _block(alt.State(*map(jnp.asarray, state)), jnp.asarray(Xs), jnp.asarray(ws),
-                     atoms, alpha, beta, config, block, unit)
-        slot_its += B * block
-        n_blocks += 1
-        state = alt.State(*[np.array(a) for a in jax.device_get(new)])
-        done = (state.converged | (state.iterations >= config.max_iter)) & (slot_frame >= 0)
-        if out is None:
-            out = alt.State(*[np.zeros((F,) + a.shape[1:], a.dtype) for a in state])
-        finished = np.flatnonzero(done)
-        if finished.size:
-            for name, a in zip(alt.State._fields, state):
-                getattr(out, name)[slot_frame[finished]] = a[finished]
-            slot_frame[finished] = -1
-            if bar is not None:
-                bar.update(finished.size)
-        n_live = int((slot_frame >= 0).sum()) + (F - pending)
-        if n_live == 0:
-            break
-        # shrink the batch once the queue is drained
-        if pending == F:
-            nb = max(_bucket(n_live, batch_size), floor)
-            if nb < B:
-                live = np.flatnonzero(slot_frame >= 0)
-                keep = np.concatenate([live, np.flatnonzero(slot_frame < 0)[: nb - live.size]])
-                slot_frame, Xs, ws = slot_frame[keep], Xs[keep], ws[keep]
-                state = alt.State(*[a[keep] for a in state])
-                B = nb
-    if own_bar:
-        bar.close()
+    shared = {"out": None, "slot_its": 0, "blocks": 0}
+    lock = threading.Lock()
+    # the first thread compiles the batch program alone; the others would compile it again
+    compiled = threading.Event()
+    B0 = _bucket(-(-F // threads), batch_size)
+
+    def work(first):
+        B = B0
+        # shrinking a batch of 64 to 16 would compile one more program (about 8 s) to save less
+        floor = 16 if B >= 256 else B
+        slot_frame = np.full(B, -1)
+        Xs = np.zeros((B,) + Xn.shape[1:], dtype)
+        ws = np.ones((B, Xn.shape[2]), dtype)
+        state = None
+        if not first:
+            compiled.wait()
+        while True:
+            empty = np.flatnonzero(slot_frame < 0)
+            idx = queue.take(len(empty))
+            fresh = empty[:idx.size]
+            if idx.size:
+                slot_frame[fresh] = idx
+                Xs[fresh] = Xn[idx]
+                ws[fresh] = w[idx]
+            if state is None:
+                state = jax.device_get(_init(jnp.asarray(Xs), atoms, config))
+                state = alt.State(*[np.array(a) for a in state])
+                init_row = jax.tree.map(lambda a: a[0].copy(), state)
+            elif idx.size:
+                for name, a in zip(alt.State._fields, state):
+                    a[fresh] = getattr(init_row, name)
+            if idx.size and init is not None:
+                state.R[fresh], state.cu[fresh], state.cv[fresh] = (a[idx] for a in init)
+            # padding slots are marked converged so they do no work
+            state.converged[slot_frame < 0] = True
+            if (slot_frame >= 0).sum() == 0:
+                break
+            new = _block(alt.State(*map(jnp.asarray, state)), jnp.asarray(Xs), jnp.asarray(ws),
+                         atoms, alpha, beta, config, block, unit)
+            state = alt.State(*[np.array(a) for a in jax.device_get(new)])
+            compiled.set()
+            done = (state.converged | (state.iterations >= config.max_iter)) & (slot_frame >= 0)
+            finished = np.flatnonzero(done)
+            with lock:
+                shared["slot_its"] += B * block
+                shared["blocks"] += 1
+                if shared["out"] is None:
+                    shared["out"] = alt.State(*[np.zeros((F,) + a.shape[1:], a.dtype)
+                                                for a in state])
+                out = shared["out"]
+            if finished.size:
+                for name, a in zip(alt.State._fields, state):
+                    getattr(out, name)[slot_frame[finished]] = a[finished]
+                slot_frame[finished] = -1
+                if bar is not None:
+                    bar.update(finished.size)
+            waiting = queue.remaining()
+            n_live = int((slot_frame >= 0).sum()) + waiting
+            if n_live == 0:
+                break
+            # shrink the batch once the queue is drained
+            if waiting == 0:
+                nb = max(_bucket(n_live, batch_size), floor)
+                if nb < B:
+                    live = np.flatnonzero(slot_frame >= 0)
+                    keep = np.concatenate([live, np.flatnonzero(slot_frame < 0)[: nb - live.size]])
+                    slot_frame, Xs, ws = slot_frame[keep], Xs[keep], ws[keep]
+                    state = alt.State(*[a[keep] for a in state])
+                    B = nb
+
+    errors = []
+
+    def guarded(first):
+        try:
+            work(first)
+        except BaseException as e:  # re-raised in the caller's thread
+            errors.append(e)
+        finally:
+            compiled.set()  # never leave the other threads waiting on a failed first block
+
+    try:
+        if threads == 1:
+            work(True)
+        else:
+            target = _in_callers_context(guarded)
+            pool = [threading.Thread(target=target, args=(i == 0,), daemon=True)
+                    for i in range(threads)]
+            for t in pool:
+                t.start()
+            for t in pool:
+                t.join()
+            if errors:
+                raise errors[0]
+    finally:
+        if own_bar:
+            bar.close()
+    out = shared["out"]
     if stats is not None:
-        stats["slot_iterations"] = int(slot_its)
+        stats["slot_iterations"] = int(shared["slot_its"])
         stats["frame_iterations"] = int(out.iterations.sum())
-        stats["blocks"] = int(n_blocks)
+        stats["blocks"] = int(shared["blocks"])
+        stats["threads"] = threads
     return out
 
 
@@ -199,6 +341,8 @@ def _worker(args):
         # one core per worker: unpinned, the single-threaded workers share cores part of the
         # time (2 workers, 2 cores: 649 frames/s at the margin unpinned, 725 pinned)
         os.sched_setaffinity(0, {cpu})
+    kwargs = dict(kwargs)
+    kwargs.setdefault("threads", 1)  # this worker has one core
     if str(kwargs.get("dtype")) == "float64":
         jax.config.update("jax_enable_x64", True)  # this worker's own process
     if cache_dir:  # the parent's persistent compilation cache: workers then skip compiling

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sdm_jax._checks import as_array, nonneg_scalar, positive_int
-from sdm_jax._scheduler import schedule
+from sdm_jax._scheduler import default_threads, schedule
 from sdm_jax.camera import complete_rotation
 from sdm_jax.dictionary import Dictionary
 from sdm_jax.solvers import alternating as alt
@@ -147,7 +147,13 @@ def _check_cameras(R0, F):
 
 
 def _map_frames(fn, arrays, batch_size):
-    """``jit(vmap(fn))`` over frames in fixed-size chunks (the last padded) -> NumPy pytree."""
+    """``jit(vmap(fn))`` over frames in fixed-size chunks (the last padded) -> NumPy pytree.
+
+    One thread, unlike the SDM scheduler: these baselines batch LAPACK calls (Cholesky,
+    inverse), and on XLA CPU (jax 0.10.2) two threads running a program with a batched Cholesky
+    at the same time hang for good (a 10-line reproduction is in
+    benchmarks/results/throughput.md, "Multi-core").
+    """
     F = arrays[0].shape[0]
     B = min(_bucket_size(F), batch_size)
     f = jax.jit(jax.vmap(fn))  # baselines are compiled per call: their closures hold the atoms
@@ -213,7 +219,7 @@ def lift(x2d, dictionary: Dictionary, *, alpha: float = 0.1, beta: float = 10.0,
          tol: float = 1e-6, inner_max_iter: int = 50, inner_tol: float = 1e-6,
          rotation: str = "exact", normalize: bool = True, dtype=None, batch_size: int | None = None,
          block: int = 10, n_starts: int = 8, n_bases: int = 10, working_set: int | None = None,
-         anderson: int = 3, progress: bool = False) -> LiftResult:
+         anderson: int = 3, threads: int | None = None, progress: bool = False) -> LiftResult:
     """Lift 2D joints to 3D with the SDM (or the SR baseline).
 
     Args:
@@ -246,6 +252,9 @@ def lift(x2d, dictionary: Dictionary, *, alpha: float = 0.1, beta: float = 10.0,
         scheduler refill slots sooner (1,000 Human3.6M frames: 195 frames/s at 256 vs 147 at
         1024), and 4096 on accelerators); block: outer iterations between scheduler checks.
       n_starts: cameras tried by ``init="multistart"``; n_bases: atoms chosen by ``"pmp"``.
+      threads: scheduler threads, each with its own batch of ``batch_size`` slots (default: one
+        per usable core on CPU, 1 on accelerators). On 2 cores, 2 threads ran 1.9x one (README,
+        Throughput); 1 gives the single-threaded behaviour.
       progress: show a progress bar.
     Returns:
       :class:`LiftResult` (NumPy arrays; a leading axis of 1 is kept for a single frame input).
@@ -258,6 +267,7 @@ def lift(x2d, dictionary: Dictionary, *, alpha: float = 0.1, beta: float = 10.0,
         batch_size = 256 if jax.default_backend() == "cpu" else 4096
     positive_int(batch_size, "batch_size")
     positive_int(block, "block")
+    threads = default_threads() if threads is None else positive_int(threads, "threads")
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose one of {METHODS}")
     R0 = None
@@ -314,7 +324,7 @@ def lift(x2d, dictionary: Dictionary, *, alpha: float = 0.1, beta: float = 10.0,
                  np.zeros((Xj.shape[0], atoms.Bv.shape[0]), dtype))
     st = schedule(Xj.astype(dtype), wj.astype(dtype), atoms, jnp.asarray(alpha, dtype),
                   jnp.asarray(beta, dtype), config, dtype, int(batch_size), int(block), progress,
-                  init=start)
+                  init=start, threads=threads)
     if init == "multistart":
         best = st.objective.reshape(F, n_starts).argmin(axis=1) + n_starts * np.arange(F)
         st = alt.State(*[a[best] for a in st])

@@ -95,11 +95,15 @@ def test_zero_weight_joints_are_ignored(problem):
 def test_multistart_never_worse_than_any_start(problem):
     d = _dict(problem, dtype=jnp.float32)
     ms = lift(problem["X"], d, alpha=0.05, beta=0.5, init="multistart", n_starts=4, max_iter=200)
+    singles = []
     for R0 in yaw_starts(4):
         single = lift(problem["X"], d, alpha=0.05, beta=0.5, init=R0, max_iter=200)
         # the same start in a different batch rounds differently in float32, and the stopping
         # rule (relative change 1e-6) fixes the final objective only to about 1e-5
         assert np.all(ms.objective <= single.objective * (1 + 1e-5) + 1e-7)
+        singles.append(single.objective)
+    # the starts are really used: on these frames they reach different minima
+    assert np.ptp(np.array(singles), axis=0).max() > 1e-3
 
 
 def test_sr_method_uses_one_dictionary(problem):

@@ -7,6 +7,10 @@ NumPy/SciPy computation, and the scheduler against plain per-frame solves.
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -227,6 +231,37 @@ def test_scheduler_matches_per_frame_solve(weights):
     assert stats["slot_iterations"] >= stats["frame_iterations"]
 
 
+@pytest.mark.parametrize("weights", ["unit", "random"])
+def test_threads_sharing_the_queue_equal_one_thread(weights):
+    """Three threads with their own batches, refilled from one queue, give each frame the
+    result one thread gives at the same batch size: a batch row's arithmetic does not depend on
+    the other rows. Also checks that the caller's ``enable_x64`` (thread-local in JAX) reaches
+    the worker threads. (Against per-frame solves, batch 16 instead of 64 moves flat frames'
+    codes by up to 1e-3 at objectives equal to 3e-7, as in float32 at tol 1e-6; hence the
+    comparison at equal batch size.)"""
+    Bu, Bv = _atoms(10, 6, 4)
+    X = _frames(Bu, Bv, 70, 5)
+    F, _, P = X.shape
+    w = np.ones((F, P)) if weights == "unit" else np.random.default_rng(0).uniform(0.3, 1, (F, P))
+    with jax.enable_x64(True):
+        atoms = alt.Atoms.build(jnp.asarray(Bu), jnp.asarray(Bv))
+        cfg = alt.Config(max_iter=200, tol=1e-6)
+        a, b = jnp.float64(0.05), jnp.float64(1.0)
+        runs = []
+        for threads in (1, 3):
+            stats = {}
+            runs.append(sch.schedule(X, w, atoms, a, b, cfg, np.float64, 16, 3, False,
+                                     stats=stats, threads=threads))
+            assert stats["threads"] == threads
+            assert stats["frame_iterations"] == int(runs[-1].iterations.sum())
+    one, three = runs
+    assert three.cu.dtype == np.float64
+    np.testing.assert_array_equal(three.iterations, one.iterations)
+    np.testing.assert_allclose(three.objective, one.objective, rtol=1e-12)
+    np.testing.assert_allclose(three.cu, one.cu, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(three.R, one.R, rtol=1e-10, atol=1e-12)
+
+
 def _toy_inputs(d, F, seed):
     Bu = np.asarray(d.Bu, np.float64)
     rng = np.random.default_rng(seed)
@@ -252,3 +287,102 @@ def test_lift_stream_equals_lift():
     # chunks of 11 and the whole 30 run in different batch buckets (16 vs 64), whose batched
     # products round differently; 60 alternations amplify that to about 1e-8
     np.testing.assert_allclose(parts.pose3d, whole.pose3d, rtol=1e-6, atol=1e-7)
+
+
+def test_a_failing_thread_raises_in_the_caller(monkeypatch):
+    """An error inside a scheduler thread reaches the caller (no hang, no partial result)."""
+    from sdm_jax import Dictionary, lift
+    d = Dictionary.default("sdm")
+    X = _toy_inputs(d, 40, 3)
+    calls = []
+
+    def broken(*args, **kwargs):
+        calls.append(1)
+        raise RuntimeError("block failed")
+
+    monkeypatch.setattr(sch, "_block", broken)
+    with pytest.raises(RuntimeError, match="block failed"):
+        lift(X, d, threads=2, batch_size=16, max_iter=5)
+    assert calls  # the failure came from the worker's block, not from validation
+
+
+def _within(seconds, fn):
+    """``fn()`` in a daemon thread; fails (instead of hanging the suite) if it has not returned
+    after ``seconds``: XLA CPU can hang for good when threads run LAPACK batches concurrently."""
+    import threading
+    out = {}
+
+    def run():
+        try:
+            out["value"] = fn()
+        except BaseException as e:
+            out["error"] = e
+
+    t = threading.Thread(target=sch._in_callers_context(run), daemon=True)  # keeps enable_x64
+    t.start()
+    t.join(seconds)
+    assert not t.is_alive(), f"no result after {seconds} s: the threads hang"
+    if "error" in out:
+        raise out["error"]
+    return out["value"]
+
+
+def test_lift_threads_equal_one_thread():
+    """``lift(threads=2)``: the same per-frame results as one thread (float64), with unit and
+    random weights, and with ``beta = 0``, whose metric takes the ``eigh`` branch (a LAPACK call
+    inside the programs, which XLA CPU cannot run from two threads at once: the scheduler then
+    uses one thread, checked below)."""
+    from sdm_jax import Dictionary, lift
+    d = Dictionary.default("sdm")
+    X = _toy_inputs(d, 40, 4)
+    w = np.random.default_rng(4).uniform(0.3, 1.0, X[:, 0].shape)
+    with jax.enable_x64(True):
+        for kw in (dict(), dict(weights=w), dict(beta=0.0)):
+            kw = dict(max_iter=60, anderson=0, dtype="float64", batch_size=16, **kw)
+            one = lift(X, d, threads=1, **kw)
+            two = _within(600, lambda kw=kw: lift(X, d, threads=2, **kw))
+            assert two.pose3d.dtype == np.float64
+            np.testing.assert_array_equal(two.iterations, one.iterations)
+            np.testing.assert_allclose(two.objective, one.objective, rtol=1e-9)
+            np.testing.assert_allclose(two.pose3d, one.pose3d, rtol=1e-7, atol=1e-9)
+    Bu, Bv = _atoms(10, 6, 4)
+    with jax.enable_x64(True):
+        atoms = alt.Atoms.build(jnp.asarray(Bu), jnp.asarray(Bv))
+        for beta, used in ((0.0, 1), (1e-3, 2)):
+            stats = {}
+            Xb = _frames(Bu, Bv, 40, 6)
+            sch.schedule(Xb, np.ones(Xb[:, 0].shape), atoms, jnp.float64(0.05),
+                         jnp.float64(beta), alt.Config(max_iter=5), np.float64, 16, 3, False,
+                         stats=stats, threads=2)
+            assert stats["threads"] == used
+
+
+def test_threads_must_be_a_positive_integer():
+    from sdm_jax import Dictionary, lift
+    d = Dictionary.default("sdm")
+    X = _toy_inputs(d, 2, 5)
+    for bad in (0, -1, 1.5):
+        with pytest.raises(ValueError, match="threads must be a positive integer"):
+            lift(X, d, threads=bad)
+
+
+def test_configure_cpu_after_start_warns_and_reports(monkeypatch):
+    jnp.zeros(1).block_until_ready()  # the backend has started in this process
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    with pytest.warns(UserWarning, match="after JAX started"):
+        assert sch.configure_cpu() is False
+    assert sch.configure_cpu(warn=False) is False
+    assert "XLA_FLAGS" not in os.environ
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
+    assert sch.configure_cpu() is True  # already set by the caller
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=true")
+    assert sch.configure_cpu() is False  # the caller's explicit choice is kept
+
+
+def test_configure_cpu_before_start_sets_the_flag():
+    code = ("import os, sdm_jax; ok = sdm_jax.configure_cpu(); import jax.numpy as jnp; "
+            "jnp.ones(2).block_until_ready(); print(ok, os.environ['XLA_FLAGS'])")
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         check=True, timeout=300)
+    assert out.stdout.split() == ["True", "--xla_cpu_multi_thread_eigen=false"]

@@ -164,6 +164,13 @@ def projected_gram(G, R, S):
     return 0.5 * (Gt + Gt.T)
 
 
+def gauss_jordan_metric(beta, Gv):
+    """``()`` bool: whether :func:`_metric` takes the Gauss-Jordan branch for this ``beta`` and
+    dictionary Gram ``Gv`` ``(3P, 3P)`` (otherwise it calls LAPACK's ``eigh``, which the batch
+    scheduler must not run from several threads at once; see :func:`~sdm_jax._scheduler.schedule`)."""
+    return beta > 1e3 * jnp.finfo(Gv.dtype).eps * jnp.maximum(jnp.trace(Gv), 1.0)
+
+
 def _metric(Gv_t, beta, Gv):
     """``(M, Ainv)``: ``M = beta (Gv_t + beta I)^-1`` and ``(Gv_t + beta I)^+``, both ``(2P, 2P)``.
 
@@ -174,7 +181,7 @@ def _metric(Gv_t, beta, Gv):
     """
     m = Gv_t.shape[0]
     eye = jnp.eye(m, dtype=Gv_t.dtype)
-    fast_ok = beta > 1e3 * jnp.finfo(Gv_t.dtype).eps * jnp.maximum(jnp.trace(Gv), 1.0)
+    fast_ok = gauss_jordan_metric(beta, Gv)
 
     def fast(Gv_t):
         Ainv = spd_inverse(Gv_t + beta * eye)
