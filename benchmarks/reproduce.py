@@ -54,7 +54,7 @@ PROTOCOL_NAMES = ("h36m", "humaneva", "cmu")
 SETTINGS = {
     "h36m": {"alpha": 0.4, "beta": 20.0, "K": 258, "train_file": "h36m/positions_3d_10hz.npz",
              "train_every": 1, "sens_beta": 18.0, "sens_alpha": 0.15,
-             "test": {"stride": 1, "max_frames": 100, "views": None},
+             "test": {"stride": 1, "max_frames": 500, "views": None},
              "val_subjects": ["S8"],
              # gamma 0.1 (not the paper's 0.01) and Adam peak 3e-3: with unit-RMS poses and
              # unit-norm atoms, gamma 0.01 gives ~32-100 active atoms per pose and a 2 mm 3D fit,
@@ -66,11 +66,11 @@ SETTINGS = {
     "humaneva": {"alpha": 0.1, "beta": 10.0, "K": 168,
                  "train_file": "humaneva/data_3d_humaneva15.npz", "train_every": 1,
                  "sens_beta": 10.0, "sens_alpha": 0.1,
-                 "test": {"stride": 1, "max_frames": 100, "views": None},
+                 "test": {"stride": 1, "max_frames": 500, "views": None},
                  "val_subjects": ["Train/S1", "Train/S2", "Train/S3"]},
     "cmu": {"alpha": 1.5, "beta": 20.0, "K": 158, "train_file": "cmu/positions_3d.npz",
             "train_every": 4, "sens_beta": 8.0, "sens_alpha": 1.0,
-            "test": {"stride": 1, "max_frames": 100, "views": None},
+            "test": {"stride": 1, "max_frames": 500, "views": None},
             "val_subjects": ["train"]},
 }
 LEARN = {"gamma": 0.01, "eta": 1.0, "steps": 300, "batch_size": 512, "seed": 0,
@@ -665,7 +665,7 @@ def parse_args(argv=None):
                          "1-point tuning grid, 2-point sensitivity curves, 2 noise levels")
     ap.add_argument("--stride", type=int, default=None, help="frame stride per sequence")
     ap.add_argument("--max-frames", type=int, default=None,
-                    help="test frames per protocol, evenly spaced (default 100)")
+                    help="test frames per protocol, evenly spaced (default 500)")
     ap.add_argument("--views", nargs="+", default=None, help="h36m cameras (1..4; default all)")
     ap.add_argument("--h36m-test-file", type=Path, default=None,
                     help="h36m: test positions file in the same format (default the shared one)")
@@ -690,9 +690,6 @@ def parse_args(argv=None):
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    from sdm_jax import configure_cpu
-
-    configure_cpu(warn=False)  # lift's threads: one XLA program per core
     if not args.data_root.is_dir():
         raise SystemExit(f"data root not found: {args.data_root}")
     args.out.mkdir(parents=True, exist_ok=True)

@@ -364,12 +364,12 @@ CASES = dict(jax=case_jax, stream=case_stream, numpy_batch=case_numpy_batch,
              numpy_frame=case_numpy_frame, waste=case_waste, flops=case_flops, peak=case_peak)
 
 
-def _sub(name, timeout=None, xla_default=False, **kw):
-    """One case in a fresh interpreter. ``xla_default``: leave XLA's multi-threaded Eigen on
-    (the case process otherwise calls ``configure_cpu`` first, as the ``sdm`` CLI does)."""
+def _sub(name, timeout=None, single_eigen=False, **kw):
+    """One case in a fresh interpreter. ``single_eigen``: with
+    ``--xla_cpu_multi_thread_eigen=false`` (no measurable effect with lift's threads here)."""
     cmd = [sys.executable, __file__, "--case", name, "--args", json.dumps(kw)]
-    env = dict(os.environ, SDM_XLA_DEFAULT="1") if xla_default else None
-    print("  $", "SDM_XLA_DEFAULT=1" if xla_default else "", " ".join(cmd[1:]), flush=True)
+    env = dict(os.environ, SDM_XLA_SINGLE_EIGEN="1") if single_eigen else None
+    print("  $", "SDM_XLA_SINGLE_EIGEN=1" if single_eigen else "", " ".join(cmd[1:]), flush=True)
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=REPO, env=env)
     if p.returncode:
         print(p.stderr[-3000:], file=sys.stderr)
@@ -400,9 +400,9 @@ def main(argv=None):
     ap.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "throughput.json"))
     a = ap.parse_args(argv)
     if a.case:
-        if not os.environ.get("SDM_XLA_DEFAULT"):  # the xla_default case measures without it
-            from sdm_jax import configure_cpu
-            configure_cpu()
+        if os.environ.get("SDM_XLA_SINGLE_EIGEN"):  # the single_eigen case (set before jax runs)
+            os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " "
+                                       "--xla_cpu_multi_thread_eigen=false").strip()
         print(json.dumps(CASES[a.case](**json.loads(a.args))))
         return
     prepare()
@@ -414,16 +414,14 @@ def main(argv=None):
                             block=blk, data="H36M S9 GT 2D, 4 cameras, 10 Hz"))
     import jax
     res["machine"]["jax"] = jax.__version__
-    # the machine's matmul peak with XLA's own threading (all cores), and one core's
-    res["peak"] = _sub("peak", xla_default=True)
-    res["peak_one_thread"] = _sub("peak")
+    res["peak"] = _sub("peak")  # XLA's own threading: both cores
     res["jax"] = {str(n): _sub("jax", n=n, repeats=a.repeats if n <= 1000 else 1, batch_size=bs,
                                block=blk) for n in a.sizes}
-    # one scheduler thread (one core's worth), and two threads with XLA's default threading
+    # one scheduler thread (one core's worth), and the threads with single-threaded Eigen
     res["jax_one_thread"] = {str(n): _sub("jax", n=n, repeats=1, batch_size=bs, block=blk,
                                           threads=1) for n in a.sizes[-1:]}
-    res["jax_xla_default"] = {str(n): _sub("jax", n=n, repeats=1, batch_size=bs, block=blk,
-                                           xla_default=True) for n in a.sizes[-1:]}
+    res["jax_single_eigen"] = {str(n): _sub("jax", n=n, repeats=1, batch_size=bs, block=blk,
+                                            single_eigen=True) for n in a.sizes[-1:]}
     # plain alternation (no Anderson mixing), and the NumPy baselines' algorithm: that and
     # FISTA on all K atoms
     res["jax_plain"] = {str(n): _sub("jax", n=n, repeats=a.repeats, batch_size=bs, block=blk,

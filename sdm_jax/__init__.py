@@ -12,7 +12,7 @@ except PackageNotFoundError:  # running from a source tree that was not installe
     __version__ = "0.0.0+local"
 
 from sdm_jax import data, io, metrics
-from sdm_jax._scheduler import configure_cpu, lift_parallel, lift_stream
+from sdm_jax._scheduler import lift_parallel, lift_stream
 from sdm_jax.dictionary import Dictionary
 from sdm_jax.implicit import DiffSolution, solve_differentiable
 from sdm_jax.learn import (
@@ -44,7 +44,6 @@ __all__ = [
     "align_to_reference",
     "build_protocol",
     "compose",
-    "configure_cpu",
     "convert",
     "convex_init",
     "convex_relaxation",

@@ -69,47 +69,6 @@ class _Queue:
             return self.n - self.next
 
 
-_CONCURRENT_FLAG = "--xla_cpu_multi_thread_eigen=false"
-
-
-def configure_cpu(warn: bool = True) -> bool:
-    """Let :func:`~sdm_jax.lift.lift`'s threads run one XLA program per core: turns off XLA's
-    multi-threaded Eigen for this process by adding ``--xla_cpu_multi_thread_eigen=false`` to
-    ``XLA_FLAGS``. Call it before JAX runs anything (the flag is read when the backend starts);
-    the ``sdm`` CLI and the benchmarks call it first thing.
-
-    Why: each program's Eigen calls would otherwise spread over all cores, and two threads'
-    programs then contend for them (10,000 Human3.6M frames on 2 cores, 2 threads: 413
-    frames/s with the flag unset, 642 with it; README, Throughput). The flag only changes how
-    single large matmuls use the cores, never results; large dense work elsewhere in the same
-    process gets one core per program, so leave it off if that is your main workload.
-
-    Args:
-      warn: warn when it comes too late (the CLI passes ``False``: under a test runner or a
-        notebook that already used JAX it just runs as configured).
-    Returns:
-      ``True`` if the flag is set for this process (now or already), ``False`` if the backend
-      had already started without it.
-    """
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_cpu_multi_thread_eigen" in flags:
-        return _CONCURRENT_FLAG in flags.split()
-    try:
-        from jax._src import xla_bridge
-        started = xla_bridge.backends_are_initialized()
-    except (ImportError, AttributeError):  # private API: assume the worst
-        started = True
-    if started:
-        if not warn:
-            return False
-        import warnings
-        warnings.warn("sdm_jax.configure_cpu() came after JAX started its backend; set "
-                      f"XLA_FLAGS={_CONCURRENT_FLAG} in the environment instead", stacklevel=2)
-        return False
-    os.environ["XLA_FLAGS"] = (flags + " " + _CONCURRENT_FLAG).strip()
-    return True
-
-
 def _in_callers_context(fn):
     """``fn`` wrapped to run under the calling thread's JAX settings: ``jax.enable_x64``,
     ``jax.default_device`` and ``jax.default_matmul_precision`` are thread-local, so a worker
@@ -153,7 +112,7 @@ def schedule(Xn, w, atoms, alpha, beta, config, dtype, batch_size, block, progre
     (intra-op threads add about 4 %), so concurrent programs are how one process uses several
     cores (benchmarks/results/throughput.md, "Multi-core"); a batch row's arithmetic does not
     depend on the other rows, so the result equals one thread's at the same batch size. One
-    thread is used when ``beta`` is so small that the metric needs LAPACK (see below).
+    thread is used when a step needs LAPACK (``beta`` ~ 0, or ``rotation="svd"`` / ``"ls"``).
 
     Args:
       Xn: ``(F, 2, P)`` normalised 2D joints; w: ``(F, P)`` weights (all ones selects the
@@ -166,17 +125,19 @@ def schedule(Xn, w, atoms, alpha, beta, config, dtype, batch_size, block, progre
         frozen slots included), ``frame_iterations`` (the sum of the frames' own counts),
         ``blocks`` and ``threads``.
       bar: an open tqdm bar to advance instead of making one (used by :func:`lift_stream`).
-      threads: scheduler threads (at most one per 16 frames; one when the metric needs LAPACK).
+      threads: scheduler threads (at most one per 16 frames; one when a step needs LAPACK).
     Returns:
       :class:`~alt.State` with a leading frame axis ``F`` (NumPy arrays).
     """
     F = Xn.shape[0]
     unit = bool(np.all(w == 1))
     threads = max(1, min(int(threads), -(-F // 16)))
-    if atoms.Bv.shape[0] and not bool(alt.gauss_jordan_metric(beta, atoms.Gv)):
-        # beta ~ 0: the metric calls LAPACK's eigh, whose batched kernel waits on XLA's
-        # intra-op pool from inside a pool worker; two threads' programs then wait on each
-        # other for good (seen here; throughput.md, "Multi-core")
+    lapack = config.rotation != "exact" or (  # "svd" / "ls" rotation steps call LAPACK
+        atoms.Bv.shape[0] > 0 and not bool(alt.gauss_jordan_metric(beta, atoms.Gv)))
+    if lapack:
+        # beta ~ 0 (the metric's eigh) or a LAPACK rotation step: jaxlib's batched LAPACK
+        # kernels wait on XLA's intra-op pool from inside a pool worker, so two threads'
+        # programs can wait on each other for good (seen here; throughput.md, "Multi-core")
         threads = 1
     queue = _Queue(F)
     own_bar = False
@@ -185,6 +146,7 @@ def schedule(Xn, w, atoms, alpha, beta, config, dtype, batch_size, block, progre
         bar = tqdm(total=F, desc="lift", unit="solve")
         own_bar = True
     shared = {"out": None, "slot_its": 0, "blocks": 0}
+    errors = []
     lock = threading.Lock()
     # the first thread compiles the batch program alone; the others would compile it again
     compiled = threading.Event()
@@ -200,7 +162,7 @@ def schedule(Xn, w, atoms, alpha, beta, config, dtype, batch_size, block, progre
         state = None
         if not first:
             compiled.wait()
-        while True:
+        while not errors:  # another thread failed: stop, the caller re-raises its error
             empty = np.flatnonzero(slot_frame < 0)
             idx = queue.take(len(empty))
             fresh = empty[:idx.size]
@@ -254,12 +216,10 @@ def schedule(Xn, w, atoms, alpha, beta, config, dtype, batch_size, block, progre
                     state = alt.State(*[a[keep] for a in state])
                     B = nb
 
-    errors = []
-
     def guarded(first):
         try:
             work(first)
-        except BaseException as e:  # re-raised in the caller's thread
+        except BaseException as e:  # noqa: BLE001 - re-raised in the caller's thread
             errors.append(e)
         finally:
             compiled.set()  # never leave the other threads waiting on a failed first block
@@ -359,12 +319,11 @@ def lift_parallel(x2d, dictionary, *, n_workers: int | None = None, weights=None
     run by its own process on one XLA CPU thread, pinned to its own core when there are enough
     (default: one worker per core).
 
-    Why processes and not ``jax.sharding`` over forced host devices: XLA CPU gets little from
-    intra-op threads on these small per-frame ops (about 4 % beyond one core), and its
-    host-platform "devices" share one process and one thread pool; see
-    benchmarks/results/throughput.md for what was measured. Each frame's iterates do not depend
-    on the other frames, so the result equals one process's up to float rounding of batched
-    products (the tests check it).
+    :func:`~sdm_jax.lift.lift` itself now uses every core through its scheduler threads,
+    without this function's worker start-up (about 6 s per call); this remains for workloads
+    that must be isolated per process. Each frame's iterates do not depend on the other frames,
+    so the result equals one process's up to float rounding of batched products (the tests
+    check it). See benchmarks/results/throughput.md, "Multi-core", for what was measured.
 
     Each worker compiles its own programs (tens of seconds) unless JAX's persistent compilation
     cache is configured in this process (``jax_compilation_cache_dir``; the ``sdm`` CLI sets

@@ -95,9 +95,6 @@ def _compilation_cache():
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    from sdm_jax._scheduler import configure_cpu
-
-    configure_cpu(warn=False)  # lift's threads: one program per core (README, Throughput)
     _compilation_cache()
     try:
         return int(args.func(args) or 0)

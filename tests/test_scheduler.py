@@ -7,10 +7,6 @@ NumPy/SciPy computation, and the scheduler against plain per-frame solves.
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -315,7 +311,7 @@ def _within(seconds, fn):
     def run():
         try:
             out["value"] = fn()
-        except BaseException as e:
+        except BaseException as e:  # noqa: BLE001 - re-raised by the caller
             out["error"] = e
 
     t = threading.Thread(target=sch._in_callers_context(run), daemon=True)  # keeps enable_x64
@@ -348,12 +344,13 @@ def test_lift_threads_equal_one_thread():
     Bu, Bv = _atoms(10, 6, 4)
     with jax.enable_x64(True):
         atoms = alt.Atoms.build(jnp.asarray(Bu), jnp.asarray(Bv))
-        for beta, used in ((0.0, 1), (1e-3, 2)):
+        for beta, rotation, used in ((0.0, "exact", 1), (1e-3, "exact", 2), (1.0, "svd", 1),
+                                     (1.0, "ls", 1)):
             stats = {}
             Xb = _frames(Bu, Bv, 40, 6)
             sch.schedule(Xb, np.ones(Xb[:, 0].shape), atoms, jnp.float64(0.05),
-                         jnp.float64(beta), alt.Config(max_iter=5), np.float64, 16, 3, False,
-                         stats=stats, threads=2)
+                         jnp.float64(beta), alt.Config(max_iter=5, rotation=rotation),
+                         np.float64, 16, 3, False, stats=stats, threads=2)
             assert stats["threads"] == used
 
 
@@ -364,25 +361,3 @@ def test_threads_must_be_a_positive_integer():
     for bad in (0, -1, 1.5):
         with pytest.raises(ValueError, match="threads must be a positive integer"):
             lift(X, d, threads=bad)
-
-
-def test_configure_cpu_after_start_warns_and_reports(monkeypatch):
-    jnp.zeros(1).block_until_ready()  # the backend has started in this process
-    monkeypatch.delenv("XLA_FLAGS", raising=False)
-    with pytest.warns(UserWarning, match="after JAX started"):
-        assert sch.configure_cpu() is False
-    assert sch.configure_cpu(warn=False) is False
-    assert "XLA_FLAGS" not in os.environ
-    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
-    assert sch.configure_cpu() is True  # already set by the caller
-    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=true")
-    assert sch.configure_cpu() is False  # the caller's explicit choice is kept
-
-
-def test_configure_cpu_before_start_sets_the_flag():
-    code = ("import os, sdm_jax; ok = sdm_jax.configure_cpu(); import jax.numpy as jnp; "
-            "jnp.ones(2).block_until_ready(); print(ok, os.environ['XLA_FLAGS'])")
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
-                         check=True, timeout=300)
-    assert out.stdout.split() == ["True", "--xla_cpu_multi_thread_eigen=false"]
