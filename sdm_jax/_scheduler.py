@@ -320,7 +320,7 @@ def lift_parallel(x2d, dictionary, *, n_workers: int | None = None, weights=None
     (default: one worker per core).
 
     :func:`~sdm_jax.lift.lift` itself now uses every core through its scheduler threads,
-    without this function's worker start-up (about 6 s per call); this remains for workloads
+    without this function's worker start-up (6-12 s per call, measured); this remains for workloads
     that must be isolated per process. Each frame's iterates do not depend on the other frames,
     so the result equals one process's up to float rounding of batched products (the tests
     check it). See benchmarks/results/throughput.md, "Multi-core", for what was measured.

@@ -151,7 +151,7 @@ def _map_frames(fn, arrays, batch_size):
 
     One thread, unlike the SDM scheduler: these baselines batch LAPACK calls (Cholesky,
     inverse), and on XLA CPU (jax 0.10.2) two threads running a program with a batched Cholesky
-    at the same time hang for good (a 10-line reproduction is in
+    at the same time can hang for good (benchmarks/lapack_threads_hang.py reproduces it;
     benchmarks/results/throughput.md, "Multi-core").
     """
     F = arrays[0].shape[0]
@@ -253,8 +253,8 @@ def lift(x2d, dictionary: Dictionary, *, alpha: float = 0.1, beta: float = 10.0,
         1024), and 4096 on accelerators); block: outer iterations between scheduler checks.
       n_starts: cameras tried by ``init="multistart"``; n_bases: atoms chosen by ``"pmp"``.
       threads: scheduler threads, each with its own batch of ``batch_size`` slots (default: one
-        per usable core on CPU, 1 on accelerators). On 2 cores, 2 threads ran 1.9x one (README,
-        Throughput); 1 gives the single-threaded behaviour.
+        per usable core on CPU, 1 on accelerators). On 2 cores, 10,000 Human3.6M frames: 276
+        frames/s on 1 thread, 563 on 2 (README, Throughput).
       progress: show a progress bar.
     Returns:
       :class:`LiftResult` (NumPy arrays; a leading axis of 1 is kept for a single frame input).
