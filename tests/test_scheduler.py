@@ -200,19 +200,24 @@ def test_naive_slot_iterations_hand_example():
     assert sch.naive_slot_iterations([3], 8) == 3
 
 
+def _scheduler_problem(weights):
+    """70 planted frames (K = 10, Kv = 6, P = 4), unit or random weights, float64 atoms and the
+    solver settings both scheduler tests use; call inside ``jax.enable_x64``."""
+    Bu, Bv = _atoms(10, 6, 4)
+    X = _frames(Bu, Bv, 70, 5)
+    F, _, P = X.shape
+    w = np.ones((F, P)) if weights == "unit" else np.random.default_rng(0).uniform(0.3, 1, (F, P))
+    atoms = alt.Atoms.build(jnp.asarray(Bu), jnp.asarray(Bv))
+    return X, w, atoms, alt.Config(max_iter=200, tol=1e-6), jnp.float64(0.05), jnp.float64(1.0)
+
+
 @pytest.mark.parametrize("weights", ["unit", "random"])
 def test_scheduler_matches_per_frame_solve(weights):
     """Slot refilling, blocks and shrinking buckets change nothing per frame (float64, where a
     stop at tol 1e-6 is far from rounding; in float32 it is within a few ulps, so batch shape
     can move a stop by an iteration or two)."""
-    Bu, Bv = _atoms(10, 6, 4)
-    X = _frames(Bu, Bv, 70, 5)
-    F, _, P = X.shape
-    w = np.ones((F, P)) if weights == "unit" else np.random.default_rng(0).uniform(0.3, 1, (F, P))
     with jax.enable_x64(True):
-        atoms = alt.Atoms.build(jnp.asarray(Bu), jnp.asarray(Bv))
-        cfg = alt.Config(max_iter=200, tol=1e-6)
-        a, b = jnp.float64(0.05), jnp.float64(1.0)
+        X, w, atoms, cfg, a, b = _scheduler_problem(weights)
         stats = {}
         out = sch.schedule(X, w, atoms, a, b, cfg, np.float64, 64, 3, False, stats=stats)
         S_of = (lambda w: None) if weights == "unit" else residual_operator
@@ -235,14 +240,8 @@ def test_threads_sharing_the_queue_equal_one_thread(weights):
     the worker threads. (Against per-frame solves, batch 16 instead of 64 moves flat frames'
     codes by up to 1e-3 at objectives equal to 3e-7, as in float32 at tol 1e-6; hence the
     comparison at equal batch size.)"""
-    Bu, Bv = _atoms(10, 6, 4)
-    X = _frames(Bu, Bv, 70, 5)
-    F, _, P = X.shape
-    w = np.ones((F, P)) if weights == "unit" else np.random.default_rng(0).uniform(0.3, 1, (F, P))
     with jax.enable_x64(True):
-        atoms = alt.Atoms.build(jnp.asarray(Bu), jnp.asarray(Bv))
-        cfg = alt.Config(max_iter=200, tol=1e-6)
-        a, b = jnp.float64(0.05), jnp.float64(1.0)
+        X, w, atoms, cfg, a, b = _scheduler_problem(weights)
         runs = []
         for threads in (1, 3):
             stats = {}
@@ -333,8 +332,8 @@ def test_lift_threads_equal_one_thread():
     X = _toy_inputs(d, 40, 4)
     w = np.random.default_rng(4).uniform(0.3, 1.0, X[:, 0].shape)
     with jax.enable_x64(True):
-        for kw in (dict(), dict(weights=w), dict(beta=0.0)):
-            kw = dict(max_iter=60, anderson=0, dtype="float64", batch_size=16, **kw)
+        for extra in ({}, {"weights": w}, {"beta": 0.0}):
+            kw = {"max_iter": 60, "anderson": 0, "dtype": "float64", "batch_size": 16, **extra}
             one = lift(X, d, threads=1, **kw)
             two = _within(600, lambda kw=kw: lift(X, d, threads=2, **kw))
             assert two.pose3d.dtype == np.float64
