@@ -274,7 +274,7 @@ def test_lift_stream_equals_lift():
         # plain alternation: with Anderson mixing a rounding-level difference between batch
         # buckets can flip an accept/reject decision and change a frame's path (seen: 29 vs 60
         # iterations for one of 30 frames); streaming itself changes nothing
-        kw = dict(max_iter=60, dtype="float64", anderson=0)
+        kw = {"max_iter": 60, "dtype": "float64", "anderson": 0}
         whole = lift(X, d, **kw)
         parts = sch.concat_results(sch.lift_stream((X[i:i + 11] for i in range(0, 30, 11)), d,
                                                    progress=False, **kw))
