@@ -10,10 +10,10 @@ ridge metric needs ``eigh``. Seen with jax/jaxlib 0.10.2 on this 2-core machine,
 (``EigenvalueDecompositionSymmetric...::Kernel``) running on an intra-op pool worker
 (``tf_XLAEigen``) inside ``jax::ParallelBatchMap``, waiting on a ``BlockingCounter`` for batch
 slices it queued on that same pool; with both workers inside such a kernel nobody runs the
-slices. It is a race: on the idle machine, 2 of 2 runs of a batched Cholesky hung, one of an
-inverse, and a test lifting with ``beta = 0`` (``eigh``) in two threads; while other jobs kept
-both cores busy, all four ops ran through. Batch 1 (nothing to split) did not hang; the
-matmul-only SDM programs never did.
+slices. It is a race. On the idle machine this script's ``cholesky`` hung in 4 of 4 runs (two
+scratch runs, then two of this script), ``inv`` once, ``eigh`` ran through, but ``eigh`` hung a
+test lifting with ``beta = 0`` in two threads; while other jobs kept both cores busy, all four
+ops ran through. Batch 1 (nothing to split) did not hang; the matmul-only SDM programs never did.
 
 Exit status 0 if both threads finished, 1 if they hung (the script then exits without them).
 """
