@@ -99,7 +99,7 @@ def test_rotation_step_is_global_minimiser(seed):
     starts = Rotation.random(300, random_state=seed).as_matrix()
     best = np.inf
     for Q in starts[:: 10]:
-        r = minimize(lambda w: _local_cost(w, Q, C, N), np.zeros(3), method="BFGS")
+        r = minimize(lambda w, Q=Q: _local_cost(w, Q, C, N), np.zeros(3), method="BFGS")
         best = min(best, r.fun)
     with jax.enable_x64(True):
         R = rot.rotation_step(jnp.asarray(C), jnp.asarray(N), jnp.asarray(np.eye(2, 3)))
@@ -176,7 +176,7 @@ def test_unit_weight_path_equals_explicit_S():
         for anderson, rtol_f, atol_c in ((0, 1e-12, 1e-7), (3, 1e-9, 1e-5)):
             cfg = alt.Config(tol=1e-10, inner_tol=1e-10, inner_max_iter=200, anderson=anderson)
             # one compiled program per kernel (an eager solve per frame recompiles its loop)
-            run = jax.jit(jax.vmap(lambda x, S: alt.solve(x, S, atoms, 0.05, 1.0, cfg),
+            run = jax.jit(jax.vmap(lambda x, S, cfg=cfg: alt.solve(x, S, atoms, 0.05, 1.0, cfg),
                                    in_axes=(0, None)))
             a, b = run(jnp.asarray(X), S), run(jnp.asarray(X), None)
             np.testing.assert_allclose(np.asarray(a.objective), np.asarray(b.objective),
