@@ -183,13 +183,16 @@ def _newton_polish(z, Q0, theta, S, mask, sign, n_steps, damping):
     return jax.lax.fori_loop(0, n_steps, body, (z, Q0))
 
 
-def _implicit(Xn, S, Bu_f, Bv_f, alpha, beta, config, polish, damping):
-    """Primal by Algorithm 1, polish, IFT derivative. Returns ``(Q (3,3), cu, cv, info)``."""
+def _implicit(Xn, S, Bu_f, Bv_f, alpha, beta, config, polish, damping, R0=None):
+    """Primal by Algorithm 1 (from ``R0`` ``(2, 3)``, identity when ``None``), polish, IFT
+    derivative. Returns ``(Q (3,3), cu, cv, info)``."""
     K, Kv = Bu_f.shape[0], Bv_f.shape[0]
     P = S.shape[0]
     atoms = alt.Atoms.build(sg(Bu_f).reshape(K, 3, P),
                             None if Kv == 0 else sg(Bv_f).reshape(Kv, 3, P))
-    st = alt.solve(sg(Xn), sg(S), atoms, sg(alpha), sg(beta), config)
+    start = alt.init_state(atoms, Xn.dtype, R0=None if R0 is None else sg(R0),
+                           anderson=config.anderson)
+    st = alt.solve(sg(Xn), sg(S), atoms, sg(alpha), sg(beta), config, state=start)
     mask = (st.cu != 0).astype(Xn.dtype)
     sign = jnp.sign(st.cu)
     theta = (Xn, Bu_f, Bv_f, alpha, beta)
@@ -315,7 +318,8 @@ def _check(x2d, Bu, Bv, weights, mode, n_unroll, n_inner, polish):
 def solve_differentiable(x2d, Bu, Bv=None, alpha=0.1, beta=1.0, *, weights=None,
                          config: alt.Config | None = None, mode: str = "implicit",
                          n_unroll: int = 50, n_inner: int = 50, polish: int = 2,
-                         normalize: bool = True, damping: float = 0.0) -> DiffSolution:
+                         normalize: bool = True, damping: float = 0.0,
+                         R0=None) -> DiffSolution:
     """Solve one SDM (or SR, ``Bv=None``) frame, differentiably in every input.
 
     Pure per-frame function: ``jax.vmap`` it over frames (and ``jit`` it).
@@ -334,6 +338,9 @@ def solve_differentiable(x2d, Bu, Bv=None, alpha=0.1, beta=1.0, *, weights=None,
       normalize: centre and scale the frame as :func:`sdm_jax.lift` does (differentiably);
         ``alpha``/``beta`` then refer to the normalised problem and outputs are rescaled.
       damping: ``() >= 0`` added to the Hessian diagonal in the implicit solve (0 = exact).
+      R0: ``(2, 3)`` start camera of the primal (orthonormal rows; implicit mode), e.g. a
+        multistart winner or, for training, the true camera; the identity when ``None``. Not
+        differentiated: the derivative is that of the solution the primal reached.
     Returns:
       :class:`DiffSolution` of ``(3, P)``, ``(3, P)``, ``(2, 3)``, ``(K,)``, ``(Kv,)`` arrays and
       diagnostics, in the result dtype of ``x2d`` and ``Bu``.
@@ -341,6 +348,16 @@ def solve_differentiable(x2d, Bu, Bv=None, alpha=0.1, beta=1.0, *, weights=None,
       ValueError: wrong shapes, NaN/inf (for concrete inputs), unknown mode.
     """
     _check(x2d, Bu, Bv, weights, mode, n_unroll, n_inner, polish)
+    if R0 is not None:
+        if tuple(jnp.shape(R0)) != (2, 3):
+            raise ValueError(f"R0 must have shape (2, 3), got {jnp.shape(R0)}")
+        if mode != "implicit":
+            raise ValueError("R0 is supported in mode='implicit' only")
+        _concrete_finite(R0, "R0")
+        if not isinstance(R0, jax.core.Tracer):
+            R0n = np.asarray(R0, np.float64)
+            if np.abs(R0n @ R0n.T - np.eye(2)).max() > 1e-3:
+                raise ValueError("R0 must have orthonormal rows (a weak-perspective camera)")
     dtype = jnp.result_type(x2d, Bu, jnp.float32)
     X = jnp.asarray(x2d, dtype)
     K, _, P = jnp.shape(Bu)
@@ -357,7 +374,8 @@ def solve_differentiable(x2d, Bu, Bv=None, alpha=0.1, beta=1.0, *, weights=None,
         Xn, scale = X, jnp.ones((), dtype)
     config = default_config(dtype) if config is None else config
     if mode == "implicit":
-        Q, cu, cv, info = _implicit(Xn, S, Bu_f, Bv_f, alpha, beta, config, polish, damping)
+        R0 = None if R0 is None else jnp.asarray(R0, dtype)
+        Q, cu, cv, info = _implicit(Xn, S, Bu_f, Bv_f, alpha, beta, config, polish, damping, R0)
     else:
         Q, cu, cv, info = _unrolled(Xn, S, Bu_f, Bv_f, alpha, beta, config, n_unroll, n_inner)
     Y = (cu @ Bu_f + cv @ Bv_f).reshape(3, P)

@@ -79,26 +79,33 @@ class SDMLayer(eqx.Module):
     def beta(self):
         return jnp.exp(self.log_beta)
 
-    def solve(self, x2d, weights=None) -> DiffSolution:
-        """Full solutions for ``(F, 2, P)`` input (optional ``(F, P)`` weights), batched."""
+    def solve(self, x2d, weights=None, R0=None) -> DiffSolution:
+        """Full solutions for ``(F, 2, P)`` input (optional ``(F, P)`` weights and ``(F, 2, 3)``
+        start cameras, identity when ``None``), batched."""
         x2d = jnp.asarray(x2d)
         if x2d.ndim != 3 or x2d.shape[1] != 2 or x2d.shape[2] != self.Bu.shape[2]:
             raise ValueError(f"x2d must have shape (F, 2, {self.Bu.shape[2]}), got {x2d.shape}")
 
-        def one(x, w):
+        if R0 is not None and tuple(jnp.shape(R0)) != (x2d.shape[0], 2, 3):
+            raise ValueError(f"R0 must have shape ({x2d.shape[0]}, 2, 3), got {jnp.shape(R0)}")
+
+        def one(x, w, r):
             return solve_differentiable(x, self.Bu, self.Bv, self.alpha, self.beta, weights=w,
-                                        config=self.config, polish=self.polish)
+                                        config=self.config, polish=self.polish, R0=r)
 
-        if weights is None:
-            return jax.vmap(lambda x: one(x, None))(x2d)
-        return jax.vmap(one)(x2d, jnp.asarray(weights))
+        w = None if weights is None else jnp.asarray(weights)
+        r = None if R0 is None else jnp.asarray(R0)
+        return jax.vmap(one, in_axes=(0, None if w is None else 0, None if r is None else 0))(
+            x2d, w, r)
 
-    def __call__(self, x2d, weights=None):
-        """``(F, 2, P)`` 2D joints -> ``(F, 3, P)`` 3D poses (``(2, P)`` -> ``(3, P)``)."""
+    def __call__(self, x2d, weights=None, R0=None):
+        """``(F, 2, P)`` 2D joints -> ``(F, 3, P)`` 3D poses (``(2, P)`` -> ``(3, P)``); optional
+        weights ``(F, P)`` and start cameras ``(F, 2, 3)`` (see :meth:`solve`)."""
         single = jnp.ndim(x2d) == 2
-        x = jnp.asarray(x2d)[None] if single else x2d
-        w = None if weights is None else (jnp.asarray(weights)[None] if single else weights)
-        s = self.solve(x, w)
+        lead = (lambda a: None if a is None else jnp.asarray(a)[None]) if single else (
+            lambda a: a)
+        x, w, r = lead(x2d), lead(weights), lead(R0)
+        s = self.solve(x, w, r)
         out = s.pose3d_camera if self.output == "camera" else s.pose3d
         return out[0] if single else out
 
@@ -118,9 +125,9 @@ class SDMLayer(eqx.Module):
                                       metadata=metadata, dtype=self.Bu.dtype)
 
 
-def pa_mpjpe_loss(layer: SDMLayer, x2d, gt3d):
-    """Mean PA-MPJPE of ``layer(x2d)`` ``(F, 2, P)`` against ``gt3d`` ``(F, 3, P)``: ``()``."""
-    return jnp.mean(pa_mpjpe(layer(x2d), gt3d))
+def pa_mpjpe_loss(layer: SDMLayer, x2d, gt3d, R0=None):
+    """Mean PA-MPJPE of ``layer(x2d, R0=R0)`` ``(F, 2, P)`` against ``gt3d`` ``(F, 3, P)``: ``()``."""
+    return jnp.mean(pa_mpjpe(layer(x2d, R0=R0), gt3d))
 
 
 class FitResult(NamedTuple):
@@ -133,7 +140,7 @@ class FitResult(NamedTuple):
 
 def fit(layer: SDMLayer, x2d, gt3d, *, steps: int = 30, learning_rate: float = 1e-3,
         batch_size: int = 32, train_hyper: bool = True, seed: int = 0,
-        progress: bool = True) -> FitResult:
+        progress: bool = True, R0=None) -> FitResult:
     """Supervised fine-tuning with Adam: minibatches of ``(F, 2, P)`` / ``(F, 3, P)`` pairs.
 
     Args:
@@ -142,6 +149,8 @@ def fit(layer: SDMLayer, x2d, gt3d, *, steps: int = 30, learning_rate: float = 1
       steps, learning_rate, batch_size, seed: Adam on minibatches drawn without replacement.
       train_hyper: also learn ``log_alpha``/``log_beta`` (else only the dictionaries).
       progress: tqdm bar.
+      R0: optional ``(F, 2, 3)`` start cameras of the training frames (e.g. the true cameras:
+        the gradient is then that of the solution in the right basin); identity otherwise.
     Returns:
       :class:`FitResult`.
     """
@@ -149,6 +158,14 @@ def fit(layer: SDMLayer, x2d, gt3d, *, steps: int = 30, learning_rate: float = 1
     G = as_array(gt3d, "gt3d", ndim=3)
     if X.shape[0] != G.shape[0] or X.shape[1] != 2 or G.shape[1] != 3:
         raise ValueError(f"x2d (F, 2, P) and gt3d (F, 3, P) disagree: {X.shape} vs {G.shape}")
+    R = None
+    if R0 is not None:
+        R = as_array(R0, "R0", ndim=3)
+        if R.shape != (X.shape[0], 2, 3):
+            raise ValueError(f"R0 must have shape ({X.shape[0]}, 2, 3), got {R.shape}")
+        gram = np.einsum("fij,fkj->fik", R, R)
+        if np.abs(gram - np.eye(2)).max() > 1e-3:
+            raise ValueError("R0 must hold cameras with orthonormal rows")
     positive_int(steps, "steps")
     positive_int(batch_size, "batch_size")
     dt = layer.Bu.dtype
@@ -157,9 +174,9 @@ def fit(layer: SDMLayer, x2d, gt3d, *, steps: int = 30, learning_rate: float = 1
     state = opt.init(params)
 
     @eqx.filter_jit
-    def step(params, state, x, g):
+    def step(params, state, x, g, r):
         def loss_fn(p):
-            return pa_mpjpe_loss(eqx.combine(p, static), x, g)
+            return pa_mpjpe_loss(eqx.combine(p, static), x, g, r)
 
         loss, grads = jax.value_and_grad(loss_fn)(params)
         if not train_hyper:
@@ -188,7 +205,8 @@ def fit(layer: SDMLayer, x2d, gt3d, *, steps: int = 30, learning_rate: float = 1
             order, pos = rng.permutation(X.shape[0]), 0
         b = order[pos:pos + batch_size]
         pos += batch_size
-        params, state, loss = step(params, state, jnp.asarray(X[b], dt), jnp.asarray(G[b], dt))
+        r = None if R is None else jnp.asarray(R[b], dt)
+        params, state, loss = step(params, state, jnp.asarray(X[b], dt), jnp.asarray(G[b], dt), r)
         losses.append(float(loss))
         if hasattr(it, "set_postfix"):
             it.set_postfix(loss=f"{losses[-1]:.2f}")

@@ -53,8 +53,12 @@ def test_fit_lowers_the_loss_and_keeps_the_atom_constraint():
 def test_fit_can_freeze_the_hyperparameters():
     x2d, gt, Bu, Bv = _synthetic(2, F=4)
     layer = SDMLayer.from_dictionary(Dictionary.from_arrays(Bu, Bv), 0.2, 2.0)
+    # started from the cameras the frames converge to: the same first loss as the identity start
+    R0 = np.asarray(eqx.filter_jit(lambda m, x: m.solve(x).R)(layer, x2d))
     res = fit(layer, x2d, gt, steps=1, learning_rate=0.05, batch_size=4, train_hyper=False,
-              progress=False)
+              progress=False, R0=R0)
+    assert res.losses[0] == pytest.approx(float(eqx.filter_jit(pa_mpjpe_loss)(layer, x2d, gt)),
+                                          rel=1e-4)
     assert float(res.layer.alpha) == pytest.approx(0.2) and float(res.layer.beta) == pytest.approx(2.0)
     assert not np.allclose(res.layer.Bu, layer.Bu)
 
@@ -73,3 +77,11 @@ def test_bad_inputs():
         layer(np.zeros((4, 2, 7)))
     with pytest.raises(ValueError, match="disagree"):
         fit(layer, np.zeros((4, 2, 9)), np.zeros((3, 3, 9)), steps=1, progress=False)
+    with pytest.raises(ValueError, match="R0 must have shape"):
+        layer.solve(np.zeros((4, 2, 9)), R0=np.zeros((3, 2, 3)))
+    with pytest.raises(ValueError, match="R0 must have shape"):
+        fit(layer, np.zeros((4, 2, 9)), np.zeros((4, 3, 9)), steps=1, progress=False,
+            R0=np.zeros((4, 3, 3)))
+    with pytest.raises(ValueError, match="orthonormal"):
+        fit(layer, np.zeros((4, 2, 9)), np.zeros((4, 3, 9)), steps=1, progress=False,
+            R0=np.zeros((4, 2, 3)))
