@@ -206,7 +206,7 @@ def _implicit(Xn, S, Bu_f, Bv_f, alpha, beta, config, polish, damping, R0=None):
     stationarity = jnp.linalg.norm(jax.grad(obj)(sg(z), sg(theta)))
     omega, cu, cv = _split(z, K)
     Q = expm_so3(omega) @ Q0
-    info = dict(iterations=st.iterations, converged=st.converged, stationarity=stationarity)
+    info = {"iterations": st.iterations, "converged": st.converged, "stationarity": stationarity}
     return Q, cu, cv, info
 
 
@@ -275,8 +275,8 @@ def _unrolled(Xn, S, Bu_f, Bv_f, alpha, beta, config, n_unroll, n_inner):
     (R, cu), cvs = jax.lax.scan(step, (jnp.eye(2, 3, dtype=dtype), jnp.zeros(K, dtype)), None,
                                 length=n_unroll)
     cv = cvs[-1] if Kv > 0 else jnp.zeros((0,), dtype)
-    info = dict(iterations=jnp.asarray(n_unroll, jnp.int32), converged=jnp.asarray(False),
-                stationarity=jnp.asarray(jnp.nan, dtype))
+    info = {"iterations": jnp.asarray(n_unroll, jnp.int32), "converged": jnp.asarray(False),
+                "stationarity": jnp.asarray(jnp.nan, dtype)}
     return complete_rotation(R), cu, cv, info
 
 

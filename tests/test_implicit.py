@@ -261,24 +261,24 @@ def test_float32_gradients_are_finite():
 
 
 @pytest.mark.parametrize("bad, match", [
-    (dict(x2d=np.zeros((3, 10))), "x2d must have shape"),
-    (dict(x2d=np.zeros((5, 2, 10))), "x2d must have shape"),
-    (dict(Bu=np.zeros((4, 3, 9))), "joints"),
-    (dict(Bu=np.zeros((4, 2, 10))), "Bu must have shape"),
-    (dict(Bv=np.zeros((4, 3, 9))), "Bv must have shape"),
-    (dict(x2d=np.full((2, 10), np.nan)), "NaN"),
-    (dict(weights=np.ones(9)), "weights"),
-    (dict(mode="backprop"), "unknown mode"),
-    (dict(n_unroll=0), "n_unroll"),
-    (dict(polish=-1), "polish"),
-    (dict(R0=np.eye(3)), "R0 must have shape"),
-    (dict(R0=2 * np.eye(2, 3)), "orthonormal"),
-    (dict(R0=np.full((2, 3), np.nan)), "R0 contains NaN"),
-    (dict(R0=np.eye(2, 3), mode="unrolled"), "implicit"),
+    ({"x2d": np.zeros((3, 10))}, "x2d must have shape"),
+    ({"x2d": np.zeros((5, 2, 10))}, "x2d must have shape"),
+    ({"Bu": np.zeros((4, 3, 9))}, "joints"),
+    ({"Bu": np.zeros((4, 2, 10))}, "Bu must have shape"),
+    ({"Bv": np.zeros((4, 3, 9))}, "Bv must have shape"),
+    ({"x2d": np.full((2, 10), np.nan)}, "NaN"),
+    ({"weights": np.ones(9)}, "weights"),
+    ({"mode": "backprop"}, "unknown mode"),
+    ({"n_unroll": 0}, "n_unroll"),
+    ({"polish": -1}, "polish"),
+    ({"R0": np.eye(3)}, "R0 must have shape"),
+    ({"R0": 2 * np.eye(2, 3)}, "orthonormal"),
+    ({"R0": np.full((2, 3), np.nan)}, "R0 contains NaN"),
+    ({"R0": np.eye(2, 3), "mode": "unrolled"}, "implicit"),
 ])
 def test_bad_input_raises(bad, match):
     x2d, Bu, Bv = _problem(0)
-    kw = dict(x2d=x2d, Bu=Bu, Bv=Bv)
+    kw = {"x2d": x2d, "Bu": Bu, "Bv": Bv}
     kw.update(bad)
     with pytest.raises(ValueError, match=match):
         solve_differentiable(kw.pop("x2d"), kw.pop("Bu"), kw.pop("Bv"), 0.3, 0.5, **kw)

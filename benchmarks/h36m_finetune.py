@@ -1,0 +1,219 @@
+"""Issue #6 follow-up: is the Human3.6M gap the dictionary's *learning objective*?
+
+h36m_gap.md found that the reproduction's remaining Human3.6M error is model error (the SDM
+started from the true camera scores what multistart does) and that the paper-style learning
+objective (3D reconstruction + l1) does not reward what 2D lifting needs. This script tests that
+directly: it fine-tunes the reproduction's SDM dictionary *through the solver*
+(:func:`sdm_jax.nn.fit`, implicit gradients of PA-MPJPE) on 2D/3D pairs of the training
+subjects, then lifts the reproduction's S9 test set again with the unchanged test-time methods
+(Ours+refined, Ours multistart, and the true-camera diagnostic).
+
+This is not the paper's method (its dictionaries come from the 3D learning objective alone); the
+result says how much of the gap a lifting-aware dictionary of the same size closes.
+
+Training pairs: ``--train-frames`` evenly spaced frames of S1, S5, S6, S7 (all four cameras;
+S8 is the reproduction's tuning subject and stays out), started from their true cameras (a
+training-time choice: the gradient is then that of the solution in the right basin). alpha and
+beta stay at the reproduction's tuned values. The starting dictionary is the reproduction's
+(reused from its cache, or learned with its settings when absent). Settings are compared on the
+reproduction's S8 validation frames, never on the test set.
+
+    python benchmarks/h36m_finetune.py --data-root ../shared/data --out benchmarks/results/
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+
+def _log(msg):
+    print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data-root", type=Path, default=REPO.parent / "shared" / "data")
+    ap.add_argument("--cache", type=Path, default=REPO / "benchmarks" / "cache")
+    ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
+    ap.add_argument("--train-frames", type=int, default=2000)
+    ap.add_argument("--steps", type=int, default=150)
+    ap.add_argument("--batch-size", type=int, default=32)
+    ap.add_argument("--learning-rate", type=float, default=1e-3)
+    ap.add_argument("--test-frames", type=int, default=500)
+    ap.add_argument("--train-hyper", action="store_true",
+                    help="also learn alpha and beta (default: fixed at the tuned values)")
+    ap.add_argument("--val-frames", type=int, default=100,
+                    help="S8 frames (the reproduction's validation set) to compare settings on")
+    ap.add_argument("--save-dictionary", type=Path, default=None,
+                    help="write the fine-tuned dictionary here (H3.6M-derived: never commit it)")
+    ap.add_argument("--quick", action="store_true",
+                    help="smoke run: K = 16 dictionary (40 learning steps), 32 training frames, "
+                         "2 steps, 12 validation / test frames; checks the plumbing only")
+    ap.add_argument("--alpha", type=float, default=0.1, help="the reproduction's tuned alpha")
+    ap.add_argument("--beta", type=float, default=1.0, help="the reproduction's tuned beta")
+    args = ap.parse_args(argv)
+    K, learn_steps = None, None
+    if args.quick:
+        K, learn_steps = 16, 40
+        args.train_frames, args.steps, args.batch_size = 32, 2, 8
+        args.test_frames, args.val_frames = 12, 12
+
+    import jax
+
+    from benchmarks import reproduce as rep
+    from sdm_jax import protocols as P
+    from sdm_jax.nn import SDMLayer, fit
+
+    t0 = time.perf_counter()
+    s = rep.SETTINGS["h36m"]
+    learn = dict(rep.LEARN, **s["learn"])
+    learn["steps"] = learn_steps or learn["steps"]
+    K = K or s["K"]
+    D, info, skeleton, desc = rep.training_set("h36m", args.data_root, s["train_every"], False)
+    dic, _ = rep.learn_or_load("h36m", D, info, skeleton, desc, method="sdm", K=K, Kv=K,
+                               learn=learn, cache=args.cache)
+    path = args.data_root / s["train_file"]
+    train = P.build_h36m(path, subjects=["S1", "S5", "S6", "S7"], max_frames=args.train_frames)
+    # the reproduction's own test set (same builder and subsampling)
+    test = rep.build_set("h36m", args.data_root, stride=1, max_frames=args.test_frames,
+                         views=None, h36m_file=None, subjects=None)
+    val = rep._random_subset(rep.build_set("h36m", args.data_root, stride=1, max_frames=None,
+                                           subjects=s["val_subjects"]), args.val_frames, seed=1)
+    _log(f"train {train.num_frames} frames (S1 S5 S6 S7), validation {val.num_frames} (S8), "
+         f"test {test.num_frames} (S9)")
+
+    R0 = rep.oracle_cameras(train, dic).astype(np.float32)
+    layer = SDMLayer.from_dictionary(dic, args.alpha, args.beta)
+    t = time.perf_counter()
+    res = fit(layer, train.x2d.astype(np.float32), train.gt3d.astype(np.float32),
+              steps=args.steps, learning_rate=args.learning_rate, batch_size=args.batch_size,
+              train_hyper=args.train_hyper, R0=R0, progress=True)
+    fit_s = time.perf_counter() - t
+    _log(f"fit: {args.steps} steps in {fit_s:.0f} s; loss first 10 "
+         f"{np.mean(res.losses[:10]):.1f}, last 10 {np.mean(res.losses[-10:]):.1f} mm")
+    tuned = res.layer.to_dictionary(skeleton=dic.skeleton, metadata=dict(dic.metadata))
+    alpha_ft, beta_ft = float(res.layer.alpha), float(res.layer.beta)
+    if args.save_dictionary is not None:
+        tuned.save(args.save_dictionary)
+
+    rows = {}
+    for name, d, a, b in (("reproduction dictionary", dic, args.alpha, args.beta),
+                          ("fine-tuned through the solver", tuned, alpha_ft, beta_ft)):
+        rows[name] = {"alpha": a, "beta": b}
+        # settings are compared on validation frames (S8), never on the test set
+        r, _ = rep.run(val, d, "sdm", a, b, "multistart")
+        rows[name]["validation_multistart"] = {"pa_mpjpe_mm": r["pa_mpjpe_mm"]}
+        _log(f"  {name:30s} validation (S8) multistart PA {r['pa_mpjpe_mm']:.1f}")
+        for label, init in (("Ours+refined", "convex"), ("Ours multistart", "multistart"),
+                            ("from the true camera", rep.oracle_cameras(test, d))):
+            r, _ = rep.run(test, d, "sdm", a, b, init)
+            avg = r["action_average"]
+            rows[name][label] = {"pa_mpjpe_mm": avg["pa_mpjpe_mm"], "n_mpjpe_mm": avg["n_mpjpe_mm"],
+                                 "frame_mean_pa_mpjpe_mm": r["pa_mpjpe_mm"]}
+            _log(f"  {name:30s} {label:22s} PA {avg['pa_mpjpe_mm']:.1f}  N "
+                 f"{avg['n_mpjpe_mm']:.1f} (action averages; frame mean PA "
+                 f"{r['pa_mpjpe_mm']:.1f})")
+        rows[name]["dictionary_3d_fit_mm"] = rep.dictionary_floor(test, d, learn)
+
+    out = {
+        "setup": {"quick": bool(args.quick), "K": K, "train": "S1 S5 S6 S7, all cameras",
+                  "train_frames": train.num_frames,
+                  "test": "the reproduction's H3.6M test set", "test_frames": test.num_frames,
+                  "val_frames": val.num_frames,
+                  "steps": args.steps, "batch_size": args.batch_size,
+                  "learning_rate": args.learning_rate, "alpha": args.alpha, "beta": args.beta,
+                  "train_hyper": args.train_hyper,
+                  "start": "true camera (training only)", "loss": "PA-MPJPE (mm)",
+                  "jax": jax.__version__, "backend": jax.default_backend()},
+        "losses": [float(v) for v in res.losses], "fit_s": fit_s, "results": rows,
+        "wall_s": time.perf_counter() - t0,
+    }
+    args.out.mkdir(parents=True, exist_ok=True)
+    stem = "h36m_finetune_quick" if args.quick else "h36m_finetune"
+    (args.out / f"{stem}.json").write_text(json.dumps(out, indent=1))
+    (args.out / f"{stem}.md").write_text(markdown(out, " ".join(sys.argv)))
+    plot(out, args.out / f"{stem}.png")
+    _log(f"wrote {args.out}/{stem}.{{json,md,png}} ({out['wall_s']:.0f} s)")
+    return 0
+
+
+PAPER = {"Ours+refined": (43.6, 87.1), "Ours multistart": (47.7, 99.5)}  # paper's Ours rows
+
+
+def markdown(out, command) -> str:
+    st, rows = out["setup"], out["results"]
+    names = list(rows)
+    hyper = (f"alpha, beta learned too (from {st['alpha']:g}, {st['beta']:g} to "
+             f"{rows[names[-1]]['alpha']:.3g}, {rows[names[-1]]['beta']:.3g})"
+             if st.get("train_hyper") else f"alpha = {st['alpha']:g}, beta = {st['beta']:g} fixed")
+    lines = ["# Human3.6M: the SDM dictionary fine-tuned through the solver", "",
+             f"Command: `{command}`  ",
+             (f"Fine-tuning: {st['steps']} Adam steps of {st['batch_size']} frames (peak step "
+             f"{st['learning_rate']:g}), {st['train_frames']} frames of {st['train']}, started "
+             f"from their true cameras, PA-MPJPE loss through the implicit layer; {hyper}. "
+             f"{out['fit_s']:.0f} s of fitting, {out['wall_s']:.0f} s in all ({st['backend']}, "
+             f"jax {st['jax']}).  "),
+             (f"Test: {st['test_frames']} frames, {st['test']}; action averages in mm, as in "
+             "reproduce_h36m.md. The paper's \"Ours\" is its identity start; ours from the "
+             "identity is not comparable (h36m_gap.md), so multistart stands beside it. The first "
+             "column is rerun here (one core, one scheduler thread), so float32 rounding can move "
+             "it by about 0.5 mm from reproduce_h36m.md."), "",
+             "| method | " + " | ".join(f"{n} PA / N" for n in names) + " | paper PA / N |",
+             "|---|" + "---|" * (len(names) + 1)]
+    for label in ("Ours+refined", "Ours multistart", "from the true camera"):
+        cells = [f"{rows[n][label]['pa_mpjpe_mm']:.1f} / {rows[n][label]['n_mpjpe_mm']:.1f}"
+                 for n in names]
+        paper = PAPER.get(label)
+        lines.append(f"| {label} | " + " | ".join(cells) + " | "
+                     + (f"{paper[0]} / {paper[1]}" if paper else "-") + " |")
+    lines += ["", f"Validation (the reproduction's {st.get('val_frames', '?')} S8 frames, "
+              "multistart, frame mean): " + ", ".join(
+                  f"{n} {rows[n]['validation_multistart']['pa_mpjpe_mm']:.1f}" for n in names
+                  if "validation_multistart" in rows[n]) + " mm.",
+              "", "3D fit of the test poses (mean per joint, mm): " + ", ".join(
+        f"{n} {rows[n]['dictionary_3d_fit_mm']:.1f}" for n in names), ""]
+    return "\n".join(lines)
+
+
+def plot(out, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
+    loss = np.asarray(out["losses"])
+    k = max(1, len(loss) // 30)
+    smooth = np.convolve(loss, np.ones(k) / k, mode="valid")
+    ax[0].plot(loss, color="0.75", lw=0.8, label="minibatch")
+    ax[0].plot(np.arange(k - 1, len(loss)), smooth, color="C0", label=f"mean of {k}")
+    ax[0].set_xlabel("Adam step"), ax[0].set_ylabel("training PA-MPJPE (mm)")
+    ax[0].set_title("fine-tuning (true-camera start)"), ax[0].legend()
+    rows = out["results"]
+    labels = ["Ours+refined", "Ours multistart", "from the true camera"]
+    x = np.arange(len(labels))
+    for i, n in enumerate(rows):
+        ax[1].bar(x + (i - 0.5) * 0.38, [rows[n][lb]["pa_mpjpe_mm"] for lb in labels], 0.38,
+                  label=n)
+    for j, lb in enumerate(labels):
+        if lb in PAPER:
+            ax[1].hlines(PAPER[lb][0], j - 0.4, j + 0.4, colors="k", linestyles="--")
+    ax[1].set_xticks(x, labels), ax[1].set_ylabel("S9 PA-MPJPE (mm), action average")
+    ax[1].set_ylim(30, None), ax[1].legend(fontsize=8, loc="lower right"), ax[1].set_title("test (dashed: paper)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,52 @@
+"""benchmarks/h36m_finetune.py: the report helpers on a known result, and a smoke run on the real
+Human3.6M files (skips without ../shared; slow: it learns a K = 16 dictionary and compiles the
+implicit layer)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from benchmarks import h36m_finetune as ft
+
+LABELS = ("Ours+refined", "Ours multistart", "from the true camera")
+
+
+def _result():
+    rows = {}
+    for i, name in enumerate(("reproduction dictionary", "fine-tuned through the solver")):
+        rows[name] = {lb: {"pa_mpjpe_mm": 50.0 - 4 * i + j, "n_mpjpe_mm": 90.0 - 8 * i + j}
+                      for j, lb in enumerate(LABELS)}
+        rows[name].update(alpha=0.1, beta=1.0, dictionary_3d_fit_mm=15.0 + i,
+                          validation_multistart={"pa_mpjpe_mm": 44.0 - i})
+    return {"setup": {"train": "S1 S5 S6 S7, all cameras", "train_frames": 100, "test": "x",
+                      "test_frames": 10, "val_frames": 5, "steps": 3, "batch_size": 2,
+                      "learning_rate": 1e-3, "alpha": 0.1, "beta": 1.0, "train_hyper": False,
+                      "jax": "0", "backend": "cpu"},
+            "losses": [50.0, 48.0, 47.0], "fit_s": 1.0, "results": rows, "wall_s": 2.0}
+
+
+def test_markdown_puts_each_method_beside_the_paper(tmp_path):
+    md = ft.markdown(_result(), "cmd")
+    assert "| Ours+refined | 50.0 / 90.0 | 46.0 / 82.0 | 43.6 / 87.1 |" in md
+    assert "| Ours multistart | 51.0 / 91.0 | 47.0 / 83.0 | 47.7 / 99.5 |" in md
+    assert "| from the true camera | 52.0 / 92.0 | 48.0 / 84.0 | - |" in md
+    assert "fine-tuned through the solver 43.0" in md and "fixed" in md
+    ft.plot(_result(), tmp_path / "p.png")
+    assert (tmp_path / "p.png").stat().st_size > 10_000
+
+
+@pytest.mark.slow
+def test_quick_run_writes_finite_results(shared_dir, tmp_path):
+    rc = ft.main(["--quick", "--data-root", str(shared_dir / "data"), "--cache", str(tmp_path),
+                  "--out", str(tmp_path)])
+    assert rc == 0
+    out = json.loads((tmp_path / "h36m_finetune_quick.json").read_text())
+    assert out["setup"]["quick"] and out["setup"]["K"] == 16 and len(out["losses"]) == 2
+    for row in out["results"].values():
+        for lb in LABELS:
+            assert np.isfinite(row[lb]["pa_mpjpe_mm"]) and row[lb]["pa_mpjpe_mm"] > 0
+    assert (tmp_path / "h36m_finetune_quick.md").exists()
+    assert (tmp_path / "h36m_finetune_quick.png").exists()
