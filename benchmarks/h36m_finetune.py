@@ -45,8 +45,8 @@ def main(argv=None) -> int:
     ap.add_argument("--data-root", type=Path, default=REPO.parent / "shared" / "data")
     ap.add_argument("--cache", type=Path, default=REPO / "benchmarks" / "cache")
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
-    ap.add_argument("--train-frames", type=int, default=2000)
-    ap.add_argument("--steps", type=int, default=150)
+    ap.add_argument("--train-frames", type=int, default=20000)
+    ap.add_argument("--steps", type=int, default=1500)
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--learning-rate", type=float, default=1e-3)
     ap.add_argument("--test-frames", type=int, default=500)
@@ -181,7 +181,9 @@ def markdown(out, command) -> str:
                   f"{n} {rows[n]['validation_multistart']['pa_mpjpe_mm']:.1f}" for n in names
                   if "validation_multistart" in rows[n]) + " mm.",
               "", "3D fit of the test poses (mean per joint, mm): " + ", ".join(
-        f"{n} {rows[n]['dictionary_3d_fit_mm']:.1f}" for n in names), ""]
+        f"{n} {rows[n]['dictionary_3d_fit_mm']:.1f}" for n in names),
+        "", "Other fine-tuning settings (training frames, steps, peak step), compared on the "
+        "validation frames: h36m_gap.md, section 6.", ""]
     return "\n".join(lines)
 
 
