@@ -276,7 +276,7 @@ def _unrolled(Xn, S, Bu_f, Bv_f, alpha, beta, config, n_unroll, n_inner):
                                 length=n_unroll)
     cv = cvs[-1] if Kv > 0 else jnp.zeros((0,), dtype)
     info = {"iterations": jnp.asarray(n_unroll, jnp.int32), "converged": jnp.asarray(False),
-                "stationarity": jnp.asarray(jnp.nan, dtype)}
+            "stationarity": jnp.asarray(jnp.nan, dtype)}
     return complete_rotation(R), cu, cv, info
 
 

@@ -126,7 +126,8 @@ class SDMLayer(eqx.Module):
 
 
 def pa_mpjpe_loss(layer: SDMLayer, x2d, gt3d, R0=None):
-    """Mean PA-MPJPE of ``layer(x2d, R0=R0)`` ``(F, 2, P)`` against ``gt3d`` ``(F, 3, P)``: ``()``."""
+    """Mean PA-MPJPE ``()`` of ``layer(x2d, R0=R0)`` for ``(F, 2, P)`` input against ``gt3d``
+    ``(F, 3, P)`` (``R0``: optional ``(F, 2, 3)`` start cameras)."""
     return jnp.mean(pa_mpjpe(layer(x2d, R0=R0), gt3d))
 
 

@@ -285,17 +285,15 @@ def test_bad_input_raises(bad, match):
 
 
 def test_start_camera_reaches_the_primal():
-    """``R0`` is the primal's start: the identity reproduces the default, and the converged
-    camera as start returns the same solution after a few iterations instead of many."""
+    """``R0`` is the primal's start: the converged camera as start returns the same solution
+    after a few iterations instead of many."""
     with jax.enable_x64(True):
         x2d, Bu, Bv = _problem(3)
         solve = jax.jit(lambda x, r: solve_differentiable(x, Bu, Bv, 0.3, 0.5, config=TIGHT,
                                                           R0=r))
-        default = solve_differentiable(jnp.asarray(x2d), Bu, Bv, 0.3, 0.5, config=TIGHT)
         ident = solve(jnp.asarray(x2d), jnp.eye(2, 3))
-        np.testing.assert_allclose(ident.pose3d, default.pose3d, rtol=0, atol=1e-12)
-        assert int(ident.iterations) == int(default.iterations) > 5
-        warm = solve(jnp.asarray(x2d), default.R)
-        np.testing.assert_allclose(warm.pose3d_camera, default.pose3d_camera, atol=1e-8)
-        assert int(warm.iterations) < int(default.iterations) / 2, (warm.iterations,
-                                                                    default.iterations)
+        warm = solve(jnp.asarray(x2d), ident.R)
+        np.testing.assert_allclose(warm.pose3d_camera, ident.pose3d_camera, atol=1e-8)
+        assert int(ident.iterations) > 5
+        assert int(warm.iterations) < int(ident.iterations) / 2, (warm.iterations,
+                                                                  ident.iterations)

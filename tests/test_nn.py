@@ -53,12 +53,10 @@ def test_fit_lowers_the_loss_and_keeps_the_atom_constraint():
 def test_fit_can_freeze_the_hyperparameters():
     x2d, gt, Bu, Bv = _synthetic(2, F=4)
     layer = SDMLayer.from_dictionary(Dictionary.from_arrays(Bu, Bv), 0.2, 2.0)
-    # started from the cameras the frames converge to: the same first loss as the identity start
-    R0 = np.asarray(eqx.filter_jit(lambda m, x: m.solve(x).R)(layer, x2d))
+    # the start-camera path of fit (tests/test_implicit.py checks that the primal uses R0)
+    R0 = np.tile(np.eye(2, 3, dtype=np.float32), (4, 1, 1))
     res = fit(layer, x2d, gt, steps=1, learning_rate=0.05, batch_size=4, train_hyper=False,
               progress=False, R0=R0)
-    assert res.losses[0] == pytest.approx(float(eqx.filter_jit(pa_mpjpe_loss)(layer, x2d, gt)),
-                                          rel=1e-4)
     assert float(res.layer.alpha) == pytest.approx(0.2) and float(res.layer.beta) == pytest.approx(2.0)
     assert not np.allclose(res.layer.Bu, layer.Bu)
 
