@@ -48,10 +48,33 @@ def _maxrss_mb():
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+DICTIONARIES = {
+    # the reproduction's Human3.6M SDM dictionary (benchmarks/reproduce.py: S1 S5 S6 S7 S8,
+    # gamma 0.1, body frame): the H36M setting of the README's tables
+    "repro": "h36m17_repro_sdm258.npz",
+    # the first sessions' quick dictionary: S1 only, gamma 0.01, 300 steps, principal-axes frame
+    "quick": "h36m17_sdm258.npz",
+}
+
+
+def _repro_dictionary(path):
+    import shutil
+
+    from benchmarks import reproduce as rep
+    s = rep.SETTINGS["h36m"]
+    D, info, skeleton, desc = rep.training_set("h36m", SHARED / "data", s["train_every"], False)
+    _, rec = rep.learn_or_load("h36m", D, info, skeleton, desc, method="sdm", K=s["K"],
+                               Kv=s["K"], learn=dict(rep.LEARN, **s["learn"]),
+                               cache=REPO / "benchmarks" / "cache")
+    shutil.copyfile(rec["path"], path)
+
+
 def prepare(steps: int = 300):
-    """S9 2D/3D arrays and the K=258 dictionary, built once into CACHE."""
+    """S9 2D/3D arrays and the two K=258 dictionaries, built once into CACHE."""
     CACHE.mkdir(parents=True, exist_ok=True)
-    data, dpath = CACHE / "s9.npz", CACHE / "h36m17_sdm258.npz"
+    data, dpath = CACHE / "s9.npz", CACHE / DICTIONARIES["quick"]
+    if not (CACHE / DICTIONARIES["repro"]).exists():
+        _repro_dictionary(CACHE / DICTIONARIES["repro"])
     h = SHARED / "data" / "h36m"
     if not data.exists():
         from sdm_jax.data import h36m
@@ -91,17 +114,28 @@ def _pa_mm(pred, gt):
     return float(np.mean(np.concatenate(out)) * 1000.0)
 
 
-def _dictionary():
+def _dictionary(name="repro"):
     from sdm_jax import Dictionary
-    return Dictionary.load(CACHE / "h36m17_sdm258.npz", dtype="float32")
+    return Dictionary.load(CACHE / DICTIONARIES[name], dtype="float32")
 
 
-def _kw(working_set=None, anderson=3):
+def _kw(working_set=None, anderson=3, init="auto"):
     """lift's settings; ``working_set=None`` is lift's default lasso (2P + 8 atoms), 0 is FISTA
     on all K atoms; ``anderson=0`` is plain alternation. ``working_set=0, anderson=0`` is the
-    algorithm the NumPy baselines implement."""
+    algorithm the NumPy baselines implement. ``init="auto"`` is lift's default: the camera
+    fitted to the dictionary's mean shape."""
     return dict(alpha=ALPHA, beta=BETA, tol=TOL, max_iter=MAX_ITER, inner_max_iter=INNER,
-                dtype="float32", working_set=working_set, anderson=anderson)
+                dtype="float32", working_set=working_set, anderson=anderson, init=init)
+
+
+def _starts(Xn, d, init):
+    """The NumPy baselines' start cameras ``(F, 2, 3)`` (``None``: identity) for lift's
+    ``init``: the same mean-shape fit, so every implementation starts from the same point."""
+    if init == "identity":
+        return None
+    from sdm_jax.lift import mean_shape, mean_shape_cameras, yaw_starts
+    return mean_shape_cameras(Xn, np.ones(Xn.shape[::2]), mean_shape(d), yaw_starts(8),
+                              np.float32)
 
 
 def _kkt(x, res, n=256):
@@ -150,13 +184,13 @@ def _rotation_gradient(x, res, n=256):
 
 # -- cases (each runs in its own process) ---------------------------------------------------
 def case_jax(n, repeats, batch_size, block, working_set=None, workers=1, anderson=3,
-             threads=None):
+             threads=None, dictionary="repro", init="auto"):
     """``lift`` (``workers > 1``: ``lift_parallel``, one process per core; ``threads``: lift's
     scheduler threads, default one per core). The first call includes compilation; ``fps`` is
     from the repeats after it."""
     from sdm_jax import lift
     from sdm_jax._scheduler import lift_parallel
-    d = _dictionary()
+    d = _dictionary(dictionary)
     x, gt = frames(n)
     times = []
     res = None
@@ -171,10 +205,10 @@ def case_jax(n, repeats, batch_size, block, working_set=None, workers=1, anderso
         t = time.perf_counter()
         if workers > 1:
             res = lift_parallel(x, d, n_workers=workers, batch_size=batch_size, block=block,
-                                **_kw(working_set, anderson))
+                                **_kw(working_set, anderson, init))
         else:
             res = lift(x, d, batch_size=batch_size, block=block, threads=threads,
-                       **_kw(working_set, anderson))
+                       **_kw(working_set, anderson, init))
         times.append(time.perf_counter() - t)
     cold = times[0]
     warm = float(np.median(times[1:])) if repeats else times[0]
@@ -185,14 +219,15 @@ def case_jax(n, repeats, batch_size, block, working_set=None, workers=1, anderso
         x2 = np.concatenate([x, x])
         t = time.perf_counter()
         lift_parallel(x2, d, n_workers=workers, batch_size=batch_size, block=block,
-                      **_kw(working_set, anderson))
+                      **_kw(working_set, anderson, init))
         t2 = time.perf_counter() - t
         marginal = dict(seconds_2n=t2, fps=n / max(t2 - warm, 1e-9),
                         startup_s=max(2 * warm - t2, 0.0))
     kkt_max, kkt_median = _kkt(x, res)
     rot_max, rot_median = _rotation_gradient(x, res)
     from sdm_jax._scheduler import default_threads
-    return dict(frames=n, working_set=working_set, anderson=anderson, workers=workers,
+    return dict(frames=n, dictionary=dictionary, init=init, working_set=working_set,
+                anderson=anderson, workers=workers,
                 threads=(threads or default_threads()) if workers == 1 else 1,
                 xla_flags=os.environ.get("XLA_FLAGS", ""), fps=n / warm, seconds=warm,
                 seconds_all=times, compile_s=max(cold - warm, 0.0) if repeats else None,
@@ -205,21 +240,22 @@ def case_jax(n, repeats, batch_size, block, working_set=None, workers=1, anderso
                 rotation_grad_max_rel=rot_max, rotation_grad_median_rel=rot_median)
 
 
-def case_stream(n, chunk, batch_size, block):
+def case_stream(n, chunk, batch_size, block, dictionary="repro", init="auto"):
     from sdm_jax._scheduler import lift_stream
-    d = _dictionary()
+    d = _dictionary(dictionary)
     x, gt = frames(n)
     chunks = (x[i:i + chunk] for i in range(0, n, chunk))
     its, objs, pa = [], [], []
     t = time.perf_counter()
     for i, r in enumerate(lift_stream(chunks, d, total=n, batch_size=batch_size, block=block,
-                                      **_kw())):
+                                      **_kw(init=init))):
         its.append(r.iterations)
         objs.append(r.objective)
         pa.append(_pa_mm(r.pose3d, gt[i * chunk:(i + 1) * chunk]) * len(r.iterations))
     sec = time.perf_counter() - t
     its = np.concatenate(its)
-    return dict(frames=n, chunk=chunk, fps=n / sec, seconds=sec, peak_rss_mb=_maxrss_mb(),
+    return dict(frames=n, dictionary=dictionary, init=init, chunk=chunk, fps=n / sec,
+                seconds=sec, peak_rss_mb=_maxrss_mb(),
                 iterations_mean=float(its.mean()), objective_mean=float(np.concatenate(objs).mean()),
                 pa_mpjpe_mm=float(np.sum(pa) / n), note="includes compile (first chunk)")
 
@@ -230,47 +266,63 @@ def _normalised(x):
     return _normalise(X, np.ones((X.shape[0], X.shape[2])))
 
 
-def case_numpy_batch(n):
+def case_numpy_batch(n, dictionary="repro", init="auto"):
     from benchmarks import reference_numpy as ref
-    d = _dictionary()
+    d = _dictionary(dictionary)
     x, gt = frames(n)
     Xn, _, s = _normalised(x)
+    _starts(Xn[:8], d, init)  # compile the start fit outside the timing
     t = time.perf_counter()
     out = ref.solve_batch(Xn.astype(np.float32), np.asarray(d.Bu), np.asarray(d.Bv), ALPHA, BETA,
                           max_iter=MAX_ITER, tol=TOL, inner_iter=INNER, inner_tol=1e-6,
-                          dtype=np.float32)
+                          dtype=np.float32, R0=_starts(Xn, d, init))
     sec = time.perf_counter() - t
     pose = out["Y"] * s[:, None, None]
-    return dict(frames=n, fps=n / sec, seconds=sec, peak_rss_mb=_maxrss_mb(),
+    return dict(frames=n, dictionary=dictionary, init=init, fps=n / sec, seconds=sec,
+                peak_rss_mb=_maxrss_mb(),
                 iterations_mean=float(out["iterations"].mean()),
                 objective_mean=float(out["objective"].mean()), pa_mpjpe_mm=_pa_mm(pose, gt))
 
 
-def case_numpy_frame(n):
+def case_numpy_frame(n, dictionary="repro", init="auto"):
     from benchmarks import reference_numpy as ref
-    d = _dictionary()
+    d = _dictionary(dictionary)
     x, gt = frames(n)
     Xn, _, s = _normalised(x)
     Bu, Bv = np.asarray(d.Bu, np.float64), np.asarray(d.Bv, np.float64)
+    _starts(Xn[:8], d, init)  # compile the start fit outside the timing
     t = time.perf_counter()
+    R0 = _starts(Xn, d, init)
     outs = [ref.solve_frame(Xn[i], Bu, Bv, ALPHA, BETA, max_iter=MAX_ITER, tol=TOL,
-                            rotation_starts="local") for i in range(n)]
+                            rotation_starts="local", R0=None if R0 is None else R0[i])
+            for i in range(n)]
     sec = time.perf_counter() - t
     pose = np.stack([o["Y"] for o in outs]) * s[:, None, None]
-    return dict(frames=n, fps=n / sec, seconds=sec, peak_rss_mb=_maxrss_mb(),
+    return dict(frames=n, dictionary=dictionary, init=init, fps=n / sec, seconds=sec,
+                peak_rss_mb=_maxrss_mb(),
                 iterations_mean=float(np.mean([o["iterations"] for o in outs])),
                 objective_mean=float(np.mean([o["objective"] for o in outs])),
                 pa_mpjpe_mm=_pa_mm(pose, gt))
 
 
-def case_waste(n, batch_size, block):
+def _start_state(Xn, d, init, atoms, cfg):
+    """lift's start for these frames as the scheduler's ``init`` triple, or ``None``."""
+    R0 = _starts(Xn, d, init)
+    if R0 is None:
+        return None
+    F = Xn.shape[0]
+    return (R0.astype(np.float32), np.zeros((F, atoms.Bu.shape[0]), np.float32),
+            np.zeros((F, atoms.Bv.shape[0]), np.float32))
+
+
+def case_waste(n, batch_size, block, dictionary="repro", init="auto"):
     """Outer iterations executed by the scheduler and by vmap(while_loop), vs those needed."""
     import jax
     import jax.numpy as jnp
 
     from sdm_jax import _scheduler as sch
     from sdm_jax.solvers import alternating as alt
-    d = _dictionary()
+    d = _dictionary(dictionary)
     x, _ = frames(n)
     Xn, _, _ = _normalised(x)
     Xn = Xn.astype(np.float32)
@@ -279,39 +331,48 @@ def case_waste(n, batch_size, block):
     a, b = jnp.float32(ALPHA), jnp.float32(BETA)
     stats = {}
     w = np.ones((n, 17), np.float32)
-    sch.schedule(Xn, w, atoms, a, b, cfg, np.float32, batch_size, block, False, stats=stats)
+    start = _start_state(Xn, d, init, atoms, cfg)
+    sch.schedule(Xn, w, atoms, a, b, cfg, np.float32, batch_size, block, False, stats=stats,
+                 init=start)
     t = time.perf_counter()
-    st = sch.schedule(Xn, w, atoms, a, b, cfg, np.float32, batch_size, block, False, stats=stats)
+    st = sch.schedule(Xn, w, atoms, a, b, cfg, np.float32, batch_size, block, False, stats=stats,
+                      init=start)
     t_sched = time.perf_counter() - t
     B = min(batch_size, 1024)
-    naive = jax.jit(jax.vmap(lambda X: alt.solve(X, None, atoms, a, b, cfg)))
-    jax.block_until_ready(naive(jnp.asarray(Xn[:B])))
+    R0 = np.broadcast_to(np.eye(2, 3, dtype=np.float32), (n, 2, 3)) if start is None else start[0]
+    naive = jax.jit(jax.vmap(lambda X, R: alt.solve(X, None, atoms, a, b, cfg, alt.init_state(
+        atoms, jnp.float32, R0=R, anderson=cfg.anderson))))
+    jax.block_until_ready(naive(jnp.asarray(Xn[:B]), jnp.asarray(R0[:B])))
     t = time.perf_counter()
     for i in range(0, n, B):
-        jax.block_until_ready(naive(jnp.asarray(Xn[i:i + B])))
+        jax.block_until_ready(naive(jnp.asarray(Xn[i:i + B]), jnp.asarray(R0[i:i + B])))
     t_naive = time.perf_counter() - t
     need = int(st.iterations.sum())
-    return dict(frames=n, needed=need, scheduler_executed=stats["slot_iterations"],
+    return dict(frames=n, dictionary=dictionary, init=init, needed=need,
+                scheduler_executed=stats["slot_iterations"],
                 naive_executed=sch.naive_slot_iterations(st.iterations, B), naive_batch=B,
                 scheduler_s=t_sched, naive_s=t_naive)
 
 
-def case_flops(n, working_set=None, anderson=3):
+def case_flops(n, working_set=None, anderson=3, dictionary="repro", init="auto"):
     """Mean inner (FISTA) iterations per outer iteration and per frame (``State.fista``), and
     the matmul FLOPs per frame they imply."""
     import jax
     import jax.numpy as jnp
 
     from sdm_jax.solvers import alternating as alt
-    d = _dictionary()
+    d = _dictionary(dictionary)
     x, _ = frames(n)
     Xn, _, _ = _normalised(x)
     atoms = alt.Atoms.build(jnp.asarray(d.Bu), jnp.asarray(d.Bv))
     P = atoms.num_joints
     cfg = alt.Config(max_iter=MAX_ITER, tol=TOL, inner_max_iter=INNER, inner_tol=1e-6,
                      working_set=working_set, anderson=anderson)
-    st = jax.jit(jax.vmap(lambda X: alt.solve(X, None, atoms, ALPHA, BETA, cfg)))(
-        jnp.asarray(Xn, jnp.float32))
+    start = _start_state(Xn, d, init, atoms, cfg)
+    R0 = np.broadcast_to(np.eye(2, 3, dtype=np.float32), (n, 2, 3)) if start is None else start[0]
+    st = jax.jit(jax.vmap(lambda X, R: alt.solve(X, None, atoms, ALPHA, BETA, cfg, alt.init_state(
+        atoms, jnp.float32, R0=R, anderson=cfg.anderson))))(jnp.asarray(Xn, jnp.float32),
+                                                            jnp.asarray(R0))
     inner = st.fista
     outer, inner = np.asarray(st.iterations, float), np.asarray(inner, float)
     K, Kv = atoms.Bu.shape[0], atoms.Bv.shape[0]
@@ -337,7 +398,7 @@ def case_flops(n, working_set=None, anderson=3):
                      + 2 * m ** 3                    # M @ Gu_t
                      + 2 * (2 * m ** 3))             # two squarings in the lambda_max bound
     flops = outer * per_outer + inner * per_fista
-    return dict(frames=n, working_set=w, anderson=anderson,
+    return dict(frames=n, dictionary=dictionary, init=init, working_set=w, anderson=anderson,
                 outer_mean=float(outer.mean()),
                 inner_per_frame_mean=float(inner.mean()),
                 inner_per_outer=float(inner.sum() / outer.sum()), flops_per_fista_iter=per_fista,
@@ -397,6 +458,13 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--workers", type=int, default=2,
                     help="also run the largest size with lift_parallel on this many processes")
+    ap.add_argument("--dictionary", choices=sorted(DICTIONARIES), default="repro",
+                    help="repro: the reproduction's H36M dictionary (default); quick: the first "
+                         "sessions' S1 dictionary")
+    ap.add_argument("--init", choices=("auto", "identity"), default="auto",
+                    help="lift's start for every case (auto: lift's default, the mean-shape "
+                         "camera); the largest size is also run with the other dictionary and "
+                         "start")
     ap.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "throughput.json"))
     a = ap.parse_args(argv)
     if a.case:
@@ -407,39 +475,49 @@ def main(argv=None):
         return
     prepare()
     bs, blk = a.batch_size, a.block
+    on = dict(dictionary=a.dictionary, init=a.init)
     res = dict(machine=dict(platform=platform.platform(), processor=platform.processor(),
                             cpus=os.cpu_count(), python=sys.version.split()[0]),
                setting=dict(K=258, Kv=258, P=17, dtype="float32", alpha=ALPHA, beta=BETA,
                             tol=TOL, max_iter=MAX_ITER, inner_max_iter=INNER, batch_size=bs,
-                            block=blk, data="H36M S9 GT 2D, 4 cameras, 10 Hz"))
+                            block=blk, data="H36M S9 GT 2D, 4 cameras, 10 Hz", **on))
     import jax
     res["machine"]["jax"] = jax.__version__
     res["peak"] = _sub("peak")  # XLA's own threading: both cores
     res["jax"] = {str(n): _sub("jax", n=n, repeats=a.repeats if n <= 1000 else 1, batch_size=bs,
-                               block=blk) for n in a.sizes}
+                               block=blk, **on) for n in a.sizes}
+    big = a.sizes[-1:]
+    # the other start and the other dictionary at the largest size
+    other_init = "identity" if a.init == "auto" else "auto"
+    res["jax_other_init"] = {str(n): _sub("jax", n=n, repeats=1, batch_size=bs, block=blk,
+                                          dictionary=a.dictionary, init=other_init) for n in big}
+    res["jax_other_dictionary"] = {
+        f"{n}/{init}": _sub("jax", n=n, repeats=1, batch_size=bs, block=blk, init=init,
+                            dictionary=[k for k in DICTIONARIES if k != a.dictionary][0])
+        for n in big for init in ("auto", "identity")}
     # one scheduler thread (one core's worth), and the threads with single-threaded Eigen
     res["jax_one_thread"] = {str(n): _sub("jax", n=n, repeats=1, batch_size=bs, block=blk,
-                                          threads=1) for n in a.sizes[-1:]}
+                                          threads=1, **on) for n in big}
     res["jax_single_eigen"] = {str(n): _sub("jax", n=n, repeats=1, batch_size=bs, block=blk,
-                                            single_eigen=True) for n in a.sizes[-1:]}
+                                            single_eigen=True, **on) for n in big}
     # plain alternation (no Anderson mixing), and the NumPy baselines' algorithm: that and
     # FISTA on all K atoms
     res["jax_plain"] = {str(n): _sub("jax", n=n, repeats=a.repeats, batch_size=bs, block=blk,
-                                     anderson=0) for n in a.sizes[:1]}
+                                     anderson=0, **on) for n in a.sizes[:1]}
     res["jax_full_fista"] = {str(n): _sub("jax", n=n, repeats=a.repeats, batch_size=bs, block=blk,
-                                          working_set=0, anderson=0) for n in a.sizes[:1]}
+                                          working_set=0, anderson=0, **on) for n in a.sizes[:1]}
     if a.workers > 1:
         res["jax_parallel"] = {str(n): _sub("jax", n=n, repeats=1, batch_size=bs, block=blk,
-                                            workers=a.workers) for n in a.sizes[-1:]}
+                                            workers=a.workers, **on) for n in big}
     n_stream = 100_000 if a.with_100k else a.stream_frames
     if n_stream:
-        res["stream"] = _sub("stream", n=n_stream, chunk=a.chunk, batch_size=bs, block=blk)
-    res["numpy_batch"] = _sub("numpy_batch", n=a.numpy_batch_frames)
-    res["numpy_frame"] = _sub("numpy_frame", n=a.numpy_frame_frames)
-    res["waste"] = _sub("waste", n=a.waste_frames, batch_size=bs, block=blk)
-    res["flops"] = _sub("flops", n=a.flops_frames)
-    res["flops_plain"] = _sub("flops", n=a.flops_frames, anderson=0)
-    res["flops_full_fista"] = _sub("flops", n=a.flops_frames, working_set=0, anderson=0)
+        res["stream"] = _sub("stream", n=n_stream, chunk=a.chunk, batch_size=bs, block=blk, **on)
+    res["numpy_batch"] = _sub("numpy_batch", n=a.numpy_batch_frames, **on)
+    res["numpy_frame"] = _sub("numpy_frame", n=a.numpy_frame_frames, **on)
+    res["waste"] = _sub("waste", n=a.waste_frames, batch_size=bs, block=blk, **on)
+    res["flops"] = _sub("flops", n=a.flops_frames, **on)
+    res["flops_plain"] = _sub("flops", n=a.flops_frames, anderson=0, **on)
+    res["flops_full_fista"] = _sub("flops", n=a.flops_frames, working_set=0, anderson=0, **on)
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(res, indent=1))
     print("wrote", a.out)

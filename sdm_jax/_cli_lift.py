@@ -51,9 +51,12 @@ def add_lift_parser(subparsers) -> argparse.ArgumentParser:
                    help="solver (default: sdm if the dictionary has a deformation part, else sr)")
     p.add_argument("--alpha", type=float, default=0.1, help="l1 weight (default 0.1)")
     p.add_argument("--beta", type=float, default=10.0, help="ridge weight, beta/2 (default 10)")
-    p.add_argument("--init", choices=("multistart", "identity", "convex"), default="multistart",
+    p.add_argument("--init", choices=("multistart", "mean", "auto", "identity", "convex"),
+                   default="multistart",
                    help="starting cameras (default: multistart, several yaw starts, the lowest "
-                        "objective kept; identity = the paper's 'Ours', fastest)")
+                        "objective kept; mean = the camera fitted to the dictionary's mean "
+                        "shape, one solve, within about 2 mm of multistart; identity = the "
+                        "paper's 'Ours')")
     p.add_argument("--min-score", type=float, default=0.3,
                    help="keypoints with a lower confidence are missing (default 0.3)")
     p.add_argument("--people", choices=("best", "all"), default="best",

@@ -49,8 +49,10 @@ def _add_demo(sub):
     p = sub.add_parser("demo", help="lift the shipped example sequence with the shipped default "
                                     "dictionary, print a summary and write a picture")
     p.add_argument("--method", choices=("sdm", "sr"), default="sdm")
-    p.add_argument("--init", choices=("multistart", "identity", "convex"), default="multistart",
-                   help="starting cameras (default: 8 yaw starts; identity = the paper's 'Ours')")
+    p.add_argument("--init", choices=("multistart", "mean", "auto", "identity", "convex"),
+                   default="multistart",
+                   help="starting cameras (default: 8 yaw starts; mean = fitted to the mean shape; "
+                        "identity = the paper's 'Ours')")
     p.add_argument("--alpha", type=float, default=0.1)
     p.add_argument("--beta", type=float, default=10.0)
     p.add_argument("--frames", type=int, default=0, help="only the first N frames (0 = all)")

@@ -14,12 +14,13 @@ import numpy as np
 
 from sdm_jax._checks import as_array, nonneg_scalar, positive_int
 from sdm_jax._scheduler import default_threads, schedule
-from sdm_jax.camera import complete_rotation
+from sdm_jax.camera import complete_rotation, residual_operator
 from sdm_jax.dictionary import Dictionary
 from sdm_jax.solvers import alternating as alt
+from sdm_jax.solvers.rotation import shape_camera
 
 METHODS = ("sdm", "sr", "convex", "pmp")
-INITS = ("identity", "multistart", "convex")
+INITS = ("auto", "mean", "identity", "multistart", "convex")
 
 
 class LiftResult(NamedTuple):
@@ -146,6 +147,68 @@ def _check_cameras(R0, F):
     return np.ascontiguousarray(R0)
 
 
+def mean_shape(dictionary: Dictionary) -> np.ndarray | None:
+    """The dictionary's mean training shape ``(3, P)`` float64, centred, or ``None``.
+
+    ``metadata["normalisation"]["mean_shape"]``, recorded by
+    :func:`~sdm_jax.learn.prepare_training_poses` (so by every dictionary ``learn`` makes and the
+    shipped ones) and kept in the atoms' frame by :meth:`Dictionary.rotated`.
+    """
+    mean = dictionary.metadata.get("normalisation", {}).get("mean_shape")
+    if mean is None:
+        return None
+    try:
+        mean = np.asarray(mean, np.float64)
+    except (TypeError, ValueError):
+        raise ValueError("the dictionary's metadata['normalisation']['mean_shape'] is not a "
+                         "numeric (3, P) array") from None
+    if mean.shape != (3, dictionary.num_joints) or not np.all(np.isfinite(mean)):
+        raise ValueError(f"the dictionary's mean_shape must be a finite (3, "
+                         f"{dictionary.num_joints}) array, got shape {mean.shape}")
+    return mean - mean.mean(axis=1, keepdims=True)
+
+
+@jax.jit
+def _shape_cameras_unit(X, Y, starts):
+    return jax.vmap(lambda x: shape_camera(x, Y, None, starts))(X)
+
+
+@jax.jit
+def _shape_cameras_weighted(X, w, Y, starts):
+    return jax.vmap(lambda x, wi: shape_camera(x, Y, residual_operator(wi), starts))(X, w)
+
+
+def mean_shape_cameras(Xn, w, Ybar, starts, dtype):
+    """``(F, 2, 3)`` float64 cameras fitting the shape ``Ybar`` to each frame (``init="mean"``).
+
+    Per frame, :func:`~sdm_jax.solvers.rotation.shape_camera` (rotation and scale) from each of
+    ``starts`` ``(n, 2, 3)``. Runs in chunks of 1024 frames (fewer frames: padded to 64 or 256)
+    so that repeated calls do not compile again; the rows are re-orthonormalised in float64.
+
+    Args:
+      Xn: ``(F, 2, P)`` 2D joints; w: ``(F, P)`` weights; Ybar: ``(3, P)`` shape.
+    """
+    F = Xn.shape[0]
+    unit = bool(np.all(w == 1.0))
+    starts, Y = jnp.asarray(starts, dtype), jnp.asarray(Ybar, dtype)
+    out = np.empty((F, 2, 3))
+    B = min(_bucket_size(F), 1024)
+
+    def chunk(a, i, n):  # padded with its first frame: same program, no recompilation
+        a = a[i:i + n]
+        return jnp.asarray(np.concatenate([a, np.repeat(a[:1], B - n, axis=0)]) if n < B else a,
+                           dtype)
+
+    for i in range(0, F, B):
+        n = min(B, F - i)
+        X = chunk(Xn, i, n)
+        R = (_shape_cameras_unit(X, Y, starts) if unit else
+             _shape_cameras_weighted(X, chunk(w, i, n), Y, starts))
+        out[i:i + n] = np.asarray(R, np.float64)[:n]
+    U, _, Vt = np.linalg.svd(out, full_matrices=False)
+    return U @ Vt
+
+
 def _map_frames(fn, arrays, batch_size):
     """``jit(vmap(fn))`` over frames in fixed-size chunks (the last padded) -> NumPy pytree.
 
@@ -215,7 +278,7 @@ def _lift_baseline(method, Xn, w, d, alpha, scale, centre, dtype, batch_size, ma
 
 
 def lift(x2d, dictionary: Dictionary, *, alpha: float = 0.1, beta: float = 10.0,
-         method: str = "sdm", init: str = "identity", weights=None, max_iter: int = 1000,
+         method: str = "sdm", init: str = "auto", weights=None, max_iter: int = 1000,
          tol: float = 1e-6, inner_max_iter: int = 50, inner_tol: float = 1e-6,
          rotation: str = "exact", normalize: bool = True, dtype=None, batch_size: int | None = None,
          block: int = 10, n_starts: int = 8, n_bases: int = 10, working_set: int | None = None,
@@ -231,7 +294,14 @@ def lift(x2d, dictionary: Dictionary, *, alpha: float = 0.1, beta: float = 10.0,
       method: ``"sdm"`` (needs ``dictionary.Bv``), ``"sr"`` (uses ``Bu`` only), ``"convex"``
         (Zhou et al.'s convex relaxation on ``Bu`` with ``lam = alpha``) or ``"pmp"``
         (Ramakrishna et al.'s projected matching pursuit on ``Bu``).
-      init: ``"identity"`` (``R = [I|0]``, codes 0: the paper's "Ours"); ``"multistart"``
+      init: ``"mean"`` (the camera and scale that best fit the dictionary's mean training
+        shape to each frame, :func:`mean_shape_cameras`: a weak-perspective PnP of about 30 us
+        a frame, then one solve; on Human3.6M S9 within 0.2 mm of ``"multistart"`` at a
+        quarter of its cost, 61 mm better than ``"identity"``: README, "Initialisation");
+        ``"auto"`` (the
+        default: ``"mean"`` when the dictionary records its mean shape, see
+        :func:`mean_shape`, otherwise ``"identity"``); ``"identity"`` (``R = [I|0]``, codes
+        0: the paper's "Ours"); ``"multistart"``
         (``n_starts`` cameras yawed about the body's vertical axis, all solved in one batch,
         the lowest objective kept per frame); or an ``(F, 2, 3)`` / ``(2, 3)`` array of
         starting cameras (orthonormal rows); ``"convex"`` (the convex relaxation's camera and
@@ -279,9 +349,17 @@ def lift(x2d, dictionary: Dictionary, *, alpha: float = 0.1, beta: float = 10.0,
         R0 = _check_cameras(init, X.shape[0])
         init = "given"
     positive_int(n_starts, "n_starts")
-    if method in ("convex", "pmp") and not isinstance(init, str) or (
-            method in ("convex", "pmp") and init != "identity"):
+    if method in ("convex", "pmp") and (not isinstance(init, str) or
+                                        init not in ("auto", "identity")):
         raise ValueError(f"method={method!r} has no init option (it is an initialiser itself)")
+    Ybar = mean_shape(dictionary) if init in ("auto", "mean") else None
+    if init == "mean" and Ybar is None:
+        raise ValueError("init='mean' needs the dictionary's mean training shape "
+                         "(metadata['normalisation']['mean_shape'], recorded by "
+                         "prepare_training_poses); this dictionary has none: use init='identity', "
+                         "'multistart' or 'convex'")
+    if init == "auto":
+        init = "identity" if Ybar is None or method in ("convex", "pmp") else "mean"
     if method == "sdm" and dictionary.Bv is None:
         raise ValueError("method='sdm' needs a dictionary with a deformation part Bv; this one is "
                          "an SR dictionary (use method='sr')")
@@ -311,6 +389,11 @@ def lift(x2d, dictionary: Dictionary, *, alpha: float = 0.1, beta: float = 10.0,
         R0, cu0 = _map_frames(lambda x, wi: convex_init(x, d.Bu, alpha, weights=wi),
                               (Xn.astype(dtype), w.astype(dtype)), int(batch_size))
         cu0 = np.asarray(cu0, dtype)
+    if init == "mean":
+        # one start: rotation_step adds the Procrustes and least-squares cameras of the data
+        # itself, and 8 yaw starts were no better on Human3.6M and HumanEva (0.4 mm on CMU)
+        # at 8x the cost (README, "Initialisation")
+        R0 = mean_shape_cameras(Xn, w, Ybar, yaw_starts(1), dtype)
     if init == "multistart":
         starts = yaw_starts(n_starts, dictionary.metadata.get("vertical_axis", 1))  # (n, 2, 3)
         R0 = np.repeat(starts[None], F, axis=0).reshape(-1, 2, 3)                  # frame-major

@@ -7,7 +7,7 @@ import pytest
 
 from benchmarks import reference_numpy as ref
 from sdm_jax import Dictionary, lift, sdm_objective
-from sdm_jax.lift import yaw_starts
+from sdm_jax.lift import mean_shape_cameras, yaw_starts
 from tests._problems import unit_atoms
 
 K, KV, P = 16, 8, 10
@@ -132,6 +132,54 @@ def test_bad_input_shapes_and_values(problem, bad, match):
     d = _dict(problem, dtype=jnp.float32)
     with pytest.raises(ValueError, match=match):
         lift(bad, d)
+
+
+def _with_mean(pr, mean):
+    return Dictionary.from_arrays(pr["Bu"], pr["Bv"], skeleton="test", dtype=jnp.float32,
+                                  metadata={"normalisation": {"mean_shape": mean}})
+
+
+def test_mean_start_fits_the_mean_shape_and_auto_picks_it(problem):
+    rng = np.random.default_rng(5)
+    mean = np.einsum("k,kdp->dp", rng.normal(size=K), problem["Bu"])
+    d = _with_mean(problem, mean.tolist())
+    Q = np.linalg.qr(rng.normal(size=(4, 3, 3)))[0]
+    Q *= np.sign(np.linalg.det(Q))[:, None, None]
+    X = 3.0 * np.einsum("fij,jp->fip", Q[:, :2], mean) + 7.0   # views of the mean, any scale
+    starts = yaw_starts(8)
+    R = mean_shape_cameras(X, np.ones((4, P)), mean, starts, jnp.float32)
+    # a start, not a solve: its few scale rounds leave the rotation within about 1e-3
+    # (test_solvers_rotation checks the converged fit exactly)
+    np.testing.assert_allclose(R, Q[:, :2], atol=1e-2)
+    # weighted frames take the weighted fit; a missing joint does not break it
+    w = np.ones((4, P))
+    w[:, 0] = 0.0
+    X[:, :, 0] += 50.0                                         # the missing joint is garbage
+    np.testing.assert_allclose(mean_shape_cameras(X, w, mean, starts, jnp.float32), Q[:, :2],
+                               atol=1e-2)
+    kw = dict(alpha=0.05, beta=0.5, max_iter=50, weights=w)
+    r = lift(X, d, init="mean", **kw)
+    np.testing.assert_array_equal(lift(X, d, **kw).rotation, r.rotation)   # init="auto"
+    # init="mean" is exactly a start from those cameras (fitted to the frames lift solves:
+    # without normalize these are the inputs as given)
+    raw = lift(X, d, init="mean", normalize=False, **kw)
+    given = lift(X, d, init=mean_shape_cameras(X, w, mean, yaw_starts(1), jnp.float32),
+                 normalize=False, **kw)
+    np.testing.assert_array_equal(given.rotation, raw.rotation)
+    plain = _dict(problem, dtype=jnp.float32)                 # no mean shape: auto = identity
+    np.testing.assert_array_equal(lift(X, plain, **kw).rotation,
+                                  lift(X, plain, init="identity", **kw).rotation)
+
+
+def test_mean_start_bad_metadata(problem):
+    with pytest.raises(ValueError, match="mean training shape"):
+        lift(problem["X"], _dict(problem, dtype=jnp.float32), init="mean")
+    with pytest.raises(ValueError, match=r"mean_shape must be a finite \(3, 10\)"):
+        lift(problem["X"], _with_mean(problem, np.zeros((3, 4)).tolist()), init="mean")
+    with pytest.raises(ValueError, match="finite"):
+        lift(problem["X"], _with_mean(problem, [[float("nan")] * P] * 3), init="auto")
+    with pytest.raises(ValueError, match="numeric"):
+        lift(problem["X"], _with_mean(problem, "abc"), init="mean")
 
 
 def test_bad_arguments(problem):

@@ -79,3 +79,51 @@ def test_degenerate_shape_keeps_previous_camera():
 def test_unknown_method():
     with pytest.raises(ValueError, match="unknown rotation method"):
         rotation_step(jnp.eye(3), jnp.zeros((3, 2)), jnp.eye(2, 3), method="magic")
+
+
+def test_shape_camera_recovers_the_camera_of_a_template():
+    # known solution: X is an exact view of Y, so the cost's global minimum is the true camera
+    from sdm_jax.lift import yaw_starts
+    from sdm_jax.solvers.rotation import shape_camera
+
+    rng = np.random.default_rng(3)
+    f = jax.jit(lambda X, Y, w, s: shape_camera(X, Y, residual_operator(w), s, n_scale=30))
+    for _ in range(5):
+        X, Y = _problem(rng, noise=0.0)
+        Q = Rotation.random(random_state=rng).as_matrix()
+        X = (Q @ Y)[:2] + rng.normal(size=(2, 1))     # a 2D offset: S removes translation
+        R = np.asarray(f(jnp.asarray(X), jnp.asarray(Y), jnp.ones(15), jnp.asarray(yaw_starts(8))))
+        np.testing.assert_allclose(R @ R.T, np.eye(2), atol=1e-5)
+        np.testing.assert_allclose(R, Q[:2], atol=1e-4)
+
+
+def _scale_free_cost(R, C, N):
+    # min over the scale k of the rotation cost of k Y: -tr(R N)^2 / (2 tr(R C R^T))
+    t = max(np.trace(R @ N), 0.0)
+    return -0.5 * t * t / np.sum((R @ C) * R)
+
+
+def test_shape_camera_is_the_scale_free_optimum_and_honours_weights():
+    from sdm_jax.lift import yaw_starts
+    from sdm_jax.solvers.rotation import shape_camera
+
+    rng = np.random.default_rng(4)
+    X, Y = _problem(rng, noise=0.5)
+    X = 2.5 * X                                   # not at the template's scale
+    starts = jnp.asarray(yaw_starts(6))
+    w = jnp.asarray(rng.uniform(0.2, 1.0, 15))
+    S = residual_operator(w)
+    R = np.asarray(shape_camera(jnp.asarray(X), jnp.asarray(Y), S, starts, n_scale=30),
+                   np.float64)
+    C, N = (np.asarray(a, np.float64) for a in moments(jnp.asarray(X), jnp.asarray(Y), S))
+
+    def f(q):  # independent float64 brute force of the scale-free cost (SciPy, random starts)
+        return _scale_free_cost(Rotation.from_rotvec(q).as_matrix()[:2], C, N)
+
+    best = min(minimize(f, Rotation.random(random_state=rng).as_rotvec(), method="BFGS").fun
+               for _ in range(30))
+    assert _scale_free_cost(R, C, N) <= best + 1e-6 * abs(best)
+    # unit weights through S = None (the centring) equal the explicit operator
+    R1 = shape_camera(jnp.asarray(X), jnp.asarray(Y), None, starts)
+    R2 = shape_camera(jnp.asarray(X), jnp.asarray(Y), residual_operator(jnp.ones(15)), starts)
+    np.testing.assert_allclose(R1, R2, atol=5e-5)   # float32 rounding of two routes

@@ -276,6 +276,55 @@ def rotation_step(C, N, R_prev, *, method: str = "exact", n_newton: int = 8):
     return jnp.where(degenerate, R_prev, R)
 
 
+def shape_camera(X, Y, S, starts, *, n_newton: int = 4, n_scale: int = 3):
+    """The weak-perspective camera that best fits a known 3D shape, at its best scale.
+
+    Minimises ``1/2 ||(X - k R Y) S||^2`` over cameras ``R`` and scales ``k > 0``: a
+    weak-perspective PnP for a template shape (lift's ``init="mean"`` uses the dictionary's
+    mean training shape). The scale matters: with ``k`` fixed at a wrong value the best rotation
+    is biased. From every start at once it alternates the exact rotation step for ``k Y`` and
+    the closed-form ``k = tr(R N) / tr(R C R^T)`` (``k`` first set from the 2D and 3D spreads;
+    ``n_scale`` rounds after the first step), and keeps the start with the lowest scale-optimal
+    cost ``-tr(R N)^2 / (2 tr(R C R^T))``. The starts guard against the rotation cost's local
+    minima (a template seen from behind can fit nearly as well); the rounds converge linearly,
+    and a start for the SDM solver needs no more than a few.
+
+    Args:
+      X: ``(2, P)`` 2D joints; Y: ``(3, P)`` shape; S: ``(P, P)`` residual operator, or ``None``
+        for unit weights; starts: ``(n, 2, 3)`` cameras with orthonormal rows.
+      n_newton: Newton steps per rotation step; n_scale: scale rounds after the first step.
+    Returns:
+      ``(2, 3)`` camera with orthonormal rows.
+    """
+    C, N = moments(X, Y, S)
+    Xt = X - jnp.mean(X, axis=-1, keepdims=True) if S is None else X @ S
+    tiny = jnp.finfo(C.dtype).tiny
+    n = starts.shape[0]
+    # the starts ride along a trailing axis (rotation_step's batch layout): one program for all
+    Cn = jnp.broadcast_to(C[..., None], (3, 3, n))
+    Nn = jnp.broadcast_to(N[..., None], (3, 2, n))
+
+    def trn(R):                                        # tr(R N) per start, (n,)
+        return sum(R[i, j] * Nn[j, i] for i in range(2) for j in range(3))
+
+    def quad(R):                                       # tr(R C R^T) per start, (n,)
+        return sum(R[i, j] * Cn[j, l] * R[i, l] for i in range(2) for j in range(3)
+                   for l in range(3))
+
+    def round_(_, carry):
+        R, k = carry
+        R = rotation_step(k * k * Cn, k * Nn, R, n_newton=n_newton)
+        return R, jnp.maximum(trn(R), tiny) / jnp.maximum(quad(R), tiny)
+
+    # a view keeps two of the three coordinates' energy on average
+    k0 = jnp.sqrt(1.5 * jnp.sum(Xt * Xt) / jnp.maximum(_tr(C), tiny))
+    R, _ = jax.lax.fori_loop(0, n_scale + 1, round_,
+                             (jnp.moveaxis(starts, 0, -1), jnp.full((n,), k0, C.dtype)))
+    t = jnp.maximum(trn(R), 0.0)
+    cost = -0.5 * t * t / jnp.maximum(quad(R), tiny)
+    return jnp.moveaxis(R, -1, 0)[jnp.argmin(cost)]
+
+
 def riemannian_gradient(R, C, N):
     """Riemannian gradient of the rotation cost at ``Q = complete(R)`` in the Lie algebra (3,).
 
