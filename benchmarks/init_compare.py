@@ -23,21 +23,24 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-# (row, lift init, extra lift options); lift's n_starts default (8) for "mean"
-INITS = (("identity", "identity", {}), ("mean", "mean", {}),
-         ("mean, 1 start", "mean", {"n_starts": 1}), ("multistart", "multistart", {}),
+# (row, lift init, extra lift options)
+INITS = (("identity", "identity", {}), ("mean", "mean", {}), ("multistart", "multistart", {}),
          ("convex", "convex", {}))
 PROTOCOLS = ("h36m", "humaneva", "cmu")
 
 
-def run(protocol, data_root, cache, max_frames):
+def run(protocol, data_root, cache, max_frames, dictionary=None):
     from benchmarks import reproduce as rep
 
     s = rep.SETTINGS[protocol]
-    learn = dict(rep.LEARN, **s.get("learn", {}))
-    D, info, skeleton, desc = rep.training_set(protocol, data_root, s["train_every"], True)
-    dic, _ = rep.learn_or_load(protocol, D, info, skeleton, desc, method="sdm", K=s["K"],
-                               Kv=s["K"], learn=learn, cache=cache)
+    if dictionary is None:
+        learn = dict(rep.LEARN, **s.get("learn", {}))
+        D, info, skeleton, desc = rep.training_set(protocol, data_root, s["train_every"], True)
+        dic, _ = rep.learn_or_load(protocol, D, info, skeleton, desc, method="sdm", K=s["K"],
+                                   Kv=s["K"], learn=learn, cache=cache)
+    else:
+        from sdm_jax import Dictionary
+        dic = Dictionary.load(dictionary)
     test = rep.build_set(protocol, data_root, stride=1, max_frames=max_frames, allow_pickle=True)
     tuned = json.loads((REPO / "benchmarks" / "results" /
                         f"reproduce_{protocol}.json").read_text())["tuned_hyperparameters"]
@@ -59,7 +62,8 @@ def run(protocol, data_root, cache, max_frames):
 
 
 def markdown(res, command):
-    names = {"h36m": "Human3.6M S9", "humaneva": "HumanEva-I", "cmu": "CMU"}
+    names = {"h36m": "Human3.6M S9", "humaneva": "HumanEva-I", "cmu": "CMU",
+             "h36m_finetuned": "Human3.6M S9, fine-tuned dictionary"}
     lines = ["# Where the SDM solver starts", "", f"Command: `{command}`  ",
              "The reproduction's test sets, SDM dictionaries and tuned alpha / beta; one "
              "scheduler thread, a second run (no compilation). PA-MPJPE in mm as frame mean / "
@@ -82,8 +86,14 @@ def main(argv=None):
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
     ap.add_argument("--protocols", nargs="*", default=list(PROTOCOLS), choices=PROTOCOLS)
     ap.add_argument("--max-frames", type=int, default=500)
+    ap.add_argument("--h36m-finetuned", type=Path, default=None,
+                    help="also the Human3.6M test set with this dictionary (for example "
+                         "h36m_finetune.py --save-dictionary's), at the same alpha / beta")
     a = ap.parse_args(argv)
     res = {"protocols": {p: run(p, a.data_root, a.cache, a.max_frames) for p in a.protocols}}
+    if a.h36m_finetuned is not None:
+        res["protocols"]["h36m_finetuned"] = run("h36m", a.data_root, a.cache, a.max_frames,
+                                                 dictionary=a.h36m_finetuned)
     command = "python benchmarks/init_compare.py " + " ".join(argv or sys.argv[1:])
     res["command"] = command
     a.out.mkdir(parents=True, exist_ok=True)

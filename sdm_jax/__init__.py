@@ -22,7 +22,7 @@ from sdm_jax.learn import (
     prepare_training_poses,
     reconstruction_error,
 )
-from sdm_jax.lift import LiftResult, lift
+from sdm_jax.lift import LiftResult, lift, mean_shape, mean_shape_cameras
 from sdm_jax.metrics import mpjpe, n_mpjpe, pa_mpjpe
 from sdm_jax.nn import SDMLayer
 from sdm_jax.objective import compose, sdm_objective, sr_objective
@@ -30,6 +30,7 @@ from sdm_jax.protocols import build_protocol, evaluate
 from sdm_jax.skeletons import SKELETONS, Skeleton, convert, from_coco17, get_skeleton
 from sdm_jax.solvers.convex import ConvexResult, convex_init, convex_relaxation, prox_spectral_norm
 from sdm_jax.solvers.pmp import PMPResult, pmp
+from sdm_jax.solvers.rotation import shape_camera
 
 __all__ = [
     "SKELETONS",
@@ -57,6 +58,8 @@ __all__ = [
     "lift",
     "lift_parallel",
     "lift_stream",
+    "mean_shape",
+    "mean_shape_cameras",
     "metrics",
     "mpjpe",
     "n_mpjpe",
@@ -66,6 +69,7 @@ __all__ = [
     "prox_spectral_norm",
     "reconstruction_error",
     "sdm_objective",
+    "shape_camera",
     "solve_differentiable",
     "sr_objective",
 ]

@@ -298,8 +298,7 @@ def lift(x2d, dictionary: Dictionary, *, alpha: float = 0.1, beta: float = 10.0,
         shape to each frame, :func:`mean_shape_cameras`: a weak-perspective PnP of about 30 us
         a frame, then one solve; on Human3.6M S9 within 0.2 mm of ``"multistart"`` at a
         quarter of its cost, 61 mm better than ``"identity"``: README, "Initialisation");
-        ``"auto"`` (the
-        default: ``"mean"`` when the dictionary records its mean shape, see
+        ``"auto"`` (the default: ``"mean"`` when the dictionary records its mean shape, see
         :func:`mean_shape`, otherwise ``"identity"``); ``"identity"`` (``R = [I|0]``, codes
         0: the paper's "Ours"); ``"multistart"``
         (``n_starts`` cameras yawed about the body's vertical axis, all solved in one batch,
@@ -352,14 +351,15 @@ def lift(x2d, dictionary: Dictionary, *, alpha: float = 0.1, beta: float = 10.0,
     if method in ("convex", "pmp") and (not isinstance(init, str) or
                                         init not in ("auto", "identity")):
         raise ValueError(f"method={method!r} has no init option (it is an initialiser itself)")
-    Ybar = mean_shape(dictionary) if init in ("auto", "mean") else None
+    Ybar = (mean_shape(dictionary) if init in ("auto", "mean") and method in ("sdm", "sr")
+            else None)
     if init == "mean" and Ybar is None:
         raise ValueError("init='mean' needs the dictionary's mean training shape "
                          "(metadata['normalisation']['mean_shape'], recorded by "
                          "prepare_training_poses); this dictionary has none: use init='identity', "
                          "'multistart' or 'convex'")
     if init == "auto":
-        init = "identity" if Ybar is None or method in ("convex", "pmp") else "mean"
+        init = "identity" if Ybar is None else "mean"
     if method == "sdm" and dictionary.Bv is None:
         raise ValueError("method='sdm' needs a dictionary with a deformation part Bv; this one is "
                          "an SR dictionary (use method='sr')")
