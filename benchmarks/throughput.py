@@ -133,9 +133,8 @@ def _starts(Xn, d, init):
     ``init``: the same mean-shape fit, so every implementation starts from the same point."""
     if init == "identity":
         return None
-    from sdm_jax.lift import mean_shape, mean_shape_cameras, yaw_starts
-    return mean_shape_cameras(Xn, np.ones(Xn.shape[::2]), mean_shape(d), yaw_starts(8),
-                              np.float32)
+    from sdm_jax.lift import mean_shape, mean_shape_cameras
+    return mean_shape_cameras(Xn, np.ones(Xn.shape[::2]), mean_shape(d), dtype=np.float32)
 
 
 def _kkt(x, res, n=256):

@@ -178,11 +178,14 @@ def _shape_cameras_weighted(X, w, Y, starts):
     return jax.vmap(lambda x, wi: shape_camera(x, Y, residual_operator(wi), starts))(X, w)
 
 
-def mean_shape_cameras(Xn, w, Ybar, starts, dtype):
+def mean_shape_cameras(Xn, w, Ybar, starts=None, dtype=None):
     """``(F, 2, 3)`` float64 cameras fitting the shape ``Ybar`` to each frame (``init="mean"``).
 
     Per frame, :func:`~sdm_jax.solvers.rotation.shape_camera` (rotation and scale) from each of
-    ``starts`` ``(n, 2, 3)``. Runs in chunks of 1024 frames (fewer frames: padded to 64 or 256)
+    ``starts`` ``(n, 2, 3)`` (default: the identity alone, as ``lift`` uses: the rotation step
+    adds the Procrustes and least-squares cameras of the data itself, and 8 yaw starts were no
+    better on Human3.6M and HumanEva, 0.4 mm on CMU, at 8x the cost; README,
+    "Initialisation"), computed in ``dtype`` (default float32, or float64 under x64). Runs in chunks of 1024 frames (fewer frames: padded to 64 or 256)
     so that repeated calls do not compile again; the rows are re-orthonormalised in float64.
 
     Args:
@@ -190,6 +193,8 @@ def mean_shape_cameras(Xn, w, Ybar, starts, dtype):
     """
     F = Xn.shape[0]
     unit = bool(np.all(w == 1.0))
+    dtype = jnp.result_type(float) if dtype is None else dtype
+    starts = yaw_starts(1) if starts is None else starts
     starts, Y = jnp.asarray(starts, dtype), jnp.asarray(Ybar, dtype)
     out = np.empty((F, 2, 3))
     B = min(_bucket_size(F), 1024)
@@ -390,10 +395,7 @@ def lift(x2d, dictionary: Dictionary, *, alpha: float = 0.1, beta: float = 10.0,
                               (Xn.astype(dtype), w.astype(dtype)), int(batch_size))
         cu0 = np.asarray(cu0, dtype)
     if init == "mean":
-        # one start: rotation_step adds the Procrustes and least-squares cameras of the data
-        # itself, and 8 yaw starts were no better on Human3.6M and HumanEva (0.4 mm on CMU)
-        # at 8x the cost (README, "Initialisation")
-        R0 = mean_shape_cameras(Xn, w, Ybar, yaw_starts(1), dtype)
+        R0 = mean_shape_cameras(Xn, w, Ybar, dtype=dtype)
     if init == "multistart":
         starts = yaw_starts(n_starts, dictionary.metadata.get("vertical_axis", 1))  # (n, 2, 3)
         R0 = np.repeat(starts[None], F, axis=0).reshape(-1, 2, 3)                  # frame-major

@@ -163,7 +163,7 @@ def test_mean_start_fits_the_mean_shape_and_auto_picks_it(problem):
     # init="mean" is exactly a start from those cameras (fitted to the frames lift solves:
     # without normalize these are the inputs as given)
     raw = lift(X, d, init="mean", normalize=False, **kw)
-    given = lift(X, d, init=mean_shape_cameras(X, w, mean, yaw_starts(1), jnp.float32),
+    given = lift(X, d, init=mean_shape_cameras(X, w, mean, dtype=jnp.float32),
                  normalize=False, **kw)
     np.testing.assert_array_equal(given.rotation, raw.rotation)
     plain = _dict(problem, dtype=jnp.float32)                 # no mean shape: auto = identity

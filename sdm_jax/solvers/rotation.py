@@ -308,8 +308,8 @@ def shape_camera(X, Y, S, starts, *, n_newton: int = 4, n_scale: int = 3):
         return sum(R[i, j] * Nn[j, i] for i in range(2) for j in range(3))
 
     def quad(R):                                       # tr(R C R^T) per start, (n,)
-        return sum(R[i, j] * Cn[j, l] * R[i, l] for i in range(2) for j in range(3)
-                   for l in range(3))
+        return sum(R[i, j] * Cn[j, m] * R[i, m] for i in range(2) for j in range(3)
+                   for m in range(3))
 
     def round_(_, carry):
         R, k = carry
