@@ -201,3 +201,18 @@ def test_bad_arguments(problem):
     if not jax.config.jax_enable_x64:
         with pytest.raises(ValueError, match="jax_enable_x64"):
             lift(X, d, dtype="float64")
+
+
+def test_no_nan_when_the_dense_part_explains_everything():
+    # alpha = beta = 0: the ridge metric vanishes on the data's span, so the lasso Hessian is
+    # rounding noise; from this frame's mean-shape camera 1 / L once blew the codes up to NaN
+    from importlib import resources
+
+    with resources.as_file(resources.files("sdm_jax") / "assets" /
+                           "example_cmu_walking.npz") as p:
+        x2d = np.load(p, allow_pickle=False)["x2d"][32:33]
+    d = Dictionary.default("sdm")
+    for ws in (None, 0):
+        r = lift(x2d, d, alpha=0.0, beta=0.0, init="mean", max_iter=3, working_set=ws)
+        assert np.all(np.isfinite(r.pose3d)) and np.all(np.isfinite(r.coef_sparse))
+        assert r.objective.max() < 1e-5      # the dense part fits the 2D exactly

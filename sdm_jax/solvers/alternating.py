@@ -203,6 +203,23 @@ def working_set_size(config: Config, num_joints: int) -> int:
     return 2 * num_joints + 8 if config.working_set is None else int(config.working_set)
 
 
+def _numerically_zero_as_inf(L, scale):
+    """``L``, or ``inf`` (FISTA then keeps its start) when ``L`` is rounding noise.
+
+    The metric ``M`` has eigenvalues in ``[0, 1]``, so the lasso Hessian is below ``scale`` (the
+    trace of the unweighted Gram). With ``beta = 0`` and a dense dictionary that explains every
+    2D pose, ``M`` vanishes on the data's span and the Hessian is rounding noise; a step of
+    ``1 / L`` would then amplify the gradient's noise until it overflows (seen: NaN codes at
+    alpha = beta = 0 from some start cameras). In exact arithmetic that lasso is
+    ``min alpha ||x||_1`` over a constant, solved by any start at alpha = 0 and by 0 otherwise;
+    keeping the warm start is the former and, after the shrinkage the outer steps apply, near
+    the latter. 100 eps is far below any ``beta`` a user sets (``beta / lambda`` of 1e-5 in
+    float32).
+    """
+    tiny = 100 * jnp.finfo(L.dtype).eps * scale
+    return jnp.where(L > tiny, L, jnp.inf)
+
+
 def _working_set_lasso(b, R, S, atoms: Atoms, alpha, metric, grad, c0, config: Config):
     """The reduced lasso solved on a working set of ``m`` atoms (:func:`working_set_size`).
 
@@ -228,7 +245,8 @@ def _working_set_lasso(b, R, S, atoms: Atoms, alpha, metric, grad, c0, config: C
     H = MA @ Aw.T
     hw = MA @ b
     # power 2: one m x m squaring; at most m^(1/4) loose, and iterations are cheap here
-    res = fista(lambda x: H @ x - hw, c0[idx], alpha, lambda_max_bound(H, power=2),
+    L = _numerically_zero_as_inf(lambda_max_bound(H, power=2), jnp.sum(Aw * Aw))
+    res = fista(lambda x: H @ x - hw, c0[idx], alpha, L,
                 max_iter=config.inner_max_iter, tol=config.inner_tol)
     return jnp.zeros_like(c0).at[idx].set(res.x), res.iterations
 
@@ -265,7 +283,8 @@ def coefficient_step(X, S, R, atoms: Atoms, alpha, beta, cu0, config: Config):
         cu, iters = _working_set_lasso(b, R, S, atoms, alpha, metric, grad, cu0, config)
     else:
         Gu_t = projected_gram(atoms.Gu, R, S)
-        L = lambda_max_bound(Gu_t if M is None else M @ Gu_t)
+        L = _numerically_zero_as_inf(lambda_max_bound(Gu_t if M is None else M @ Gu_t),
+                                     jnp.trace(Gu_t))
         res = fista(grad, cu0, alpha, L, max_iter=config.inner_max_iter, tol=config.inner_tol)
         cu, iters = res.x, res.iterations
     if atoms.Bv.shape[0] > 0:
