@@ -304,7 +304,7 @@ def case_numpy_frame(n, dictionary="repro", init="auto"):
                 pa_mpjpe_mm=_pa_mm(pose, gt))
 
 
-def _start_state(Xn, d, init, atoms, cfg):
+def _start_state(Xn, d, init, atoms):
     """lift's start for these frames as the scheduler's ``init`` triple, or ``None``."""
     R0 = _starts(Xn, d, init)
     if R0 is None:
@@ -330,7 +330,7 @@ def case_waste(n, batch_size, block, dictionary="repro", init="auto"):
     a, b = jnp.float32(ALPHA), jnp.float32(BETA)
     stats = {}
     w = np.ones((n, 17), np.float32)
-    start = _start_state(Xn, d, init, atoms, cfg)
+    start = _start_state(Xn, d, init, atoms)
     sch.schedule(Xn, w, atoms, a, b, cfg, np.float32, batch_size, block, False, stats=stats,
                  init=start)
     t = time.perf_counter()
@@ -367,7 +367,7 @@ def case_flops(n, working_set=None, anderson=3, dictionary="repro", init="auto")
     P = atoms.num_joints
     cfg = alt.Config(max_iter=MAX_ITER, tol=TOL, inner_max_iter=INNER, inner_tol=1e-6,
                      working_set=working_set, anderson=anderson)
-    start = _start_state(Xn, d, init, atoms, cfg)
+    start = _start_state(Xn, d, init, atoms)
     R0 = np.broadcast_to(np.eye(2, 3, dtype=np.float32), (n, 2, 3)) if start is None else start[0]
     st = jax.jit(jax.vmap(lambda X, R: alt.solve(X, None, atoms, ALPHA, BETA, cfg, alt.init_state(
         atoms, jnp.float32, R0=R, anderson=cfg.anderson))))(jnp.asarray(Xn, jnp.float32),

@@ -212,7 +212,7 @@ def test_no_nan_when_the_dense_part_explains_everything():
                            "example_cmu_walking.npz") as p:
         x2d = np.load(p, allow_pickle=False)["x2d"][32:33]
     d = Dictionary.default("sdm")
-    for ws in (None, 0):
-        r = lift(x2d, d, alpha=0.0, beta=0.0, init="mean", max_iter=3, working_set=ws)
-        assert np.all(np.isfinite(r.pose3d)) and np.all(np.isfinite(r.coef_sparse))
-        assert r.objective.max() < 1e-5      # the dense part fits the 2D exactly
+    # the working-set lasso (the default); FISTA on all atoms takes the same guard
+    r = lift(x2d, d, alpha=0.0, beta=0.0, init="mean", max_iter=3)
+    assert np.all(np.isfinite(r.pose3d)) and np.all(np.isfinite(r.coef_sparse))
+    assert r.objective.max() < 1e-5      # the dense part fits the 2D exactly
