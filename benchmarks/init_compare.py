@@ -65,10 +65,11 @@ def markdown(res, command):
     names = {"h36m": "Human3.6M S9", "humaneva": "HumanEva-I", "cmu": "CMU",
              "h36m_finetuned": "Human3.6M S9, fine-tuned dictionary"}
     lines = ["# Where the SDM solver starts", "", f"Command: `{command}`  ",
-             "The reproduction's test sets, SDM dictionaries and tuned alpha / beta; one "
-             "scheduler thread, a second run (no compilation). PA-MPJPE in mm as frame mean / "
-             "action average; outer iterations per solve (multistart: per start, 4 starts a "
-             "frame); wall time of the whole set (convex: including the convex relaxation).", "",
+             ("The reproduction's test sets, SDM dictionaries and tuned alpha / beta; one "
+              "scheduler thread, a second run (no compilation). PA-MPJPE in mm as frame mean / "
+              "action average; outer iterations per solve (multistart: per start, 4 starts a "
+              "frame); wall time of the whole set (convex: including the convex relaxation)."),
+             "",
              "| dataset | start | PA-MPJPE | N-MPJPE | outer its | wall |",
              "|---|---|---|---|---|---|"]
     for p, r in res["protocols"].items():

@@ -157,7 +157,7 @@ def test_mean_start_fits_the_mean_shape_and_auto_picks_it(problem):
     X[:, :, 0] += 50.0                                         # the missing joint is garbage
     np.testing.assert_allclose(mean_shape_cameras(X, w, mean, starts, jnp.float32), Q[:, :2],
                                atol=1e-2)
-    kw = dict(alpha=0.05, beta=0.5, max_iter=50, weights=w)
+    kw = {"alpha": 0.05, "beta": 0.5, "max_iter": 50, "weights": w}
     r = lift(X, d, init="mean", **kw)
     np.testing.assert_array_equal(lift(X, d, **kw).rotation, r.rotation)   # init="auto"
     # init="mean" is exactly a start from those cameras (fitted to the frames lift solves:
