@@ -492,7 +492,7 @@ def main(argv=None):
                                           dictionary=a.dictionary, init=other_init) for n in big}
     res["jax_other_dictionary"] = {
         f"{n}/{init}": _sub("jax", n=n, repeats=1, batch_size=bs, block=blk, init=init,
-                            dictionary=[k for k in DICTIONARIES if k != a.dictionary][0])
+                            dictionary=next(k for k in DICTIONARIES if k != a.dictionary))
         for n in big for init in ("auto", "identity")}
     # one scheduler thread (one core's worth), and the threads with single-threaded Eigen
     res["jax_one_thread"] = {str(n): _sub("jax", n=n, repeats=1, batch_size=bs, block=blk,

@@ -334,8 +334,8 @@ def test_zero_weight_joints_do_not_influence_the_result(sdm):
 ])
 def test_bad_input_raises_value_error(bad, match):
     rng = np.random.default_rng(0)
-    args = dict(X=rng.standard_normal((2, 5)), Bu=unit_atoms(rng, 4, 5),
-                Bv=unit_atoms(rng, 2, 5), alpha=0.1, beta=1.0, w=None, max_iter=5)
+    args = {"X": rng.standard_normal((2, 5)), "Bu": unit_atoms(rng, 4, 5),
+            "Bv": unit_atoms(rng, 2, 5), "alpha": 0.1, "beta": 1.0, "w": None, "max_iter": 5}
     args.update(bad)
     with pytest.raises(ValueError, match=match):
         ref.solve_frame(**args)
