@@ -48,7 +48,15 @@ def main(argv=None) -> int:
     ap.add_argument("--train-frames", type=int, default=20000)
     ap.add_argument("--steps", type=int, default=1500)
     ap.add_argument("--batch-size", type=int, default=32)
-    ap.add_argument("--learning-rate", type=float, default=1e-3)
+    ap.add_argument("--learning-rate", type=float, default=1e-3, help="Adam's (peak) step")
+    ap.add_argument("--schedule", choices=("constant", "cosine"), default="constant",
+                    help="constant step, or cosine decay from the peak to 0 over the run")
+    ap.add_argument("--select-frames", type=int, default=0,
+                    help="if > 0: S8 frames, disjoint from the validation frames, on which the "
+                         "checkpoint of lowest PA-MPJPE (true-camera start) is kept")
+    ap.add_argument("--eval-every", type=int, default=100,
+                    help="steps between checkpoint evaluations (with --select-frames)")
+    ap.add_argument("--seed", type=int, default=0, help="minibatch order")
     ap.add_argument("--test-frames", type=int, default=500)
     ap.add_argument("--train-hyper", action="store_true",
                     help="also learn alpha and beta (default: fixed at the tuned values)")
@@ -87,20 +95,43 @@ def main(argv=None) -> int:
     # the reproduction's own test set (same builder and subsampling)
     test = rep.build_set("h36m", args.data_root, stride=1, max_frames=args.test_frames,
                          views=None, h36m_file=None, subjects=None)
-    val = rep._random_subset(rep.build_set("h36m", args.data_root, stride=1, max_frames=None,
-                                           subjects=s["val_subjects"]), args.val_frames, seed=1)
+    s8 = rep.build_set("h36m", args.data_root, stride=1, max_frames=None,
+                       subjects=s["val_subjects"])
+    val = rep._random_subset(s8, args.val_frames, seed=1)
+    selection = None
+    if args.select_frames > 0:
+        # the same draw as _random_subset's, so the selection frames can exclude it
+        used = (np.random.default_rng(1).choice(s8.num_frames, size=args.val_frames,
+                                                replace=False)
+                if s8.num_frames > args.val_frames else np.arange(s8.num_frames))
+        rest = np.setdiff1d(np.arange(s8.num_frames), used)
+        pick = np.random.default_rng(2).choice(rest, size=min(args.select_frames, rest.size),
+                                               replace=False)
+        selection = s8.take(np.sort(pick))
     _log(f"train {train.num_frames} frames (S1 S5 S6 S7), validation {val.num_frames} (S8), "
+         f"checkpoint selection {0 if selection is None else selection.num_frames} (S8), "
          f"test {test.num_frames} (S9)")
+
+    import optax
 
     R0 = rep.oracle_cameras(train, dic).astype(np.float32)
     layer = SDMLayer.from_dictionary(dic, args.alpha, args.beta)
+    lr = (optax.cosine_decay_schedule(args.learning_rate, args.steps)
+          if args.schedule == "cosine" else args.learning_rate)
+    held_out = None if selection is None else (
+        selection.x2d.astype(np.float32), selection.gt3d.astype(np.float32),
+        rep.oracle_cameras(selection, dic).astype(np.float32))
     t = time.perf_counter()
     res = fit(layer, train.x2d.astype(np.float32), train.gt3d.astype(np.float32),
-              steps=args.steps, learning_rate=args.learning_rate, batch_size=args.batch_size,
-              train_hyper=args.train_hyper, R0=R0, progress=True)
+              steps=args.steps, learning_rate=lr, batch_size=args.batch_size,
+              train_hyper=args.train_hyper, R0=R0, progress=True, seed=args.seed,
+              validation=held_out, eval_every=args.eval_every)
     fit_s = time.perf_counter() - t
     _log(f"fit: {args.steps} steps in {fit_s:.0f} s; loss first 10 "
          f"{np.mean(res.losses[:10]):.1f}, last 10 {np.mean(res.losses[-10:]):.1f} mm")
+    if res.validation:
+        _log("checkpoint selection (S8, true camera): " + ", ".join(
+            f"{k}: {v:.2f}" for k, v in res.validation) + f"; kept step {res.best_step}")
     tuned = res.layer.to_dictionary(skeleton=dic.skeleton, metadata=dict(dic.metadata))
     alpha_ft, beta_ft = float(res.layer.alpha), float(res.layer.beta)
     if args.save_dictionary is not None:
@@ -131,11 +162,16 @@ def main(argv=None) -> int:
                   "test": "the reproduction's H3.6M test set", "test_frames": test.num_frames,
                   "val_frames": val.num_frames,
                   "steps": args.steps, "batch_size": args.batch_size,
-                  "learning_rate": args.learning_rate, "alpha": args.alpha, "beta": args.beta,
+                  "learning_rate": args.learning_rate, "schedule": args.schedule,
+                  "seed": args.seed, "select_frames": 0 if selection is None else
+                  selection.num_frames, "eval_every": args.eval_every,
+                  "alpha": args.alpha, "beta": args.beta,
                   "train_hyper": args.train_hyper,
                   "start": "true camera (training only)", "loss": "PA-MPJPE (mm)",
                   "jax": jax.__version__, "backend": jax.default_backend()},
         "losses": [float(v) for v in res.losses], "fit_s": fit_s, "results": rows,
+        "checkpoints": [[int(k), float(v)] for k, v in res.validation],
+        "best_step": int(res.best_step),
         "wall_s": time.perf_counter() - t0,
     }
     args.out.mkdir(parents=True, exist_ok=True)

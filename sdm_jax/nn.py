@@ -132,43 +132,79 @@ def pa_mpjpe_loss(layer: SDMLayer, x2d, gt3d, R0=None):
 
 
 class FitResult(NamedTuple):
-    """Outcome of :func:`fit`: the trained layer, per-step training losses, seconds."""
+    """Outcome of :func:`fit`.
+
+    Attributes:
+      layer: the trained layer (with ``validation``: the checkpoint of lowest validation loss).
+      losses: per-step training losses.
+      wall_s: seconds.
+      validation: ``(step, loss)`` pairs, one per evaluation (empty without ``validation``);
+        step 0 is the starting layer.
+      best_step: the step whose parameters ``layer`` holds (``steps`` without ``validation``).
+    """
 
     layer: SDMLayer
     losses: list
     wall_s: float
+    validation: list
+    best_step: int
 
 
-def fit(layer: SDMLayer, x2d, gt3d, *, steps: int = 30, learning_rate: float = 1e-3,
-        batch_size: int = 32, train_hyper: bool = True, seed: int = 0,
-        progress: bool = True, R0=None) -> FitResult:
+def _pairs(x2d, gt3d, R0, what):
+    """Checked ``(F, 2, P)`` / ``(F, 3, P)`` arrays and optional ``(F, 2, 3)`` cameras."""
+    X = as_array(x2d, f"{what} x2d", ndim=3)
+    G = as_array(gt3d, f"{what} gt3d", ndim=3)
+    if X.shape[0] != G.shape[0] or X.shape[1] != 2 or G.shape[1] != 3 or X.shape[2] != G.shape[2]:
+        raise ValueError(f"{what} x2d (F, 2, P) and gt3d (F, 3, P) disagree: {X.shape} vs "
+                         f"{G.shape}")
+    R = None
+    if R0 is not None:
+        R = as_array(R0, f"{what} R0", ndim=3)
+        if R.shape != (X.shape[0], 2, 3):
+            raise ValueError(f"{what} R0 must have shape ({X.shape[0]}, 2, 3), got {R.shape}")
+        gram = np.einsum("fij,fkj->fik", R, R)
+        if np.abs(gram - np.eye(2)).max() > 1e-3:
+            raise ValueError(f"{what} R0 must hold cameras with orthonormal rows")
+    return X, G, R
+
+
+def fit(layer: SDMLayer, x2d, gt3d, *, steps: int = 30,
+        learning_rate: float | optax.Schedule = 1e-3, batch_size: int = 32,
+        train_hyper: bool = True, seed: int = 0, progress: bool = True, R0=None,
+        validation: tuple | None = None, eval_every: int = 100) -> FitResult:
     """Supervised fine-tuning with Adam: minibatches of ``(F, 2, P)`` / ``(F, 3, P)`` pairs.
 
     Args:
       layer: the starting :class:`SDMLayer`.
       x2d, gt3d: training data; the loss is PA-MPJPE in ``gt3d``'s unit.
-      steps, learning_rate, batch_size, seed: Adam on minibatches drawn without replacement.
+      steps, batch_size, seed: Adam on minibatches drawn without replacement.
+      learning_rate: a constant step or an optax schedule (step count -> step), e.g.
+        ``optax.cosine_decay_schedule``: a decaying step makes the last iterate far less noisy.
       train_hyper: also learn ``log_alpha``/``log_beta`` (else only the dictionaries).
       progress: tqdm bar.
       R0: optional ``(F, 2, 3)`` start cameras of the training frames (e.g. the true cameras:
         the gradient is then that of the solution in the right basin); identity otherwise.
+      validation: optional ``(x2d, gt3d)`` or ``(x2d, gt3d, R0)`` held-out frames, shapes as
+        above. Their mean PA-MPJPE is measured before the first step, every ``eval_every``
+        steps and after the last, and the parameters of the lowest one are returned (early
+        stopping by checkpoint selection, so a noisy late step cannot spoil the result).
     Returns:
       :class:`FitResult`.
     """
-    X = as_array(x2d, "x2d", ndim=3)
-    G = as_array(gt3d, "gt3d", ndim=3)
-    if X.shape[0] != G.shape[0] or X.shape[1] != 2 or G.shape[1] != 3:
-        raise ValueError(f"x2d (F, 2, P) and gt3d (F, 3, P) disagree: {X.shape} vs {G.shape}")
-    R = None
-    if R0 is not None:
-        R = as_array(R0, "R0", ndim=3)
-        if R.shape != (X.shape[0], 2, 3):
-            raise ValueError(f"R0 must have shape ({X.shape[0]}, 2, 3), got {R.shape}")
-        gram = np.einsum("fij,fkj->fik", R, R)
-        if np.abs(gram - np.eye(2)).max() > 1e-3:
-            raise ValueError("R0 must hold cameras with orthonormal rows")
+    X, G, R = _pairs(x2d, gt3d, R0, "training")
+    if X.shape[2] != layer.Bu.shape[2]:
+        raise ValueError(f"training x2d has {X.shape[2]} joints, the layer {layer.Bu.shape[2]}")
     positive_int(steps, "steps")
     positive_int(batch_size, "batch_size")
+    positive_int(eval_every, "eval_every")
+    val = None
+    if validation is not None:
+        if not isinstance(validation, tuple | list) or len(validation) not in (2, 3):
+            raise ValueError("validation must be (x2d, gt3d) or (x2d, gt3d, R0)")
+        val = _pairs(*validation, None, "validation") if len(validation) == 2 else _pairs(
+            *validation, "validation")
+        if val[0].shape[2] != X.shape[2]:
+            raise ValueError(f"validation has {val[0].shape[2]} joints, training {X.shape[2]}")
     dt = layer.Bu.dtype
     params, static = eqx.partition(layer, eqx.is_inexact_array)
     opt = optax.adam(learning_rate)
@@ -192,6 +228,19 @@ def fit(layer: SDMLayer, x2d, gt3d, *, steps: int = 30, learning_rate: float = 1
         keep = lambda a, b: jnp.where(finite, a, b)
         return (jax.tree.map(keep, new, params), jax.tree.map(keep, new_state, state), loss)
 
+    history, best = [], (np.inf, params, int(steps))
+    if val is not None:
+        vx, vg = jnp.asarray(val[0], dt), jnp.asarray(val[1], dt)
+        vr = None if val[2] is None else jnp.asarray(val[2], dt)
+        evaluate = eqx.filter_jit(lambda p: pa_mpjpe_loss(eqx.combine(p, static), vx, vg, vr))
+
+        def checkpoint(k, p, best):
+            v = float(evaluate(p))
+            history.append((k, v))
+            return (v, p, k) if v < best[0] else best
+
+        best = checkpoint(0, params, best)
+
     rng = np.random.default_rng(seed)
     order = rng.permutation(X.shape[0])
     pos, losses = 0, []
@@ -201,7 +250,7 @@ def fit(layer: SDMLayer, x2d, gt3d, *, steps: int = 30, learning_rate: float = 1
         from tqdm import tqdm
 
         it = tqdm(it, desc="fit SDMLayer", leave=False)
-    for _ in it:
+    for k in it:
         if pos + batch_size > X.shape[0]:
             order, pos = rng.permutation(X.shape[0]), 0
         b = order[pos:pos + batch_size]
@@ -209,10 +258,15 @@ def fit(layer: SDMLayer, x2d, gt3d, *, steps: int = 30, learning_rate: float = 1
         r = None if R is None else jnp.asarray(R[b], dt)
         params, state, loss = step(params, state, jnp.asarray(X[b], dt), jnp.asarray(G[b], dt), r)
         losses.append(float(loss))
+        if val is not None and ((k + 1) % eval_every == 0 or k + 1 == steps):
+            best = checkpoint(k + 1, params, best)
         if hasattr(it, "set_postfix"):
-            it.set_postfix(loss=f"{losses[-1]:.2f}")
-    return FitResult(layer=eqx.combine(params, static), losses=losses,
-                     wall_s=time.perf_counter() - t0)
+            it.set_postfix(loss=f"{losses[-1]:.2f}",
+                           **({"val": f"{history[-1][1]:.2f}"} if history else {}))
+    if val is None:
+        best = (None, params, int(steps))
+    return FitResult(layer=eqx.combine(best[1], static), losses=losses,
+                     wall_s=time.perf_counter() - t0, validation=history, best_step=best[2])
 
 
 __all__ = ["FitResult", "SDMLayer", "fit", "pa_mpjpe_loss"]

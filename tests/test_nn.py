@@ -6,6 +6,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from sdm_jax import Dictionary
@@ -61,6 +62,25 @@ def test_fit_can_freeze_the_hyperparameters():
     assert not np.allclose(res.layer.Bu, layer.Bu)
 
 
+def test_fit_follows_a_schedule_and_keeps_the_best_validation_checkpoint():
+    x2d, gt, Bu, Bv = _synthetic(3, F=8)
+    rng = np.random.default_rng(3)
+    start = SDMLayer.from_dictionary(
+        Dictionary.from_arrays(Bu + 0.2 * rng.standard_normal(Bu.shape), Bv), 0.1, 1.0).project()
+    val = (x2d[4:], gt[4:])
+    # a zero first step must leave the parameters (and so the validation loss) unchanged
+    res = fit(start, x2d[:4], gt[:4], steps=3, learning_rate=optax.linear_schedule(0.0, 0.05, 1),
+              batch_size=4, progress=False, validation=val, eval_every=1)
+    steps, losses = zip(*res.validation)
+    assert steps == (0, 1, 2, 3)
+    assert losses[1] == losses[0] and losses[2] != losses[1]
+    assert res.best_step == steps[int(np.argmin(losses))]
+    kept = float(pa_mpjpe_loss(res.layer, *val))
+    assert kept == pytest.approx(min(losses), rel=1e-4, abs=1e-6)
+    if res.best_step == 0:
+        np.testing.assert_array_equal(res.layer.Bu, start.Bu)
+
+
 def test_bad_inputs():
     _, _, Bu, Bv = _synthetic()
     d = Dictionary.from_arrays(Bu, Bv)
@@ -83,3 +103,14 @@ def test_bad_inputs():
     with pytest.raises(ValueError, match="orthonormal"):
         fit(layer, np.zeros((4, 2, 9)), np.zeros((4, 3, 9)), steps=1, progress=False,
             R0=np.zeros((4, 2, 3)))
+    with pytest.raises(ValueError, match="validation must be"):
+        fit(layer, np.zeros((4, 2, 9)), np.zeros((4, 3, 9)), steps=1, progress=False,
+            validation=(np.zeros((4, 2, 9)),))
+    with pytest.raises(ValueError, match="validation has 8 joints"):
+        fit(layer, np.zeros((4, 2, 9)), np.zeros((4, 3, 9)), steps=1, progress=False,
+            validation=(np.zeros((4, 2, 8)), np.zeros((4, 3, 8))))
+    with pytest.raises(ValueError, match="validation R0 must have shape"):
+        fit(layer, np.zeros((4, 2, 9)), np.zeros((4, 3, 9)), steps=1, progress=False,
+            validation=(np.zeros((4, 2, 9)), np.zeros((4, 3, 9)), np.zeros((3, 2, 3))))
+    with pytest.raises(ValueError, match="training x2d has 8 joints"):
+        fit(layer, np.zeros((4, 2, 8)), np.zeros((4, 3, 8)), steps=1, progress=False)
