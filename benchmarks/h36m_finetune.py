@@ -57,6 +57,10 @@ def main(argv=None) -> int:
     ap.add_argument("--eval-every", type=int, default=100,
                     help="steps between checkpoint evaluations (with --select-frames)")
     ap.add_argument("--seed", type=int, default=0, help="minibatch order")
+    ap.add_argument("--train-subjects", nargs="+", default=["S1", "S5", "S6", "S7"],
+                    help="training subjects; adding S8 (the usual fifth training subject) "
+                         "leaves no held-out validation subject, so use it only to retrain "
+                         "with settings already chosen on S8")
     ap.add_argument("--test-frames", type=int, default=500)
     ap.add_argument("--train-hyper", action="store_true",
                     help="also learn alpha and beta (default: fixed at the tuned values)")
@@ -79,8 +83,6 @@ def main(argv=None) -> int:
     import jax
 
     from benchmarks import reproduce as rep
-    from sdm_jax import protocols as P
-    from sdm_jax.nn import SDMLayer, fit
 
     t0 = time.perf_counter()
     s = rep.SETTINGS["h36m"]
@@ -90,15 +92,18 @@ def main(argv=None) -> int:
     D, info, skeleton, desc = rep.training_set("h36m", args.data_root, s["train_every"], False)
     dic, _ = rep.learn_or_load("h36m", D, info, skeleton, desc, method="sdm", K=K, Kv=K,
                                learn=learn, cache=args.cache)
-    path = args.data_root / s["train_file"]
-    train = P.build_h36m(path, subjects=["S1", "S5", "S6", "S7"], max_frames=args.train_frames)
+    if set(args.train_subjects) & {"S9", "S11"}:
+        raise SystemExit("S9 and S11 are the test subjects: not for training")
+    held_out = not (set(args.train_subjects) & set(s["val_subjects"]))
+    if args.select_frames > 0 and not held_out:
+        raise SystemExit("--select-frames needs S8 held out of --train-subjects")
     # the reproduction's own test set (same builder and subsampling)
     test = rep.build_set("h36m", args.data_root, stride=1, max_frames=args.test_frames,
                          views=None, h36m_file=None, subjects=None)
     s8 = rep.build_set("h36m", args.data_root, stride=1, max_frames=None,
                        subjects=s["val_subjects"])
     val = rep._random_subset(s8, args.val_frames, seed=1)
-    selection = None
+    select = None
     if args.select_frames > 0:
         # the same draw as _random_subset's, so the selection frames can exclude it
         used = (np.random.default_rng(1).choice(s8.num_frames, size=args.val_frames,
@@ -107,32 +112,26 @@ def main(argv=None) -> int:
         rest = np.setdiff1d(np.arange(s8.num_frames), used)
         pick = np.random.default_rng(2).choice(rest, size=min(args.select_frames, rest.size),
                                                replace=False)
-        selection = s8.take(np.sort(pick))
-    _log(f"train {train.num_frames} frames (S1 S5 S6 S7), validation {val.num_frames} (S8), "
-         f"checkpoint selection {0 if selection is None else selection.num_frames} (S8), "
-         f"test {test.num_frames} (S9)")
+        sel = s8.take(np.sort(pick))
+        select = (sel.x2d.astype(np.float32), sel.gt3d.astype(np.float32),
+                  rep.oracle_cameras(sel, dic).astype(np.float32))
+    _log(f"validation {val.num_frames} (S8), checkpoint selection "
+         f"{0 if select is None else select[0].shape[0]} (S8), test {test.num_frames} (S9)")
 
-    import optax
-
-    R0 = rep.oracle_cameras(train, dic).astype(np.float32)
-    layer = SDMLayer.from_dictionary(dic, args.alpha, args.beta)
-    lr = (optax.cosine_decay_schedule(args.learning_rate, args.steps)
-          if args.schedule == "cosine" else args.learning_rate)
-    held_out = None if selection is None else (
-        selection.x2d.astype(np.float32), selection.gt3d.astype(np.float32),
-        rep.oracle_cameras(selection, dic).astype(np.float32))
     t = time.perf_counter()
-    res = fit(layer, train.x2d.astype(np.float32), train.gt3d.astype(np.float32),
-              steps=args.steps, learning_rate=lr, batch_size=args.batch_size,
-              train_hyper=args.train_hyper, R0=R0, progress=True, seed=args.seed,
-              validation=held_out, eval_every=args.eval_every)
+    tuned, res, n_train = rep.finetune(
+        "h36m", dic, args.data_root, alpha=args.alpha, beta=args.beta,
+        train_subjects=args.train_subjects, train_frames=args.train_frames, steps=args.steps,
+        batch_size=args.batch_size, learning_rate=args.learning_rate, schedule=args.schedule,
+        seed=args.seed, train_hyper=args.train_hyper, validation=select,
+        eval_every=args.eval_every)
     fit_s = time.perf_counter() - t
-    _log(f"fit: {args.steps} steps in {fit_s:.0f} s; loss first 10 "
-         f"{np.mean(res.losses[:10]):.1f}, last 10 {np.mean(res.losses[-10:]):.1f} mm")
+    _log(f"fit: {n_train} frames of {' '.join(args.train_subjects)}, {args.steps} steps in "
+         f"{fit_s:.0f} s; loss first 10 {np.mean(res.losses[:10]):.1f}, last 10 "
+         f"{np.mean(res.losses[-10:]):.1f} mm")
     if res.validation:
         _log("checkpoint selection (S8, true camera): " + ", ".join(
             f"{k}: {v:.2f}" for k, v in res.validation) + f"; kept step {res.best_step}")
-    tuned = res.layer.to_dictionary(skeleton=dic.skeleton, metadata=dict(dic.metadata))
     alpha_ft, beta_ft = float(res.layer.alpha), float(res.layer.beta)
     if args.save_dictionary is not None:
         tuned.save(args.save_dictionary)
@@ -143,7 +142,8 @@ def main(argv=None) -> int:
         rows[name] = {"alpha": a, "beta": b}
         # settings are compared on validation frames (S8), never on the test set
         r, _ = rep.run(val, d, "sdm", a, b, "multistart")
-        rows[name]["validation_multistart"] = {"pa_mpjpe_mm": r["pa_mpjpe_mm"]}
+        rows[name]["validation_multistart"] = {"pa_mpjpe_mm": r["pa_mpjpe_mm"],
+                                               "held_out": held_out or d is dic}
         _log(f"  {name:30s} validation (S8) multistart PA {r['pa_mpjpe_mm']:.1f}")
         for label, init in (("Ours+refined", "convex"), ("Ours multistart", "multistart"),
                             ("from the true camera", rep.oracle_cameras(test, d))):
@@ -157,14 +157,15 @@ def main(argv=None) -> int:
         rows[name]["dictionary_3d_fit_mm"] = rep.dictionary_floor(test, d, learn)
 
     out = {
-        "setup": {"quick": bool(args.quick), "K": K, "train": "S1 S5 S6 S7, all cameras",
-                  "train_frames": train.num_frames,
+        "setup": {"quick": bool(args.quick), "K": K,
+                  "train": " ".join(args.train_subjects) + ", all cameras",
+                  "train_frames": n_train,
                   "test": "the reproduction's H3.6M test set", "test_frames": test.num_frames,
                   "val_frames": val.num_frames,
                   "steps": args.steps, "batch_size": args.batch_size,
                   "learning_rate": args.learning_rate, "schedule": args.schedule,
-                  "seed": args.seed, "select_frames": 0 if selection is None else
-                  selection.num_frames, "eval_every": args.eval_every,
+                  "seed": args.seed, "select_frames": 0 if select is None else
+                  select[0].shape[0], "eval_every": args.eval_every,
                   "alpha": args.alpha, "beta": args.beta,
                   "train_hyper": args.train_hyper,
                   "start": "true camera (training only)", "loss": "PA-MPJPE (mm)",
@@ -212,8 +213,10 @@ def markdown(out, command) -> str:
         paper = PAPER.get(label)
         lines.append(f"| {label} | " + " | ".join(cells) + " | "
                      + (f"{paper[0]} / {paper[1]}" if paper else "-") + " |")
+    seen = any(not rows[n].get("validation_multistart", {}).get("held_out", True) for n in names)
     lines += ["", f"Validation (the reproduction's {st.get('val_frames', '?')} S8 frames, "
-              "multistart, frame mean): " + ", ".join(
+              "multistart, frame mean" + ("; S8 was a training subject here, so not held out"
+                                          if seen else "") + "): " + ", ".join(
                   f"{n} {rows[n]['validation_multistart']['pa_mpjpe_mm']:.1f}" for n in names
                   if "validation_multistart" in rows[n]) + " mm.",
               "", "3D fit of the test poses (mean per joint, mm): " + ", ".join(

@@ -19,9 +19,13 @@ Per protocol it
    PMP (Ramakrishna et al.), convex relaxation (Zhou et al.), SDM identity init ("Ours"), SDM +
    convex init ("Ours+refined"), SDM multistart (4 yaw starts), plus two diagnostics (SDM from
    the ground-truth camera; the dictionary's 3D reconstruction error of the test poses);
-5. Fig. 3 (alpha / beta sensitivity, SDM identity init, the paper's ranges, on validation
+5. beyond the paper, Human3.6M only (skip with ``--no-finetune``): fine-tunes the SDM dictionary
+   through the solver (Adam on PA-MPJPE through the implicit layer, ``FINETUNE``; cached like the
+   dictionaries) and lifts the test set again (mean-shape start, multistart, refined, true
+   camera), beside the paper's rows;
+6. Fig. 3 (alpha / beta sensitivity, SDM identity init, the paper's ranges, on validation
    frames), and for CMU Fig. 4c (error vs Gaussian 2D noise);
-6. writes ``reproduce_<protocol>.json`` (everything, with machine, commands and wall times),
+7. writes ``reproduce_<protocol>.json`` (everything, with machine, commands and wall times),
    ``reproduce_<protocol>.md`` (our numbers beside the paper's) and PNG plots
    (``reproduce_<protocol>.png``: sensitivity, CDF, per action/motion, noise;
    ``reproduce_<protocol>_fig5.png``: 2D inputs and 3D estimates in two novel views).
@@ -54,7 +58,9 @@ PROTOCOL_NAMES = ("h36m", "humaneva", "cmu")
 SETTINGS = {
     "h36m": {"alpha": 0.4, "beta": 20.0, "K": 258, "train_file": "h36m/positions_3d_10hz.npz",
              "train_every": 1, "sens_beta": 18.0, "sens_alpha": 0.15,
-             "test": {"stride": 1, "max_frames": 500, "views": None},
+             # 2,000 frames: the standard error of a 500-frame mean (~0.8 mm) was as large as
+             # the gaps to the paper being judged; HumanEva and CMU keep 500
+             "test": {"stride": 1, "max_frames": 2000, "views": None},
              "val_subjects": ["S8"],
              # gamma 0.1 (not the paper's 0.01) and Adam peak 3e-3: with unit-RMS poses and
              # unit-norm atoms, gamma 0.01 gives ~32-100 active atoms per pose and a 2 mm 3D fit,
@@ -172,6 +178,94 @@ def learn_or_load(protocol, D, info, skeleton, desc, *, method, K, Kv, learn, ca
     return dic, {"path": str(path), "cached": False, "wall_s": time.perf_counter() - t0,
                  "settings": settings, "final_objective": hist["final_objective"],
                  "final_rms": dic.metadata.get("final_rms")}
+
+
+# -- beyond the paper: the SDM dictionary fine-tuned through the solver ------------------------
+# Issue #6: the paper's 3D learning objective leaves Human3.6M ~5 mm short (h36m_gap.md); Adam on
+# PA-MPJPE through the implicit layer closes most of it. The recipe (cosine decay from 1e-3 over
+# 1,500 steps of 32 frames, true-camera starts) was chosen with S8 held out
+# (benchmarks/h36m_finetune.py, h36m_gap.md section 8); with it the last iterate is as good as the
+# best checkpoint, so the final dictionary is retrained on all five training subjects.
+FINETUNE = {"h36m": {"train_subjects": ["S1", "S5", "S6", "S7", "S8"], "train_frames": 25000,
+                     "steps": 1500, "batch_size": 32, "learning_rate": 1e-3,
+                     "schedule": "cosine", "seed": 0}}
+FINETUNE_QUICK = {"train_frames": 32, "steps": 2, "batch_size": 8}
+FT_ROWS = (("Ours, mean start", "mean"), ("Ours multistart", "multistart"),
+           ("Ours+refined", "convex"), ("from the true camera", None))
+
+
+def finetune(protocol, dic, data_root, *, alpha, beta, train_subjects, train_frames, steps,
+             batch_size, learning_rate, schedule, seed, train_hyper=False, validation=None,
+             eval_every=100, progress=True):
+    """Fine-tune an SDM dictionary through the solver (:func:`sdm_jax.nn.fit`).
+
+    Training pairs: ``train_frames`` evenly spaced 2D/3D frames of ``train_subjects`` (all
+    cameras), each started from its true camera so the gradient is that of the solution in the
+    right basin. ``schedule``: ``"constant"`` or ``"cosine"`` (decay from ``learning_rate`` to 0).
+    ``validation``: optional ``(x2d, gt3d, R0)`` frames for checkpoint selection.
+
+    Returns ``(Dictionary, FitResult, number of training frames)``; the dictionary keeps
+    ``dic``'s metadata plus a ``fine_tuned`` record of these settings.
+    """
+    import optax
+
+    from sdm_jax.nn import SDMLayer, fit
+
+    if protocol != "h36m":
+        raise ValueError(f"fine-tuning needs 2D/3D training pairs; only h36m has them here, "
+                         f"not {protocol!r}")
+    if set(train_subjects) & {"S9", "S11"}:
+        raise ValueError("S9 and S11 are the Human3.6M test subjects: not for training")
+    if schedule not in ("constant", "cosine"):
+        raise ValueError(f"schedule must be 'constant' or 'cosine', got {schedule!r}")
+    train = build_set(protocol, data_root, stride=1, max_frames=train_frames,
+                      subjects=list(train_subjects))
+    R0 = oracle_cameras(train, dic).astype(np.float32)
+    lr = optax.cosine_decay_schedule(learning_rate, steps) if schedule == "cosine" else \
+        learning_rate
+    res = fit(SDMLayer.from_dictionary(dic, alpha, beta), train.x2d.astype(np.float32),
+              train.gt3d.astype(np.float32), steps=steps, learning_rate=lr,
+              batch_size=batch_size, train_hyper=train_hyper, R0=R0, progress=progress,
+              seed=seed, validation=validation, eval_every=eval_every)
+    record = {"train_subjects": list(train_subjects), "train_frames": train.num_frames,
+              "steps": steps, "batch_size": batch_size, "learning_rate": learning_rate,
+              "schedule": schedule, "seed": seed, "alpha": alpha, "beta": beta,
+              "train_hyper": train_hyper, "best_step": res.best_step,
+              "loss": "PA-MPJPE (mm)", "start": "true camera (training only)"}
+    tuned = res.layer.to_dictionary(skeleton=dic.skeleton,
+                                    metadata={**dic.metadata, "fine_tuned": record})
+    return tuned, res, train.num_frames
+
+
+def finetune_or_load(protocol, dic, alpha, beta, data_root, cache: Path, quick=False):
+    """The cached fine-tuned dictionary when its key (starting atoms, settings, alpha, beta,
+    code version) matches, else :func:`finetune` with ``FINETUNE[protocol]`` and cache it.
+
+    Returns ``(Dictionary, record)``.
+    """
+    from sdm_jax.dictionary import Dictionary
+    from sdm_jax.learn import code_version
+
+    settings = dict(FINETUNE[protocol], **(FINETUNE_QUICK if quick else {}))
+    key_settings = {**settings, "alpha": float(alpha), "beta": float(beta),
+                    "code_version": code_version()}
+    atoms = np.concatenate([np.asarray(dic.Bu, np.float32).ravel(),
+                            np.asarray(dic.Bv, np.float32).ravel()])
+    path = cache / f"{protocol}_sdm_finetuned_{_cache_key(atoms, key_settings)}.npz"
+    t0 = time.perf_counter()
+    if path.is_file():
+        return Dictionary.load(path), {"path": str(path), "cached": True, "settings": settings,
+                                       "wall_s": time.perf_counter() - t0}
+    _log(f"{protocol}: fine-tuning the SDM dictionary through the solver "
+         f"({settings['steps']} steps)")
+    tuned, res, n = finetune(protocol, dic, data_root, alpha=alpha, beta=beta, **settings)
+    cache.mkdir(parents=True, exist_ok=True)
+    tuned.save(path)
+    k = min(10, len(res.losses))
+    return tuned, {"path": str(path), "cached": False, "settings": settings, "train_frames": n,
+                   "wall_s": time.perf_counter() - t0, "fit_s": res.wall_s,
+                   "loss_first_mm": float(np.mean(res.losses[:k])),
+                   "loss_last_mm": float(np.mean(res.losses[-k:]))}
 
 
 # -- test and validation sets -------------------------------------------------------------------
@@ -423,6 +517,34 @@ def run_protocol(protocol, args) -> dict:
                 noise["pa"].setdefault(row, []).append(r["pa_mpjpe_mm"])
         timings["noise_s"] = time.perf_counter() - t
 
+    finetuned = None
+    if args.finetune and protocol in FINETUNE:
+        t = time.perf_counter()
+        ft_dic, ft_record = finetune_or_load(protocol, dics["sdm"], tuned["alpha"],
+                                             tuned["beta"], args.data_root, args.cache,
+                                             quick=args.quick)
+        finetuned = {"record": ft_record, "alpha": tuned["alpha"], "beta": tuned["beta"],
+                     "rows": {}}
+        for label, init in FT_ROWS:
+            finetuned["rows"][label] = {}
+            for which, d in (("reproduction", dics["sdm"]), ("fine-tuned", ft_dic)):
+                if which == "reproduction" and label in results["tuned"]:
+                    r = results["tuned"][label]
+                elif which == "reproduction" and init is None:
+                    r = diag["sdm_oracle_camera_tuned"]
+                else:
+                    r, _ = run(test, d, "sdm", tuned["alpha"], tuned["beta"],
+                               oracle_cameras(test, d) if init is None else init)
+                finetuned["rows"][label][which] = {
+                    "pa_mpjpe_mm": r["action_average"]["pa_mpjpe_mm"],
+                    "n_mpjpe_mm": r["action_average"]["n_mpjpe_mm"],
+                    "frame_mean_pa_mpjpe_mm": r["pa_mpjpe_mm"]}
+            f = finetuned["rows"][label]["fine-tuned"]
+            _log(f"  {protocol} fine-tuned {label:22s} PA {f['pa_mpjpe_mm']:6.1f}  N "
+                 f"{f['n_mpjpe_mm']:6.1f} mm")
+        finetuned["dictionary_3d_fit_mm"] = dictionary_floor(test, ft_dic, learn)
+        timings["finetune_s"] = time.perf_counter() - t
+
     # Per-joint PA-MPJPE (Table 4 analog) and CDFs come from evaluate; add the CDF on a finer grid.
     thr = np.arange(0, 301, 5, dtype=float)
     cdfs = {f"{h}/{row}": np.asarray(metrics.error_cdf(pf["pa_mpjpe_mm"], thr)).round(5).tolist()
@@ -447,6 +569,7 @@ def run_protocol(protocol, args) -> dict:
         "diagnostics": diag,
         "sensitivity": sens_curves,
         "noise": noise,
+        "finetuned": finetuned,
         "cdf_fine": {"thresholds_mm": thr.tolist(), "curves": cdfs},
         "timings_s": timings,
         "machine": machine_info(),
@@ -545,6 +668,7 @@ def markdown(res: dict) -> str:
               f"{d['sdm_oracle_camera_tuned']['action_average']['pa_mpjpe_mm']:.1f} (tuned hp) mm; "
               "3D fit of the test poses by each dictionary (mean per-joint, mm): " +
               ", ".join(f"{k} {v:.1f}" for k, v in d["dictionary_3d_fit_mm"].items()) + ".", ""]
+    lines += finetune_markdown(res)
     acts = list(res["results"]["tuned"]["Ours"]["per_action"])
     lines += [f"Per action, PA-MPJPE (mm), tuned hyperparameters ({'per motion' if p == 'cmu' else 'Tables 1-3 layout'}):",
               "", "| method | " + " | ".join(acts) + " | average |",
@@ -588,6 +712,38 @@ def markdown(res: dict) -> str:
     t = res["timings_s"]
     lines += ["Wall times (s): " + ", ".join(f"{k[:-2]} {v:.0f}" for k, v in t.items()), ""]
     return "\n".join(lines)
+
+
+def finetune_markdown(res: dict) -> list:
+    """The beyond-the-paper table (fine-tuned dictionary) as Markdown lines; none without it."""
+    ft = res.get("finetuned")
+    if not ft:
+        return []
+    st, rec = ft["record"]["settings"], ft["record"]
+    paper = res["paper"]["metric_rows"]
+    how = ("reused from the cache" if rec["cached"] else
+           f"{rec['fit_s'] / 60:.1f} min of fitting, training PA-MPJPE "
+           f"{rec['loss_first_mm']:.1f} -> {rec['loss_last_mm']:.1f} mm")
+    lines = [("**Beyond the paper: the SDM dictionary fine-tuned through the solver** (Adam on "
+             f"PA-MPJPE through the implicit layer; {st['steps']} steps of {st['batch_size']} "
+             f"frames, {st['schedule']} step from {st['learning_rate']:g}, "
+             f"{st['train_frames']} frames of {' '.join(st['train_subjects'])} started from "
+             f"their true cameras; alpha = {ft['alpha']:g}, beta = {ft['beta']:g} fixed; {how}). "
+             "Same test frames, action averages in mm; the paper's \"Ours\" is its "
+             "identity start, so the single-start mean-shape row stands beside it:"), "",
+             "| method | reproduction dictionary PA / N | fine-tuned PA / N | paper PA / N |",
+             "|---|---|---|---|"]
+    paper_row = {"Ours, mean start": "Ours", "Ours+refined": "Ours+refined"}
+    for label, row in ft["rows"].items():
+        cells = [f"{row[w]['pa_mpjpe_mm']:.1f} / {row[w]['n_mpjpe_mm']:.1f}"
+                 for w in ("reproduction", "fine-tuned")]
+        p = paper_row.get(label)
+        ref = (f"{_fmt(paper.get('pa_mpjpe_mm', {}).get(p))} / "
+               f"{_fmt(paper.get('n_mpjpe_mm', {}).get(p))}") if p else "-"
+        lines.append(f"| {label} | " + " | ".join(cells) + f" | {ref} |")
+    lines += ["", (f"3D fit of the test poses by the fine-tuned dictionary: "
+                   f"{ft['dictionary_3d_fit_mm']:.1f} mm (mean per joint)."), ""]
+    return lines
 
 
 def plots(res: dict, fig5, out: Path, suffix: str = ""):
@@ -665,7 +821,8 @@ def parse_args(argv=None):
                          "1-point tuning grid, 2-point sensitivity curves, 2 noise levels")
     ap.add_argument("--stride", type=int, default=None, help="frame stride per sequence")
     ap.add_argument("--max-frames", type=int, default=None,
-                    help="test frames per protocol, evenly spaced (default 500)")
+                    help="test frames per protocol, evenly spaced (default 2000 for h36m, "
+                         "500 for the others)")
     ap.add_argument("--views", nargs="+", default=None, help="h36m cameras (1..4; default all)")
     ap.add_argument("--h36m-test-file", type=Path, default=None,
                     help="h36m: test positions file in the same format (default the shared one)")
@@ -677,6 +834,9 @@ def parse_args(argv=None):
     ap.add_argument("--noise-frames", type=int, default=60, help="Fig. 4c frames (CMU)")
     ap.add_argument("--K", type=int, default=None, help="override the paper's K")
     ap.add_argument("--steps", type=int, default=None, help="learning steps (default 300)")
+    ap.add_argument("--no-finetune", dest="finetune", action="store_false",
+                    help="skip the beyond-the-paper rows of a dictionary fine-tuned through the "
+                         "solver (Human3.6M only; about 15 min when not cached)")
     ap.add_argument("--no-allow-pickle", dest="allow_pickle", action="store_false",
                     help="refuse the pickled HumanEva files (then HumanEva cannot run)")
     args = ap.parse_args(argv)

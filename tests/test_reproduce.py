@@ -120,3 +120,57 @@ def test_h36m_test_set_follows_the_given_file_and_subjects(shared_dir):
     assert ps.num_frames == 6 and ps.settings["subjects"] == ["S8"]
     assert ps.x2d.shape == (6, 2, 17) and ps.gt3d.shape == (6, 3, 17)
     assert all(str(k).startswith("S8/") for k in ps.keys)
+
+
+def test_finetune_refuses_what_it_cannot_do(tmp_path):
+    d = Dictionary.default("sdm")
+    kw = dict(alpha=0.1, beta=1.0, train_frames=8, steps=1, batch_size=4, learning_rate=1e-3,
+              schedule="cosine", seed=0)
+    with pytest.raises(ValueError, match="only h36m"):
+        rp.finetune("cmu", d, tmp_path, train_subjects=["train"], **kw)
+    with pytest.raises(ValueError, match="test subjects"):
+        rp.finetune("h36m", d, tmp_path, train_subjects=["S1", "S9"], **kw)
+    with pytest.raises(ValueError, match="schedule"):
+        rp.finetune("h36m", d, tmp_path, train_subjects=["S1"], **dict(kw, schedule="step"))
+
+
+def test_finetune_or_load_caches_by_atoms_and_settings(tmp_path, monkeypatch):
+    start = Dictionary.default("sdm")
+    calls = []
+
+    def fake(protocol, dic, data_root, *, alpha, beta, **settings):
+        calls.append((alpha, beta, settings))
+        out = Dictionary.from_arrays(np.asarray(dic.Bu) * 0.5, np.asarray(dic.Bv),
+                                     skeleton=dic.skeleton, metadata={"fine_tuned": settings})
+        return out, SimpleNamespace(losses=[50.0, 40.0], wall_s=1.0), 8
+
+    monkeypatch.setattr(rp, "finetune", fake)
+    a, rec_a = rp.finetune_or_load("h36m", start, 0.1, 1.0, tmp_path, tmp_path / "c", quick=True)
+    b, rec_b = rp.finetune_or_load("h36m", start, 0.1, 1.0, tmp_path, tmp_path / "c", quick=True)
+    assert len(calls) == 1 and not rec_a["cached"] and rec_b["cached"]
+    assert calls[0][2]["steps"] == rp.FINETUNE_QUICK["steps"]
+    np.testing.assert_array_equal(a.Bu, b.Bu)
+    np.testing.assert_allclose(b.Bu, np.asarray(start.Bu) * 0.5)
+    assert rec_a["loss_first_mm"] == 45.0 and rec_a["train_frames"] == 8
+    # another alpha, other starting atoms or the full settings: a new fine-tuning run
+    rp.finetune_or_load("h36m", start, 0.2, 1.0, tmp_path, tmp_path / "c", quick=True)
+    rp.finetune_or_load("h36m", a, 0.1, 1.0, tmp_path, tmp_path / "c", quick=True)
+    rp.finetune_or_load("h36m", start, 0.1, 1.0, tmp_path, tmp_path / "c", quick=False)
+    assert len(calls) == 4 and calls[3][2]["steps"] == rp.FINETUNE["h36m"]["steps"]
+    assert len(list((tmp_path / "c").glob("h36m_sdm_finetuned_*.npz"))) == 4
+
+
+def test_finetune_markdown_puts_both_dictionaries_beside_the_paper():
+    rows = {label: {"reproduction": {"pa_mpjpe_mm": 50.0 + i, "n_mpjpe_mm": 90.0 + i},
+                    "fine-tuned": {"pa_mpjpe_mm": 44.0 + i, "n_mpjpe_mm": 80.0 + i}}
+            for i, (label, _) in enumerate(rp.FT_ROWS)}
+    res = {"paper": rp.PAPER["h36m"], "finetuned": {
+        "record": {"settings": rp.FINETUNE["h36m"], "cached": False, "fit_s": 900.0,
+                   "loss_first_mm": 45.0, "loss_last_mm": 38.0},
+        "alpha": 0.1, "beta": 1.0, "rows": rows, "dictionary_3d_fit_mm": 18.0}}
+    md = "\n".join(rp.finetune_markdown(res))
+    assert "| Ours, mean start | 50.0 / 90.0 | 44.0 / 80.0 | 47.7 / 99.5 |" in md
+    assert "| Ours+refined | 52.0 / 92.0 | 46.0 / 82.0 | 43.6 / 87.1 |" in md
+    assert "| from the true camera | 53.0 / 93.0 | 47.0 / 83.0 | - |" in md
+    assert "S1 S5 S6 S7 S8" in md and "15.0 min of fitting" in md and "45.0 -> 38.0" in md
+    assert rp.finetune_markdown({"finetuned": None}) == []
