@@ -798,6 +798,42 @@ def plots(res: dict, fig5, out: Path, suffix: str = ""):
     plt.close(fig)
 
 
+def finetune_plot(res: dict, path: Path) -> bool:
+    """Bars of the beyond-the-paper rows (reproduction vs fine-tuned dictionary, paper dashed);
+    writes ``path`` and returns True, or returns False when ``res`` has no fine-tuned rows."""
+    ft = res.get("finetuned")
+    if not ft:
+        return False
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels = list(ft["rows"])
+    paper = res["paper"]["metric_rows"]
+    paper_row = {"Ours, mean start": "Ours", "Ours+refined": "Ours+refined"}
+    fig, ax = plt.subplots(1, 2, figsize=(11, 3.8))
+    x = np.arange(len(labels))
+    for j, (m, lab) in enumerate((("pa_mpjpe_mm", "PA-MPJPE"), ("n_mpjpe_mm", "N-MPJPE"))):
+        for i, which in enumerate(("reproduction", "fine-tuned")):
+            ax[j].bar(x + (i - 0.5) * 0.38, [ft["rows"][lb][which][m] for lb in labels], 0.38,
+                      label=f"{which} dictionary")
+        for k, lb in enumerate(labels):
+            ref = paper.get(m, {}).get(paper_row.get(lb))
+            if ref is not None:
+                ax[j].hlines(ref, k - 0.4, k + 0.4, colors="k", linestyles="--")
+        ax[j].set_xticks(x, labels, fontsize=8)
+        ax[j].set_ylabel(f"{lab} (mm), action average")
+        ax[j].set_title(f"{res['protocol']}: {lab} (dashed: paper)")
+        lo = min(ft["rows"][lb][w][m] for lb in labels for w in ("reproduction", "fine-tuned"))
+        ax[j].set_ylim(0.8 * lo, None)
+    ax[0].legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
 def _json_default(o):
     if isinstance(o, np.integer | np.floating):
         return o.item()
@@ -861,6 +897,7 @@ def main(argv=None) -> int:
             json.dumps(res, indent=1, default=_json_default))
         (args.out / f"reproduce_{name}{suffix}.md").write_text(markdown(res))
         plots(res, fig5, args.out, suffix)
+        finetune_plot(res, args.out / f"reproduce_{name}{suffix}_finetune.png")
         _log(f"{name}: wrote {args.out}/reproduce_{name}{suffix}.* "
              f"({res['timings_s']['total_s'] / 60:.1f} min)")
     return 0

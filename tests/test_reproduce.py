@@ -124,14 +124,14 @@ def test_h36m_test_set_follows_the_given_file_and_subjects(shared_dir):
 
 def test_finetune_refuses_what_it_cannot_do(tmp_path):
     d = Dictionary.default("sdm")
-    kw = dict(alpha=0.1, beta=1.0, train_frames=8, steps=1, batch_size=4, learning_rate=1e-3,
-              schedule="cosine", seed=0)
+    kw = {"alpha": 0.1, "beta": 1.0, "train_frames": 8, "steps": 1, "batch_size": 4,
+          "learning_rate": 1e-3, "schedule": "cosine", "seed": 0}
     with pytest.raises(ValueError, match="only h36m"):
         rp.finetune("cmu", d, tmp_path, train_subjects=["train"], **kw)
     with pytest.raises(ValueError, match="test subjects"):
         rp.finetune("h36m", d, tmp_path, train_subjects=["S1", "S9"], **kw)
     with pytest.raises(ValueError, match="schedule"):
-        rp.finetune("h36m", d, tmp_path, train_subjects=["S1"], **dict(kw, schedule="step"))
+        rp.finetune("h36m", d, tmp_path, train_subjects=["S1"], **{**kw, "schedule": "step"})
 
 
 def test_finetune_or_load_caches_by_atoms_and_settings(tmp_path, monkeypatch):
@@ -160,7 +160,7 @@ def test_finetune_or_load_caches_by_atoms_and_settings(tmp_path, monkeypatch):
     assert len(list((tmp_path / "c").glob("h36m_sdm_finetuned_*.npz"))) == 4
 
 
-def test_finetune_markdown_puts_both_dictionaries_beside_the_paper():
+def test_finetune_markdown_puts_both_dictionaries_beside_the_paper(tmp_path):
     rows = {label: {"reproduction": {"pa_mpjpe_mm": 50.0 + i, "n_mpjpe_mm": 90.0 + i},
                     "fine-tuned": {"pa_mpjpe_mm": 44.0 + i, "n_mpjpe_mm": 80.0 + i}}
             for i, (label, _) in enumerate(rp.FT_ROWS)}
@@ -174,3 +174,8 @@ def test_finetune_markdown_puts_both_dictionaries_beside_the_paper():
     assert "| from the true camera | 53.0 / 93.0 | 47.0 / 83.0 | - |" in md
     assert "S1 S5 S6 S7 S8" in md and "15.0 min of fitting" in md and "45.0 -> 38.0" in md
     assert rp.finetune_markdown({"finetuned": None}) == []
+    res["protocol"] = "h36m"
+    assert rp.finetune_plot(res, tmp_path / "f.png")
+    assert (tmp_path / "f.png").stat().st_size > 10_000
+    assert not rp.finetune_plot({"finetuned": None}, tmp_path / "g.png")
+    assert not (tmp_path / "g.png").exists()
