@@ -11,12 +11,14 @@ subjects, then lifts the reproduction's S9 test set again with the unchanged tes
 This is not the paper's method (its dictionaries come from the 3D learning objective alone); the
 result says how much of the gap a lifting-aware dictionary of the same size closes.
 
-Training pairs: ``--train-frames`` evenly spaced frames of S1, S5, S6, S7 (all four cameras;
-S8 is the reproduction's tuning subject and stays out), started from their true cameras (a
-training-time choice: the gradient is then that of the solution in the right basin). alpha and
-beta stay at the reproduction's tuned values. The starting dictionary is the reproduction's
-(reused from its cache, or learned with its settings when absent). Settings are compared on the
-reproduction's S8 validation frames, never on the test set.
+Training pairs: ``--train-frames`` evenly spaced frames of ``--train-subjects`` (default S1, S5,
+S6, S7, all four cameras; S8 is the reproduction's tuning subject and stays out), started from
+their true cameras (a training-time choice: the gradient is then that of the solution in the
+right basin). alpha and beta stay at the reproduction's tuned values. The starting dictionary is
+the reproduction's (reused from its cache, or learned with its settings when absent). Settings
+(``--schedule``, steps, frames, peak step; optional checkpoint selection on other S8 frames with
+``--select-frames``) are compared on the reproduction's S8 validation frames, never on the test
+set. ``benchmarks.reproduce`` runs the chosen recipe (``reproduce.FINETUNE``) itself.
 
     python benchmarks/h36m_finetune.py --data-root ../shared/data --out benchmarks/results/
 """
@@ -61,7 +63,8 @@ def main(argv=None) -> int:
                     help="training subjects; adding S8 (the usual fifth training subject) "
                          "leaves no held-out validation subject, so use it only to retrain "
                          "with settings already chosen on S8")
-    ap.add_argument("--test-frames", type=int, default=500)
+    ap.add_argument("--test-frames", type=int, default=None,
+                    help="S9 test frames (default: the reproduction's, 2000)")
     ap.add_argument("--train-hyper", action="store_true",
                     help="also learn alpha and beta (default: fixed at the tuned values)")
     ap.add_argument("--val-frames", type=int, default=100,
@@ -98,7 +101,8 @@ def main(argv=None) -> int:
     if args.select_frames > 0 and not held_out:
         raise SystemExit("--select-frames needs S8 held out of --train-subjects")
     # the reproduction's own test set (same builder and subsampling)
-    test = rep.build_set("h36m", args.data_root, stride=1, max_frames=args.test_frames,
+    test = rep.build_set("h36m", args.data_root, stride=1,
+                         max_frames=args.test_frames or s["test"]["max_frames"],
                          views=None, h36m_file=None, subjects=None)
     s8 = rep.build_set("h36m", args.data_root, stride=1, max_frames=None,
                        subjects=s["val_subjects"])

@@ -58,7 +58,7 @@ PROTOCOL_NAMES = ("h36m", "humaneva", "cmu")
 SETTINGS = {
     "h36m": {"alpha": 0.4, "beta": 20.0, "K": 258, "train_file": "h36m/positions_3d_10hz.npz",
              "train_every": 1, "sens_beta": 18.0, "sens_alpha": 0.15,
-             # 2,000 frames: the standard error of a 500-frame mean (~0.8 mm) was as large as
+             # 2,000 frames: the standard error of a 500-frame mean (~0.9 mm) was as large as
              # the gaps to the paper being judged; HumanEva and CMU keep 500
              "test": {"stride": 1, "max_frames": 2000, "views": None},
              "val_subjects": ["S8"],
