@@ -181,7 +181,7 @@ def learn_or_load(protocol, D, info, skeleton, desc, *, method, K, Kv, learn, ca
 
 
 # -- beyond the paper: the SDM dictionary fine-tuned through the solver ------------------------
-# Issue #6: the paper's 3D learning objective leaves Human3.6M ~5 mm short (h36m_gap.md); Adam on
+# Issue #6: the paper's 3D learning objective leaves Human3.6M ~6 mm short (h36m_gap.md); Adam on
 # PA-MPJPE through the implicit layer closes most of it. The recipe (cosine decay from 1e-3 over
 # 1,500 steps of 32 frames, true-camera starts) was chosen with S8 held out
 # (benchmarks/h36m_finetune.py, h36m_gap.md section 8); with it the last iterate is as good as the
@@ -818,16 +818,19 @@ def finetune_plot(res: dict, path: Path) -> bool:
         for i, which in enumerate(("reproduction", "fine-tuned")):
             ax[j].bar(x + (i - 0.5) * 0.38, [ft["rows"][lb][which][m] for lb in labels], 0.38,
                       label=f"{which} dictionary")
+        refs = []
         for k, lb in enumerate(labels):
             ref = paper.get(m, {}).get(paper_row.get(lb))
             if ref is not None:
                 ax[j].hlines(ref, k - 0.4, k + 0.4, colors="k", linestyles="--")
+                refs.append(ref)
         ax[j].set_xticks(x, labels, fontsize=8)
         ax[j].set_ylabel(f"{lab} (mm), action average")
         ax[j].set_title(f"{res['protocol']}: {lab} (dashed: paper)")
-        lo = min(ft["rows"][lb][w][m] for lb in labels for w in ("reproduction", "fine-tuned"))
-        ax[j].set_ylim(0.8 * lo, None)
-    ax[0].legend(fontsize=8, loc="lower right")
+        vals = [ft["rows"][lb][w][m] for lb in labels for w in ("reproduction", "fine-tuned")]
+        # headroom above the bars keeps the legend off them
+        ax[j].set_ylim(0.8 * min(vals + refs), 1.15 * max(vals + refs))
+    ax[0].legend(fontsize=8, loc="upper right", ncol=2)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -872,7 +875,7 @@ def parse_args(argv=None):
     ap.add_argument("--steps", type=int, default=None, help="learning steps (default 300)")
     ap.add_argument("--no-finetune", dest="finetune", action="store_false",
                     help="skip the beyond-the-paper rows of a dictionary fine-tuned through the "
-                         "solver (Human3.6M only; about 15 min when not cached)")
+                         "solver (Human3.6M only; about 20 min on 2 cores when not cached)")
     ap.add_argument("--no-allow-pickle", dest="allow_pickle", action="store_false",
                     help="refuse the pickled HumanEva files (then HumanEva cannot run)")
     args = ap.parse_args(argv)
