@@ -225,8 +225,8 @@ def markdown(out, command) -> str:
                   if "validation_multistart" in rows[n]) + " mm.",
               "", "3D fit of the test poses (mean per joint, mm): " + ", ".join(
         f"{n} {rows[n]['dictionary_3d_fit_mm']:.1f}" for n in names),
-        "", "Other fine-tuning settings (training frames, steps, peak step), compared on the "
-        "validation frames: h36m_gap.md, section 6.", ""]
+        "", ("Other fine-tuning settings (training frames, steps, peak step), compared on the "
+        "validation frames: h36m_gap.md, section 6."), ""]
     return "\n".join(lines)
 
 

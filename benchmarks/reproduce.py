@@ -614,7 +614,7 @@ def _git_commit():
         return os.environ["SDM_REPRO_COMMIT"]
     try:
         return subprocess.run(["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True,
-                              text=True, timeout=10).stdout.strip() or None
+                              text=True, timeout=10, check=False).stdout.strip() or None
     except (OSError, subprocess.SubprocessError):
         return None
 
@@ -628,13 +628,13 @@ def markdown(res: dict) -> str:
     p = res["protocol"]
     paper = res["paper"]["metric_rows"]
     lines = [f"# Reproduction: {p}", "",
-             f"Command: `{res['command']}`  ", f"Machine: {res['machine']['platform']}, "
+             f"Command: `{res['command']}`  ", (f"Machine: {res['machine']['platform']}, "
              f"{res['machine']['cpu_count']} CPUs (shared), JAX {res['machine']['jax']} "
              f"({res['machine']['jax_backend']}); total wall time "
-             f"{res['timings_s']['total_s'] / 60:.1f} min.  ",
-             f"Test set: {res['test_set'].get('frames')} frames "
+             f"{res['timings_s']['total_s'] / 60:.1f} min.  "),
+             (f"Test set: {res['test_set'].get('frames')} frames "
              f"(subsampling {json.dumps(res['subsampling']['test'])}; "
-             f"{res['test_set'].get('sequences')} sequences).  ",
+             f"{res['test_set'].get('sequences')} sequences).  "),
              f"Training: {res['training_set']}.  ",
              _learning_line(res),
              f"Paper: {res['paper']['note']}.", "",
@@ -694,15 +694,15 @@ def markdown(res: dict) -> str:
             pj = res["results"]["tuned"][row]["per_joint"]["pa_mpjpe_mm"]
             lines.append(f"| {row} | " + " | ".join(_fmt(pj[j]) for j in joints) + " |")
         n = res["noise"]
-        lines += ["", f"Fig. 4c: PA-MPJPE (mm) vs Gaussian 2D noise std, {n['frames']} frames, "
-                  "tuned hyperparameters:", "",
+        lines += ["", (f"Fig. 4c: PA-MPJPE (mm) vs Gaussian 2D noise std, {n['frames']} frames, "
+                  "tuned hyperparameters:"), "",
                   "| method | " + " | ".join(f"{s:g} mm" for s in n["std_mm"]) + " |",
                   "|---" * (len(n["std_mm"]) + 1) + "|"]
         for row, v in n["pa"].items():
             lines.append(f"| {row} | " + " | ".join(_fmt(x) for x in v) + " |")
     sc = res["sensitivity"]
-    lines += ["", f"Fig. 3 (SDM, identity init, {res['subsampling']['sensitivity_frames']} "
-              "validation frames), PA-MPJPE (mm):", "",
+    lines += ["", (f"Fig. 3 (SDM, identity init, {res['subsampling']['sensitivity_frames']} "
+              "validation frames), PA-MPJPE (mm):"), "",
               f"alpha at beta = {sc['alpha']['beta']:g}: " +
               ", ".join(f"{a:g}: {v:.1f}" for a, v in zip(sc["alpha"]["values"],
                                                           sc["alpha"]["pa"], strict=True)) + "  ",
