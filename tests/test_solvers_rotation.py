@@ -123,7 +123,10 @@ def test_shape_camera_is_the_scale_free_optimum_and_honours_weights():
     best = min(minimize(f, Rotation.random(random_state=rng).as_rotvec(), method="BFGS").fun
                for _ in range(30))
     assert _scale_free_cost(R, C, N) <= best + 1e-6 * abs(best)
-    # unit weights through S = None (the centring) equal the explicit operator
-    R1 = shape_camera(jnp.asarray(X), jnp.asarray(Y), None, starts)
-    R2 = shape_camera(jnp.asarray(X), jnp.asarray(Y), residual_operator(jnp.ones(15)), starts)
-    np.testing.assert_allclose(R1, R2, atol=5e-5)   # float32 rounding of two routes
+    # unit weights through S = None (the centring) equal the explicit operator. In float64: this
+    # noisy optimum is flat enough that float32 rounding of the two routes moved R by 6e-5 once.
+    with jax.enable_x64(True):
+        X64, Y64, s64 = (jnp.asarray(a, jnp.float64) for a in (X, Y, yaw_starts(6)))
+        R1 = shape_camera(X64, Y64, None, s64)
+        R2 = shape_camera(X64, Y64, residual_operator(jnp.ones(15, jnp.float64)), s64)
+        np.testing.assert_allclose(R1, R2, atol=1e-7)
