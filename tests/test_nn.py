@@ -62,6 +62,8 @@ def test_fit_can_freeze_the_hyperparameters():
     assert not np.allclose(res.layer.Bu, layer.Bu)
 
 
+# slow: about 135 s here, compiling the validation evaluation beside the training step
+@pytest.mark.slow
 def test_fit_follows_a_schedule_and_keeps_the_best_validation_checkpoint():
     x2d, gt, Bu, Bv = _synthetic(3, F=8)
     rng = np.random.default_rng(3)
