@@ -543,8 +543,8 @@ def solve_frame(X, Bu, Bv, alpha, beta, w=None, max_iter=1000, tol=1e-6, R0=None
             converged = True
             break
         f_prev = f
-    return dict(R=R, cu=cu, cv=cv, Y=synthesize(cu, Bu, cv, Bv), objective=history[-1],
-                iterations=it, converged=converged, history=np.array(history))
+    return {"R": R, "cu": cu, "cv": cv, "Y": synthesize(cu, Bu, cv, Bv), "objective": history[-1],
+            "iterations": it, "converged": converged, "history": np.array(history)}
 
 
 def _posint(v, name):
@@ -739,8 +739,8 @@ def solve_batch(X, Bu, Bv, alpha, beta, w=None, max_iter=1000, tol=1e-6, inner_i
         f_cur[idx] = f
         conv[idx] = np.abs(f_prev[idx] - f) <= tol * np.maximum(f, 1e-30)
         f_prev[idx] = f
-    return dict(R=R, cu=cu, cv=None if Bv is None else cv, Y=synth(cu, cv),
-                objective=f_cur, iterations=iters, converged=conv)
+    return {"R": R, "cu": cu, "cv": None if Bv is None else cv, "Y": synth(cu, cv),
+            "objective": f_cur, "iterations": iters, "converged": conv}
 
 
 # ------------------------------------------------------------------------------------------
@@ -766,7 +766,7 @@ def random_problem(F, K, P, Kv=None, seed=0, noise=0.0, nnz=5):
     Q = Rotation.random(F, random_state=rng.integers(2**31)).as_matrix()
     Y = synthesize(cu, Bu, cv, Bv)
     X = Q[:, :2] @ Y + noise * rng.standard_normal((F, 2, P))
-    return dict(X=X, Bu=Bu, Bv=Bv, R=Q[:, :2], cu=cu, cv=cv)
+    return {"X": X, "Bu": Bu, "Bv": Bv, "R": Q[:, :2], "cu": cu, "cv": cv}
 
 
 def _time(argv=None):

@@ -25,8 +25,8 @@ for init in ['identity', 'multistart']:
         t = time.time()
         r = lift(x2d, d, alpha=0.1, beta=10.0, init=init, n_starts=4, rotation=rot, max_iter=1000)
         e = float(np.asarray(pa_mpjpe(r.pose3d_camera, gt)).mean())
-        out[f'{init}/{rot}'] = dict(pa_mpjpe_mm=e, objective=float(r.objective.mean()),
-                                    converged=float(r.converged.mean()), wall_s=time.time() - t)
+        out[f'{init}/{rot}'] = {"pa_mpjpe_mm": e, "objective": float(r.objective.mean()),
+                                "converged": float(r.converged.mean()), "wall_s": time.time() - t}
         print(init, rot, out[f'{init}/{rot}'], flush=True)
 out_path = Path(__file__).resolve().parent / 'results' / 'rotation_compare.json'
 out_path.write_text(json.dumps(out, indent=1))

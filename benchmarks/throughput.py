@@ -124,8 +124,8 @@ def _kw(working_set=None, anderson=3, init="auto"):
     on all K atoms; ``anderson=0`` is plain alternation. ``working_set=0, anderson=0`` is the
     algorithm the NumPy baselines implement. ``init="auto"`` is lift's default: the camera
     fitted to the dictionary's mean shape."""
-    return dict(alpha=ALPHA, beta=BETA, tol=TOL, max_iter=MAX_ITER, inner_max_iter=INNER,
-                dtype="float32", working_set=working_set, anderson=anderson, init=init)
+    return {"alpha": ALPHA, "beta": BETA, "tol": TOL, "max_iter": MAX_ITER, "inner_max_iter": INNER,
+            "dtype": "float32", "working_set": working_set, "anderson": anderson, "init": init}
 
 
 def _starts(Xn, d, init):
@@ -220,23 +220,23 @@ def case_jax(n, repeats, batch_size, block, working_set=None, workers=1, anderso
         lift_parallel(x2, d, n_workers=workers, batch_size=batch_size, block=block,
                       **_kw(working_set, anderson, init))
         t2 = time.perf_counter() - t
-        marginal = dict(seconds_2n=t2, fps=n / max(t2 - warm, 1e-9),
-                        startup_s=max(2 * warm - t2, 0.0))
+        marginal = {"seconds_2n": t2, "fps": n / max(t2 - warm, 1e-9),
+                    "startup_s": max(2 * warm - t2, 0.0)}
     kkt_max, kkt_median = _kkt(x, res)
     rot_max, rot_median = _rotation_gradient(x, res)
     from sdm_jax._scheduler import default_threads
-    return dict(frames=n, dictionary=dictionary, init=init, working_set=working_set,
-                anderson=anderson, workers=workers,
-                threads=(threads or default_threads()) if workers == 1 else 1,
-                xla_flags=os.environ.get("XLA_FLAGS", ""), fps=n / warm, seconds=warm,
-                seconds_all=times, compile_s=max(cold - warm, 0.0) if repeats else None,
-                marginal=marginal,
-                peak_rss_mb=_maxrss_mb(), iterations_mean=float(res.iterations.mean()),
-                iterations_max=int(res.iterations.max()),
-                converged=float(res.converged.mean()),
-                objective_mean=float(res.objective.mean()), pa_mpjpe_mm=_pa_mm(res.pose3d, gt),
-                kkt_max_rel=kkt_max, kkt_median_rel=kkt_median,
-                rotation_grad_max_rel=rot_max, rotation_grad_median_rel=rot_median)
+    return {"frames": n, "dictionary": dictionary, "init": init, "working_set": working_set,
+            "anderson": anderson, "workers": workers,
+            "threads": (threads or default_threads()) if workers == 1 else 1,
+            "xla_flags": os.environ.get("XLA_FLAGS", ""), "fps": n / warm, "seconds": warm,
+            "seconds_all": times, "compile_s": max(cold - warm, 0.0) if repeats else None,
+            "marginal": marginal,
+            "peak_rss_mb": _maxrss_mb(), "iterations_mean": float(res.iterations.mean()),
+            "iterations_max": int(res.iterations.max()),
+            "converged": float(res.converged.mean()),
+            "objective_mean": float(res.objective.mean()), "pa_mpjpe_mm": _pa_mm(res.pose3d, gt),
+            "kkt_max_rel": kkt_max, "kkt_median_rel": kkt_median,
+            "rotation_grad_max_rel": rot_max, "rotation_grad_median_rel": rot_median}
 
 
 def case_stream(n, chunk, batch_size, block, dictionary="repro", init="auto"):
@@ -253,10 +253,11 @@ def case_stream(n, chunk, batch_size, block, dictionary="repro", init="auto"):
         pa.append(_pa_mm(r.pose3d, gt[i * chunk:(i + 1) * chunk]) * len(r.iterations))
     sec = time.perf_counter() - t
     its = np.concatenate(its)
-    return dict(frames=n, dictionary=dictionary, init=init, chunk=chunk, fps=n / sec,
-                seconds=sec, peak_rss_mb=_maxrss_mb(),
-                iterations_mean=float(its.mean()), objective_mean=float(np.concatenate(objs).mean()),
-                pa_mpjpe_mm=float(np.sum(pa) / n), note="includes compile (first chunk)")
+    return {"frames": n, "dictionary": dictionary, "init": init, "chunk": chunk, "fps": n / sec,
+            "seconds": sec, "peak_rss_mb": _maxrss_mb(),
+            "iterations_mean": float(its.mean()),
+            "objective_mean": float(np.concatenate(objs).mean()),
+            "pa_mpjpe_mm": float(np.sum(pa) / n), "note": "includes compile (first chunk)"}
 
 
 def _normalised(x):
@@ -277,10 +278,10 @@ def case_numpy_batch(n, dictionary="repro", init="auto"):
                           dtype=np.float32, R0=_starts(Xn, d, init))
     sec = time.perf_counter() - t
     pose = out["Y"] * s[:, None, None]
-    return dict(frames=n, dictionary=dictionary, init=init, fps=n / sec, seconds=sec,
-                peak_rss_mb=_maxrss_mb(),
-                iterations_mean=float(out["iterations"].mean()),
-                objective_mean=float(out["objective"].mean()), pa_mpjpe_mm=_pa_mm(pose, gt))
+    return {"frames": n, "dictionary": dictionary, "init": init, "fps": n / sec, "seconds": sec,
+            "peak_rss_mb": _maxrss_mb(),
+            "iterations_mean": float(out["iterations"].mean()),
+            "objective_mean": float(out["objective"].mean()), "pa_mpjpe_mm": _pa_mm(pose, gt)}
 
 
 def case_numpy_frame(n, dictionary="repro", init="auto"):
@@ -297,11 +298,11 @@ def case_numpy_frame(n, dictionary="repro", init="auto"):
             for i in range(n)]
     sec = time.perf_counter() - t
     pose = np.stack([o["Y"] for o in outs]) * s[:, None, None]
-    return dict(frames=n, dictionary=dictionary, init=init, fps=n / sec, seconds=sec,
-                peak_rss_mb=_maxrss_mb(),
-                iterations_mean=float(np.mean([o["iterations"] for o in outs])),
-                objective_mean=float(np.mean([o["objective"] for o in outs])),
-                pa_mpjpe_mm=_pa_mm(pose, gt))
+    return {"frames": n, "dictionary": dictionary, "init": init, "fps": n / sec, "seconds": sec,
+            "peak_rss_mb": _maxrss_mb(),
+            "iterations_mean": float(np.mean([o["iterations"] for o in outs])),
+            "objective_mean": float(np.mean([o["objective"] for o in outs])),
+            "pa_mpjpe_mm": _pa_mm(pose, gt)}
 
 
 def _start_state(Xn, d, init, atoms):
@@ -347,10 +348,10 @@ def case_waste(n, batch_size, block, dictionary="repro", init="auto"):
         jax.block_until_ready(naive(jnp.asarray(Xn[i:i + B]), jnp.asarray(R0[i:i + B])))
     t_naive = time.perf_counter() - t
     need = int(st.iterations.sum())
-    return dict(frames=n, dictionary=dictionary, init=init, needed=need,
-                scheduler_executed=stats["slot_iterations"],
-                naive_executed=sch.naive_slot_iterations(st.iterations, B), naive_batch=B,
-                scheduler_s=t_sched, naive_s=t_naive)
+    return {"frames": n, "dictionary": dictionary, "init": init, "needed": need,
+            "scheduler_executed": stats["slot_iterations"],
+            "naive_executed": sch.naive_slot_iterations(st.iterations, B), "naive_batch": B,
+            "scheduler_s": t_sched, "naive_s": t_naive}
 
 
 def case_flops(n, working_set=None, anderson=3, dictionary="repro", init="auto"):
@@ -397,11 +398,12 @@ def case_flops(n, working_set=None, anderson=3, dictionary="repro", init="auto")
                      + 2 * m ** 3                    # M @ Gu_t
                      + 2 * (2 * m ** 3))             # two squarings in the lambda_max bound
     flops = outer * per_outer + inner * per_fista
-    return dict(frames=n, dictionary=dictionary, init=init, working_set=w, anderson=anderson,
-                outer_mean=float(outer.mean()),
-                inner_per_frame_mean=float(inner.mean()),
-                inner_per_outer=float(inner.sum() / outer.sum()), flops_per_fista_iter=per_fista,
-                flops_per_outer_fixed=per_outer, flops_per_frame=float(flops.mean()))
+    return {"frames": n, "dictionary": dictionary, "init": init, "working_set": w,
+            "anderson": anderson,
+            "outer_mean": float(outer.mean()),
+            "inner_per_frame_mean": float(inner.mean()),
+            "inner_per_outer": float(inner.sum() / outer.sum()), "flops_per_fista_iter": per_fista,
+            "flops_per_outer_fixed": per_outer, "flops_per_frame": float(flops.mean())}
 
 
 def case_peak():
@@ -416,12 +418,13 @@ def case_peak():
         t = time.perf_counter()
         f(a, a).block_until_ready()
         ts.append(time.perf_counter() - t)
-    return dict(n=n, gflops_median=2 * n ** 3 / np.median(ts) / 1e9,
-                gflops_best=2 * n ** 3 / min(ts) / 1e9)
+    return {"n": n, "gflops_median": 2 * n ** 3 / np.median(ts) / 1e9,
+            "gflops_best": 2 * n ** 3 / min(ts) / 1e9}
 
 
-CASES = dict(jax=case_jax, stream=case_stream, numpy_batch=case_numpy_batch,
-             numpy_frame=case_numpy_frame, waste=case_waste, flops=case_flops, peak=case_peak)
+CASES = {"jax": case_jax, "stream": case_stream, "numpy_batch": case_numpy_batch,
+         "numpy_frame": case_numpy_frame, "waste": case_waste, "flops": case_flops,
+         "peak": case_peak}
 
 
 def _sub(name, timeout=None, single_eigen=False, **kw):
@@ -474,12 +477,12 @@ def main(argv=None):
         return
     prepare()
     bs, blk = a.batch_size, a.block
-    on = dict(dictionary=a.dictionary, init=a.init)
-    res = dict(machine=dict(platform=platform.platform(), processor=platform.processor(),
-                            cpus=os.cpu_count(), python=sys.version.split()[0]),
-               setting=dict(K=258, Kv=258, P=17, dtype="float32", alpha=ALPHA, beta=BETA,
-                            tol=TOL, max_iter=MAX_ITER, inner_max_iter=INNER, batch_size=bs,
-                            block=blk, data="H36M S9 GT 2D, 4 cameras, 10 Hz", **on))
+    on = {"dictionary": a.dictionary, "init": a.init}
+    res = {"machine": {"platform": platform.platform(), "processor": platform.processor(),
+                       "cpus": os.cpu_count(), "python": sys.version.split()[0]},
+           "setting": dict(K=258, Kv=258, P=17, dtype="float32", alpha=ALPHA, beta=BETA,
+                           tol=TOL, max_iter=MAX_ITER, inner_max_iter=INNER, batch_size=bs,
+                           block=blk, data="H36M S9 GT 2D, 4 cameras, 10 Hz", **on)}
     import jax
     res["machine"]["jax"] = jax.__version__
     res["peak"] = _sub("peak")  # XLA's own threading: both cores

@@ -23,7 +23,7 @@ def planted(rng, K=24, Kv=12, P=12, n_active=3, noise=0.0):
     Q = Rotation.random(random_state=rng).as_matrix()
     Y = np.tensordot(cu, Bu, 1) + np.tensordot(cv, Bv, 1)
     X = Q[:2] @ Y + noise * rng.normal(size=(2, P))
-    return dict(X=X, Bu=Bu, Bv=Bv, cu=cu, cv=cv, R=Q[:2], Y=Y)
+    return {"X": X, "Bu": Bu, "Bv": Bv, "cu": cu, "cv": cv, "R": Q[:2], "Y": Y}
 
 
 def synthetic_frames(seed=0, K=8, Kv=3, P=9, F=8, noise=0.02):

@@ -11,7 +11,7 @@ from sdm_jax.lift import mean_shape_cameras, yaw_starts
 from tests._problems import unit_atoms
 
 K, KV, P = 16, 8, 10
-TIGHT = dict(max_iter=500, tol=1e-12, inner_max_iter=2000, inner_tol=1e-12)
+TIGHT = {"max_iter": 500, "tol": 1e-12, "inner_max_iter": 2000, "inner_tol": 1e-12}
 
 
 @pytest.fixture(scope="module")
@@ -22,7 +22,7 @@ def problem():
     Y = np.einsum("fk,kdp->fdp", cu, Bu) + np.einsum("fk,kdp->fdp", 0.2 * rng.normal(size=(6, KV)), Bv)
     Q = np.linalg.qr(rng.normal(size=(6, 3, 3)))[0]
     X = np.einsum("fij,fjp->fip", Q[:, :2], Y) + 0.02 * rng.normal(size=(6, 2, P)) + 5.0
-    return dict(Bu=Bu, Bv=Bv, X=X)
+    return {"Bu": Bu, "Bv": Bv, "X": X}
 
 
 def _dict(pr, dtype=None):
@@ -185,15 +185,15 @@ def test_mean_start_bad_metadata(problem):
 def test_bad_arguments(problem):
     d = _dict(problem, dtype=jnp.float32)
     X = problem["X"]
-    for kw, match in [(dict(alpha=-1), "alpha"), (dict(beta=-0.1), "beta"),
-                      (dict(beta=float("nan")), "beta"), (dict(method="magic"), "method"),
-                      (dict(init="psychic"), "init"), (dict(max_iter=0), "max_iter"),
-                      (dict(weights=-np.ones(P)), "weights"),
-                      (dict(weights=np.ones(P - 1)), "weights"),
-                      (dict(weights=np.eye(1, P).repeat(6, 0)), "fewer than 3"),
-                      (dict(init=np.ones((2, 3))), "orthonormal"),
-                      (dict(rotation="nope"), "rotation"), (dict(anderson=-1), "anderson"),
-                      (dict(anderson=1.5), "anderson"), (dict(working_set=-2), "working_set")]:
+    for kw, match in [({"alpha": -1}, "alpha"), ({"beta": -0.1}, "beta"),
+                      ({"beta": float("nan")}, "beta"), ({"method": "magic"}, "method"),
+                      ({"init": "psychic"}, "init"), ({"max_iter": 0}, "max_iter"),
+                      ({"weights": -np.ones(P)}, "weights"),
+                      ({"weights": np.ones(P - 1)}, "weights"),
+                      ({"weights": np.eye(1, P).repeat(6, 0)}, "fewer than 3"),
+                      ({"init": np.ones((2, 3))}, "orthonormal"),
+                      ({"rotation": "nope"}, "rotation"), ({"anderson": -1}, "anderson"),
+                      ({"anderson": 1.5}, "anderson"), ({"working_set": -2}, "working_set")]:
         with pytest.raises(ValueError, match=match):
             lift(X, d, **kw)
     with pytest.raises(TypeError, match="Dictionary"):

@@ -247,7 +247,7 @@ def test_solve_batch_equals_solve_frame(sdm, starts):
     Bu, Bv = unit_atoms(rng, K, P), (unit_atoms(rng, 5, P) if sdm else None)
     X = rng.standard_normal((F, 2, P))
     w = rng.uniform(0.2, 1.5, (F, P))
-    kw = dict(max_iter=25, tol=1e-9)
+    kw = {"max_iter": 25, "tol": 1e-9}
     batch = ref.solve_batch(X, Bu, Bv, 0.05, 0.7, w=w, inner_iter=20000, inner_tol=1e-13,
                             rotation_starts=starts, **kw)
     for f in range(F):
@@ -322,15 +322,15 @@ def test_zero_weight_joints_do_not_influence_the_result(sdm):
 
 
 @pytest.mark.parametrize("bad,match", [
-    (dict(X=np.full((2, 5), np.nan)), "NaN"),
-    (dict(X=np.zeros((3, 5))), "X"),
-    (dict(w=-np.ones(5)), ">= 0"),
-    (dict(w=np.zeros(5)), "positive sum"),
-    (dict(alpha=-1.0), "alpha"),
-    (dict(beta=np.inf), "beta"),
-    (dict(Bu=np.zeros((4, 2, 5))), "Bu"),
-    (dict(Bv=np.zeros((4, 3, 6))), "Bv"),
-    (dict(max_iter=0), "max_iter"),
+    ({"X": np.full((2, 5), np.nan)}, "NaN"),
+    ({"X": np.zeros((3, 5))}, "X"),
+    ({"w": -np.ones(5)}, ">= 0"),
+    ({"w": np.zeros(5)}, "positive sum"),
+    ({"alpha": -1.0}, "alpha"),
+    ({"beta": np.inf}, "beta"),
+    ({"Bu": np.zeros((4, 2, 5))}, "Bu"),
+    ({"Bv": np.zeros((4, 3, 6))}, "Bv"),
+    ({"max_iter": 0}, "max_iter"),
 ])
 def test_bad_input_raises_value_error(bad, match):
     rng = np.random.default_rng(0)
