@@ -142,7 +142,7 @@ def main(argv=None) -> int:
         wall = time.perf_counter() - t
         dic.save(Path(args.dict_dir) / f"h36m17_{method}_K{args.K}.npz")
         t = time.perf_counter()
-        cu, cv, r = encode(dic, Dte, args.gamma, args.eta, max_iter=300, tol=1e-5)
+        cu, _cv, r = encode(dic, Dte, args.gamma, args.eta, max_iter=300, tol=1e-5)
         enc_s = time.perf_counter() - t
         nnz[method] = float(np.mean(np.sum(cu != 0, axis=1)))
         obj = hist["objective"]
@@ -157,7 +157,7 @@ def main(argv=None) -> int:
         print(method, json.dumps({k: v for k, v in entry.items() if k != "objective_curve"}),
               flush=True)
     ks = sorted({1, 2, 5, 10, 15, 20, 25, 30, 40, D.shape[1] * D.shape[2] // 3 * 3,
-                 *[int(round(v)) for v in nnz.values()]} & set(range(1, 3 * D.shape[2] + 1)))
+                 *[round(v) for v in nnz.values()]} & set(range(1, 3 * D.shape[2] + 1)))
     res["pca_S9"] = _pca_errors(D, Dte, scales, ks)
     res["note"] = ("PCA with K = 258 components does not exist: poses have 3P = 51 "
                    "dimensions, so PCA with min(K, 51) = 51 components is exact. Compare the "

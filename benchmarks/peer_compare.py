@@ -24,6 +24,7 @@ Only aggregate numbers are written; no Human3.6M data leaves ``shared/``.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import platform
@@ -179,8 +180,8 @@ def main(argv=None):
             for peer_name, init, rot in runs:
                 pa = load(f"outputs_{peer_name}{suffix}")
                 # The peer's altern tolerance is 1e-4 (relative objective change); likewise here.
-                fn = lambda: lift_mod.lift(W, dic, alpha=lam, method="sr", init=init,  # noqa
-                                           rotation=rot, tol=1e-4, dtype=jnp.float64)
+                fn = functools.partial(lift_mod.lift, W, dic, alpha=lam, method="sr", init=init,
+                                       rotation=rot, tol=1e-4, dtype=jnp.float64)
                 t0 = time.perf_counter()
                 res = fn()
                 t_first = time.perf_counter() - t0

@@ -51,7 +51,7 @@ __all__ = [
 def _arr(x, name, ndim=None, shape=None, dtype=np.float64):
     try:
         a = np.asarray(x)
-    except Exception as exc:
+    except Exception as exc:  # noqa: BLE001 - any conversion failure is the caller's input
         raise ValueError(f"{name}: could not be converted to an array ({exc})") from None
     if a.dtype == object or not (np.issubdtype(a.dtype, np.number) or a.dtype == bool):
         raise ValueError(f"{name}: expected a numeric array, got dtype={a.dtype}")
@@ -76,7 +76,8 @@ def _fmt(shape):
 
 def _scalar(v, name):
     if isinstance(v, bool) or not isinstance(v, numbers.Real | np.generic | np.ndarray):
-        raise ValueError(f"{name} must be a real number >= 0, got {v!r}")
+        # one error type for every bad input
+        raise ValueError(f"{name} must be a real number >= 0, got {v!r}")  # noqa: TRY004
     v = np.asarray(v)
     if v.ndim != 0 or not np.isfinite(v) or v < 0:
         raise ValueError(f"{name} must be a finite real number >= 0, got {v!r}")

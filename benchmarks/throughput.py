@@ -41,7 +41,7 @@ CACHE = Path(os.environ.get("SDM_THROUGHPUT_CACHE", "/tmp/sdm_throughput"))
 SHARED = Path(os.environ.get("SDM_SHARED", REPO.parent / "shared"))
 ALPHA, BETA, TOL, MAX_ITER = 0.1, 1.0, 1e-6, 1000
 # FISTA budget per outer iteration (lift's default 50); SDM_INNER overrides it for experiments
-INNER = int(os.environ.get("SDM_INNER", 50))
+INNER = int(os.environ.get("SDM_INNER", "50"))
 
 
 def _maxrss_mb():
@@ -433,7 +433,8 @@ def _sub(name, timeout=None, single_eigen=False, **kw):
     cmd = [sys.executable, __file__, "--case", name, "--args", json.dumps(kw)]
     env = dict(os.environ, SDM_XLA_SINGLE_EIGEN="1") if single_eigen else None
     print("  $", "SDM_XLA_SINGLE_EIGEN=1" if single_eigen else "", " ".join(cmd[1:]), flush=True)
-    p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=REPO, env=env)
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=REPO, env=env,
+                       check=False)
     if p.returncode:
         print(p.stderr[-3000:], file=sys.stderr)
         return {"error": p.stderr[-500:]}

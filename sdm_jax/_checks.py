@@ -24,7 +24,7 @@ def as_array(x, name: str, *, ndim: tuple[int, ...] | int | None = None, finite:
     """
     try:
         arr = np.asarray(x)
-    except Exception as exc:  # ragged lists and the like
+    except Exception as exc:  # noqa: BLE001 - ragged lists and the like
         raise ValueError(f"{name}: could not be converted to an array ({exc})") from None
     if arr.dtype == object:
         raise ValueError(f"{name}: expected a numeric array, got dtype=object (ragged input?)")
@@ -54,7 +54,7 @@ def nonneg_scalar(value, name: str) -> float:
     if isinstance(value, bool) or not isinstance(value, numbers.Real | np.ndarray | np.generic):
         try:
             value = float(value)
-        except Exception:
+        except Exception:  # noqa: BLE001 - any failure means not a number
             raise ValueError(f"{name} must be a real number >= 0, got {value!r}") from None
     v = float(np.asarray(value))
     if not np.isfinite(v) or v < 0:

@@ -71,7 +71,7 @@ def code_version() -> str:
     try:
         import sdm_jax
         return str(getattr(sdm_jax, "__version__", "unknown"))
-    except Exception:  # pragma: no cover
+    except Exception:  # noqa: BLE001  # pragma: no cover - a version is only a label
         return "unknown"
 
 
@@ -107,7 +107,7 @@ def _canonical_rotation(mean_shape):
     body has none), whose sign makes the determinant +1. This depends on the shape only up to
     rotation, so a rotated copy of a training set lands in the same frame.
     """
-    evals, evecs = jnp.linalg.eigh(mean_shape @ mean_shape.T)
+    _, evecs = jnp.linalg.eigh(mean_shape @ mean_shape.T)
     E = evecs[:, ::-1]                       # columns: principal directions, largest first
     Z = E.T @ mean_shape
     skew = jnp.sum(Z ** 3, axis=1)

@@ -123,7 +123,7 @@ def test_skeleton_gives_the_body_frame():
     rng = np.random.default_rng(6)
     Rs = Rotation.random(20, random_state=7).as_matrix()
     Y = np.einsum("nij,jp->nip", Rs, body) + 0.005 * rng.standard_normal((20, 3, 17))
-    D, info = prepare_training_poses(Y, skeleton="h36m17")
+    _, info = prepare_training_poses(Y, skeleton="h36m17")
     ref = body - body.mean(axis=1, keepdims=True)
     ref /= np.sqrt(np.mean(ref ** 2))
     np.testing.assert_allclose(np.asarray(info["mean_shape"]), ref, atol=0.02)

@@ -71,7 +71,7 @@ def limb_pairs(parents) -> tuple[tuple[int, int], ...]:
     """
     try:
         parents = tuple(int(p) for p in parents)
-    except Exception:
+    except Exception:  # noqa: BLE001 - any failure means not ints
         raise ValueError(f"parents must be a sequence of ints, got {parents!r}") from None
     P = len(parents)
     if sum(p == -1 for p in parents) != 1:
