@@ -24,6 +24,14 @@ from sdm_jax._checks import as_array
 
 FORMAT = "sdm_jax.dictionary/1"
 
+# The one home of the solver defaults. A dictionary may record the alpha/beta it was tuned with
+# (``metadata["solver"]``, written by ``sdm learn`` / ``sdm tune`` / ``sdm finetune``); every
+# entry point (``lift``, ``evaluate``, ``SDMLayer``, the CLI) uses those, and these where a
+# dictionary records none.
+DEFAULT_ALPHA = 0.1
+DEFAULT_BETA = 1.0
+DEFAULT_INIT = "auto"
+
 
 class Dictionary(eqx.Module):
     """Dual dictionary of the SDM (or a single one for SR).
@@ -112,6 +120,32 @@ class Dictionary(eqx.Module):
         return Dictionary(Bu=rot(self.Bu), Bv=rot(self.Bv), skeleton=self.skeleton,
                           metadata_json=json.dumps(meta, sort_keys=True))
 
+    @property
+    def hyperparameters(self) -> dict:
+        """``{"alpha": float, "beta": float, "source": str}``: the solver weights this dictionary
+        was tuned with (``metadata["solver"]``), else the package defaults
+        (:data:`DEFAULT_ALPHA`, :data:`DEFAULT_BETA`; ``source`` then reads ``"package default"``).
+        """
+        rec = self.metadata.get("solver") or {}
+        try:
+            alpha = float(rec.get("alpha", DEFAULT_ALPHA))
+            beta = float(rec.get("beta", DEFAULT_BETA))
+        except (TypeError, ValueError):
+            raise ValueError(f"the dictionary's metadata['solver'] is not numeric: {rec!r}") from None
+        if not (np.isfinite(alpha) and np.isfinite(beta) and alpha >= 0 and beta >= 0):
+            raise ValueError(f"the dictionary's metadata['solver'] must hold alpha, beta >= 0, got "
+                             f"{rec!r}")
+        source = str(rec.get("source", "recorded")) if rec else "package default"
+        return {"alpha": alpha, "beta": beta, "source": source}
+
+    def with_hyperparameters(self, alpha: float, beta: float, source: str) -> Dictionary:
+        """A copy recording ``alpha``, ``beta`` (floats >= 0) in ``metadata["solver"]``;
+        ``source`` says how they were chosen (for example ``"sdm tune on S8"``)."""
+        alpha, beta = float(alpha), float(beta)
+        if not (np.isfinite(alpha) and np.isfinite(beta) and alpha >= 0 and beta >= 0):
+            raise ValueError(f"alpha and beta must be finite and >= 0, got {alpha}, {beta}")
+        return self.with_metadata(solver={"alpha": alpha, "beta": beta, "source": str(source)})
+
     def with_metadata(self, **updates) -> Dictionary:
         meta = self.metadata
         meta.update(updates)
@@ -179,3 +213,11 @@ class Dictionary(eqx.Module):
         ref = resources.files("sdm_jax") / "assets" / f"cmu15_{method}.npz"
         with resources.as_file(ref) as p:
             return cls.load(p, dtype=dtype)
+
+
+def resolve_hyperparameters(dictionary: Dictionary | None, alpha=None, beta=None):
+    """``(alpha, beta)`` floats: the caller's values where given (not ``None``), else the
+    dictionary's recorded ones (:attr:`Dictionary.hyperparameters`), else the package defaults."""
+    rec = (dictionary.hyperparameters if dictionary is not None
+           else {"alpha": DEFAULT_ALPHA, "beta": DEFAULT_BETA})
+    return (rec["alpha"] if alpha is None else alpha, rec["beta"] if beta is None else beta)

@@ -15,7 +15,7 @@ import numpy as np
 from sdm_jax._checks import as_array, nonneg_scalar, positive_int
 from sdm_jax._scheduler import default_threads, schedule
 from sdm_jax.camera import complete_rotation, residual_operator
-from sdm_jax.dictionary import Dictionary
+from sdm_jax.dictionary import DEFAULT_INIT, Dictionary, resolve_hyperparameters
 from sdm_jax.solvers import alternating as alt
 from sdm_jax.solvers.rotation import shape_camera
 
@@ -46,6 +46,17 @@ class LiftResult(NamedTuple):
     converged: np.ndarray
     scale: np.ndarray
     centre: np.ndarray
+
+
+def _refuse_tracers(*args):
+    """``lift`` is a NumPy-in, NumPy-out front door (validation, scheduling, early stopping per
+    frame), so it cannot run under ``jax.grad`` / ``jit`` / ``vmap``: say where to go instead of
+    failing deep inside with a tracer conversion error."""
+    if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(args)):
+        raise TypeError(
+            "sdm_jax.lift cannot be traced by jax.grad, jax.jit or jax.vmap (it validates and "
+            "schedules frames in NumPy). For a differentiable solve use "
+            "sdm_jax.solve_differentiable (one frame; vmap it) or the layer sdm_jax.SDMLayer.")
 
 
 def _nonneg_int(value, name: str) -> int:
@@ -282,8 +293,8 @@ def _lift_baseline(method, Xn, w, d, alpha, scale, centre, dtype, batch_size, ma
         centre=centre.astype(dtype))
 
 
-def lift(x2d, dictionary: Dictionary, *, alpha: float = 0.1, beta: float = 10.0,
-         method: str = "sdm", init: str = "auto", weights=None, max_iter: int = 1000,
+def lift(x2d, dictionary: Dictionary, *, alpha: float | None = None, beta: float | None = None,
+         method: str = "sdm", init: str = DEFAULT_INIT, weights=None, max_iter: int = 1000,
          tol: float = 1e-6, inner_max_iter: int = 50, inner_tol: float = 1e-6,
          rotation: str = "exact", normalize: bool = True, dtype=None, batch_size: int | None = None,
          block: int = 10, n_starts: int = 8, n_bases: int = 10, working_set: int | None = None,
@@ -294,8 +305,11 @@ def lift(x2d, dictionary: Dictionary, *, alpha: float = 0.1, beta: float = 10.0,
       x2d: ``(F, 2, P)`` or ``(2, P)`` 2D joints (pixels or any unit), columns in the
         dictionary's joint order.
       dictionary: a :class:`Dictionary` with ``P`` joints.
-      alpha: l1 weight on the sparse codes (normalised units).
-      beta: ridge weight on the dense codes, as ``beta/2 ||cv||^2`` (docs/ALGORITHM.md).
+      alpha: l1 weight on the sparse codes (normalised units); ``None``: the dictionary's
+        recorded value, else :data:`~sdm_jax.dictionary.DEFAULT_ALPHA`
+        (:func:`~sdm_jax.dictionary.resolve_hyperparameters`).
+      beta: ridge weight on the dense codes, as ``beta/2 ||cv||^2`` (docs/ALGORITHM.md);
+        ``None`` as for ``alpha``.
       method: ``"sdm"`` (needs ``dictionary.Bv``), ``"sr"`` (uses ``Bu`` only), ``"convex"``
         (Zhou et al.'s convex relaxation on ``Bu`` with ``lam = alpha``) or ``"pmp"``
         (Ramakrishna et al.'s projected matching pursuit on ``Bu``).
@@ -333,7 +347,9 @@ def lift(x2d, dictionary: Dictionary, *, alpha: float = 0.1, beta: float = 10.0,
     Returns:
       :class:`LiftResult` (NumPy arrays; a leading axis of 1 is kept for a single frame input).
     """
+    _refuse_tracers(x2d, dictionary, alpha, beta, weights)
     X, w, _single = validate_inputs(x2d, dictionary, weights)
+    alpha, beta = resolve_hyperparameters(dictionary, alpha, beta)
     alpha = nonneg_scalar(alpha, "alpha")
     beta = nonneg_scalar(beta, "beta")
     positive_int(max_iter, "max_iter")
