@@ -10,7 +10,7 @@ Dictionary: learned with ``sdm_jax.learn.learn_dictionary`` on S1 training poses
 300 steps), cached under /tmp/sdm_throughput (Human3.6M-derived: never committed).
 
 Each timed case runs in a fresh subprocess, so its peak RSS (``ru_maxrss``) and compile time are
-its own. The NumPy baselines (benchmarks/reference_numpy.py) run Algorithm 1 at the same outer
+its own. The NumPy baselines (tests/reference/numpy_sdm.py) run Algorithm 1 at the same outer
 stopping rule (tol 1e-6, max 1000 outer iterations, the same 50-iteration FISTA budget):
 ``solve_batch`` vectorised over frames (float32) and ``solve_frame`` one frame at a time
 (float64, its exact coefficient step, the same three rotation starts). Their lasso is FISTA on
@@ -267,7 +267,7 @@ def _normalised(x):
 
 
 def case_numpy_batch(n, dictionary="repro", init="auto"):
-    from benchmarks import reference_numpy as ref
+    from tests.reference import numpy_sdm as ref
     d = _dictionary(dictionary)
     x, gt = frames(n)
     Xn, _, s = _normalised(x)
@@ -285,7 +285,7 @@ def case_numpy_batch(n, dictionary="repro", init="auto"):
 
 
 def case_numpy_frame(n, dictionary="repro", init="auto"):
-    from benchmarks import reference_numpy as ref
+    from tests.reference import numpy_sdm as ref
     d = _dictionary(dictionary)
     x, gt = frames(n)
     Xn, _, s = _normalised(x)

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from benchmarks import reference_numpy as ref
+from tests.reference import numpy_sdm as ref
 from sdm_jax import Dictionary, lift, sdm_objective
 from sdm_jax.lift import mean_shape_cameras, yaw_starts
 from tests._problems import unit_atoms

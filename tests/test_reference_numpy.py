@@ -1,4 +1,4 @@
-"""Tests of the independent float64 NumPy reference (benchmarks/reference_numpy.py).
+"""Tests of the independent float64 NumPy reference (tests/reference/numpy_sdm.py).
 
 Every check here is against something computed another way: brute-force sampling of SO(3) with
 SciPy refinement, finite differences, ``numpy.linalg.solve`` of the normal equations, the lasso
@@ -18,10 +18,10 @@ from scipy.optimize import minimize
 from scipy.spatial.transform import Rotation
 
 try:
-    from benchmarks import reference_numpy as ref
+    from tests.reference import numpy_sdm as ref
 except ModuleNotFoundError:  # pytest started from elsewhere: the repo root is not on sys.path
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from benchmarks import reference_numpy as ref
+    from tests.reference import numpy_sdm as ref
 
 
 # ---------------------------------------------------------------------------------- helpers

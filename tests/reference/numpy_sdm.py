@@ -745,7 +745,7 @@ def solve_batch(X, Bu, Bv, alpha, beta, w=None, max_iter=1000, tol=1e-6, inner_i
 
 
 # ------------------------------------------------------------------------------------------
-# quick timing (python -m benchmarks.reference_numpy)
+# quick timing (python -m tests.reference.numpy_sdm)
 # ------------------------------------------------------------------------------------------
 
 
