@@ -5,15 +5,15 @@
 
 Why sdm_jax's baselines (convex relaxation, PMP: batched Cholesky and inverses) run on one
 thread, and why ``lift`` falls back to one scheduler thread when ``beta`` is so small that the
-ridge metric needs ``eigh``. Seen with jax/jaxlib 0.10.2 on this 2-core machine, with or without
+ridge metric needs ``eigh``. Seen with jax/jaxlib 0.10.2 on a 2-core x86-64 CPU, with or without
 ``--xla_cpu_multi_thread_eigen=false``: gdb shows jaxlib's LAPACK kernel
 (``EigenvalueDecompositionSymmetric...::Kernel``) running on an intra-op pool worker
 (``tf_XLAEigen``) inside ``jax::ParallelBatchMap``, waiting on a ``BlockingCounter`` for batch
-slices it queued on that same pool; with both workers inside such a kernel nobody runs the
-slices. It is a race. On the idle machine this script's ``cholesky`` hung in 4 of 4 runs (two
+slices it queued on that same pool; with both workers inside such a kernel no thread is left to
+run the slices. It is a race. On an idle machine this script's ``cholesky`` hung in 4 of 4 runs (two
 scratch runs, then two of this script), ``inv`` once, ``eigh`` ran through, but ``eigh`` hung a
-test lifting with ``beta = 0`` in two threads; while other jobs kept both cores busy, all four
-ops ran through. Batch 1 (nothing to split) did not hang; the matmul-only SDM programs never did.
+test lifting with ``beta = 0`` in two threads; with both cores busy, all four ops ran
+through. Batch 1 (nothing to split) did not hang; the matmul-only SDM programs never did.
 
 Exit status 0 if both threads finished, 1 if they hung (the script then exits without them).
 """

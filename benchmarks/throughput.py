@@ -6,8 +6,10 @@
 Inputs: ground-truth 2D of S9 (all takes, 10 Hz, 4 cameras, perspective projection without
 distortion; 58,896 views), the same frames' camera-frame 3D as ground truth for PA-MPJPE. The
 100k case repeats S9 views (there are fewer than 100k) and goes through ``lift_stream``.
-Dictionary: learned with ``sdm_jax.learn.learn_dictionary`` on S1 training poses (K = Kv = 258,
-300 steps), cached under /tmp/sdm_throughput (Human3.6M-derived: never committed).
+Dictionaries (``--dictionary``): ``repro`` (default), the reproduction's Human3.6M SDM dictionary
+(S1 S5 S6 S7 S8, gamma 0.1, body frame); ``quick``, learned with
+``sdm_jax.learn.learn_dictionary`` on S1 training poses only (K = Kv = 258, 300 steps, gamma 0.01).
+Both are cached under /tmp/sdm_throughput (Human3.6M-derived, so never in the repository).
 
 Each timed case runs in a fresh subprocess, so its peak RSS (``ru_maxrss``) and compile time are
 its own. The NumPy baselines (tests/reference/numpy_sdm.py) run Algorithm 1 at the same outer
@@ -16,8 +18,8 @@ stopping rule (tol 1e-6, max 1000 outer iterations, the same 50-iteration FISTA 
 (float64, its exact coefficient step, the same three rotation starts). Their lasso is FISTA on
 all K atoms, which ``lift(working_set=0)`` also runs (the ``jax_full_fista`` case); ``lift``'s
 default working-set lasso reaches the same objectives (each case reports the objective,
-PA-MPJPE and the final lasso optimality violation). The CPU may be shared with other users: pin
-the run to a core (``taskset -c 0``) for stable numbers.
+PA-MPJPE and the final lasso optimality violation). If other programs use the CPU, pin the run
+to a core (``taskset -c 0``) for stable numbers.
 """
 
 from __future__ import annotations
@@ -50,9 +52,9 @@ def _maxrss_mb():
 
 DICTIONARIES = {
     # the reproduction's Human3.6M SDM dictionary (benchmarks/reproduce.py: S1 S5 S6 S7 S8,
-    # gamma 0.1, body frame): the H36M setting of the README's tables
+    # gamma 0.1, body frame): the H36M setting of docs/results.md
     "repro": "h36m17_repro_sdm258.npz",
-    # the first sessions' quick dictionary: S1 only, gamma 0.01, 300 steps, principal-axes frame
+    # a quick dictionary: S1 only, gamma 0.01, 300 steps, principal-axes frame
     "quick": "h36m17_sdm258.npz",
 }
 
@@ -462,8 +464,8 @@ def main(argv=None):
     ap.add_argument("--workers", type=int, default=2,
                     help="also run the largest size with lift_parallel on this many processes")
     ap.add_argument("--dictionary", choices=sorted(DICTIONARIES), default="repro",
-                    help="repro: the reproduction's H36M dictionary (default); quick: the first "
-                         "sessions' S1 dictionary")
+                    help="repro: the reproduction's H36M dictionary (default); quick: a dictionary "
+                         "learned on S1 only (gamma 0.01)")
     ap.add_argument("--init", choices=("auto", "identity"), default="auto",
                     help="lift's start for every case (auto: lift's default, the mean-shape "
                          "camera); the largest size is also run with the other dictionary and "

@@ -43,7 +43,7 @@ def _env():
 
     return {"jax": jax.__version__, "backend": jax.default_backend(),
             "cpu_count": os.cpu_count(), "machine": platform.machine(),
-            "note": "shared 2-core CPU under load from other jobs: timings are indicative"}
+            "note": "timings are indicative: measured with the second core of a 2-core CPU busy"}
 
 
 def part_tune(args):

@@ -69,8 +69,8 @@ def _gauss_jordan(A):
 
 
 # Pivot block size of spd_inverse: each sweep reads and writes the whole matrix once, so fewer,
-# wider sweeps win until the block's own inverse costs more; 4 measured fastest for m = 34
-# (4.1-4.8 us per frame under vmap, against 15-16 us one pivot at a time; 2: 5.0-6.7, 6: 5.6-6.1).
+# wider sweeps win until the block's own inverse costs more; 4 is the fastest for m = 34
+# (block sizes compared in docs/performance.md).
 _SPD_BLOCK = 4
 
 
@@ -83,8 +83,8 @@ def spd_inverse(A, block: int = _SPD_BLOCK):
     cancellation. Sweep ``K`` (``b = block`` consecutive indices, ``E = I[:, K]``)
     is the rank-``b`` update ``A - (A[:, K] - E) P^-1 (A[K, :] + E^T)`` with ``P = A[K, K]``,
     which also writes the pivot rows and columns. It is written with static indices, so under
-    ``vmap`` it is fused vector work instead of one LAPACK call per frame (batched ``eigh`` of
-    34 x 34 costs about 300 us per matrix on XLA CPU; this about 5).
+    ``vmap`` it is fused vector work instead of one LAPACK call per frame, which is far slower on
+    XLA CPU (docs/performance.md) and cannot run in two scheduler threads at once.
 
     Args:
       A: ``(m, m)`` SPD; block: pivot block size (>= 1).

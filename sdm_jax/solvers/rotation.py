@@ -10,7 +10,7 @@ costs O(1) per frame whatever the number of joints.
 Layout: the closed-form 3x3 helpers index matrix entries explicitly and accept optional trailing
 batch axes (``C`` ``(3, 3, *b)``); the three Newton starts ride along one such axis. Products
 and reductions are unrolled over the tiny matrix axes: on XLA CPU a reduction over a short axis
-compiles to a slow strided loop, which made this step 5x slower (56 vs 11 us per frame).
+compiles to a slow strided loop (the cost is in docs/performance.md).
 """
 
 from __future__ import annotations
