@@ -127,7 +127,7 @@ def main(argv=None) -> int:
         return 0
 
     res = {"machine": f"{platform.node()} {platform.processor() or platform.machine()}, "
-                      f"{os.cpu_count()} CPUs (shared)",
+                      f"{os.cpu_count()} CPUs",
            "training_set": desc, "num_train": len(D), "num_test_S9": len(test),
            "prepare_s": prep_s, "K": args.K, "gamma": args.gamma, "eta": args.eta,
            "steps": args.steps, "batch_size": args.batch_size, "dictionaries": {}}

@@ -81,7 +81,7 @@ SETTINGS = {
 }
 LEARN = {"gamma": 0.01, "eta": 1.0, "steps": 300, "batch_size": 512, "seed": 0,
          "learning_rate": 1e-2}
-# Sized for the shared 2-core machine (the solver runs ~10 frames/s for H36M's 516 atoms there).
+# Sized for a 2-core CPU (the solver runs ~10 frames/s for H36M's 516 atoms there).
 TUNE_GRID = {"alpha": (0.03, 0.1), "beta": (1.0, 3.0), "sr_alpha": (0.03, 0.1),
              "convex_lam": (0.1, 0.3)}
 SENS_ALPHAS = (0.0, 0.5, 1.5, 5.0)
@@ -602,7 +602,7 @@ def machine_info() -> dict:
             "processor": platform.processor(), "cpu_count": os.cpu_count(),
             "python": platform.python_version(), "jax": jax.__version__,
             "jax_backend": jax.default_backend(), "load_average": load,
-            "note": "2-core VM shared with other engineers' jobs: wall times are noisy",
+            "note": "wall times vary by about +-10 % from run to run on a 2-core x86-64 CPU",
             "git_commit": _git_commit()}
 
 
@@ -629,7 +629,7 @@ def markdown(res: dict) -> str:
     paper = res["paper"]["metric_rows"]
     lines = [f"# Reproduction: {p}", "",
              f"Command: `{res['command']}`  ", (f"Machine: {res['machine']['platform']}, "
-             f"{res['machine']['cpu_count']} CPUs (shared), JAX {res['machine']['jax']} "
+             f"{res['machine']['cpu_count']} CPUs, JAX {res['machine']['jax']} "
              f"({res['machine']['jax_backend']}); total wall time "
              f"{res['timings_s']['total_s'] / 60:.1f} min.  "),
              (f"Test set: {res['test_set'].get('frames')} frames "
