@@ -114,7 +114,7 @@ def lambda_max_bound(Z, power: int = 3):
     ``lambda_max <= tr(Z^(2^power))^(1/2^power)`` (the sum of the ``2^power``-th powers of the
     nonnegative eigenvalues), from ``power - 1`` squarings. It is never below ``lambda_max``, so
     it is a safe FISTA step, and at most ``m^(1/2^power)`` times too large (1.55 for m = 34,
-    power = 3); on Human3.6M frames the median excess is 1 %. ``Z = M G`` with ``M``, ``G`` PSD
+    power = 3), and in practice far less (docs/performance.md). ``Z = M G`` with ``M``, ``G`` PSD
     qualifies (it is similar to ``M^1/2 G M^1/2``).
 
     Args:
