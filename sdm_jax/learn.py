@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import functools
 import hashlib
-import time
 from typing import NamedTuple
 
 import jax
@@ -44,14 +43,18 @@ import optax
 from sdm_jax._checks import as_array, nonneg_scalar, positive_int
 from sdm_jax.dictionary import Dictionary
 from sdm_jax.solvers.sparse import fista
+from sdm_jax.train import ADAM, epoch_batches, optimize
 
 __all__ = [
+    "LearnOptions",
     "align_to_reference",
     "code_version",
+    "default_optimizer",
     "encode",
     "learn_dictionary",
     "objective",
     "prepare_training_poses",
+    "project_atoms",
     "reconstruction_error",
 ]
 
@@ -327,50 +330,88 @@ def _per_pose_objective(r, cu, cv, gamma, eta):
             + 0.5 * eta * jnp.sum(cv * cv, axis=1))
 
 
-def _project_atoms(B):
-    """Each atom ``(3, P)`` onto {zero mean over joints} ∩ {||.||_F <= 1}; ``(K, 3, P)``."""
+def project_atoms(B):
+    """Each atom ``(3, P)`` of ``B (K, 3, P)`` onto {zero mean over joints} ∩ {||.||_F <= 1}.
+
+    The dictionary constraint, shared by learning and fine-tuning
+    (:meth:`sdm_jax.nn.SDMLayer.project`). Subtracting the mean and then shrinking radially
+    (``optax.projections.projection_l2_ball``) is the exact projection onto the intersection,
+    because the shrink keeps a point in the zero-mean subspace. Returns ``B``'s shape and dtype.
+    """
     B = B - jnp.mean(B, axis=2, keepdims=True)
     return jax.vmap(optax.projections.projection_l2_ball)(B)
+
+
+def _project_params(params):
+    """``(Bu (K, 3, P), Bv (Kv, 3, P) or None)`` -> both projected by :func:`project_atoms`."""
+    return jax.tree.map(project_atoms, params)
 
 
 # ---------------------------------------------------------------------------------------------
 # Learning
 # ---------------------------------------------------------------------------------------------
-def _make_step(optimizer, gamma, eta, code_iter, code_tol):
-    """Build the jit-compiled learning step (one minibatch: codes, then one Optax update)."""
+class LearnOptions(NamedTuple):
+    """Settings of :func:`learn_dictionary`, with their defaults (meanings in its docstring)."""
 
-    def loss_fn(params, d, cu, cv):
-        Bu, Bv = params
-        rec = cu @ _flat(Bu).T
-        if Bv is not None:
-            rec = rec + cv @ _flat(Bv).T
-        return 0.5 * jnp.mean(jnp.sum((d - rec) ** 2, axis=1))
+    # the model
+    K: int = 158
+    Kv: int | None = None
+    gamma: float = 0.01
+    eta: float = 1.0
+    method: str = "sdm"
+    # the optimisation
+    steps: int = 2000
+    batch_size: int = 256
+    seed: int = 0
+    optimizer: optax.GradientTransformation | None = None
+    learning_rate: float = 3e-3
+    init: str = "data"
+    # the per-step code solve
+    code_iter: int = 50
+    code_tol: float = 1e-5
+    # monitoring and the output file
+    eval_every: int | None = None
+    eval_size: int = 2048
+    progress: bool = True
+    skeleton: str = "unknown"
+    metadata: dict | None = None
 
-    def step(params, opt_state, codes, D, idx):
-        Bu, Bv = params
-        d = D[idx]
-        met = _metric(Bu, Bv, eta)
-        cu, cv, r = _codes(Bu, Bv, met, d, codes[idx], gamma, code_iter, code_tol)
-        batch_obj = jnp.mean(_per_pose_objective(r, cu, cv, gamma, eta))
-        grads = jax.grad(loss_fn)(params, d, cu, cv)
-        updates, opt_state = optimizer.update(grads, opt_state, params)
-        params = optax.apply_updates(params, updates)
-        params = tuple(None if B is None else _project_atoms(B) for B in params)
-        return params, opt_state, codes.at[idx].set(cu), batch_obj
 
-    return jax.jit(step, donate_argnums=(2,))
+def _options(options, overrides) -> LearnOptions:
+    if options is None:
+        options = LearnOptions()
+    if not isinstance(options, LearnOptions):
+        raise TypeError(f"options must be a LearnOptions, got {type(options).__name__}")
+    unknown = sorted(set(overrides) - set(LearnOptions._fields))
+    if unknown:
+        raise TypeError(f"learn_dictionary got unknown option(s) {unknown}; the options are "
+                        f"{list(LearnOptions._fields)}")
+    return options._replace(**overrides)
 
 
-@functools.lru_cache(maxsize=32)
-def _make_eval(gamma, eta, max_iter, tol):
-    """Jitted (and cached, so repeated calls reuse the compilation) ``(params, D (B, 3P), c0 (B, K)) -> (cu, cv, r)`` with a tight code solve."""
-
-    def ev(params, d, c0):
-        Bu, Bv = params
-        met = _metric(Bu, Bv, eta)
-        return _codes(Bu, Bv, met, d, c0, gamma, max_iter, tol)
-
-    return jax.jit(ev)
+def _checked_options(o: LearnOptions, N: int) -> LearnOptions:
+    """Validate for ``N`` training poses; resolves ``Kv``, ``method``, ``batch_size``, ``eval_every``."""
+    if o.method not in ("sdm", "sr"):
+        raise ValueError(f"method must be 'sdm' or 'sr', got {o.method!r}")
+    K = positive_int(o.K, "K")
+    Kv = 0 if o.method == "sr" else (K if o.Kv is None else int(o.Kv))
+    if Kv < 0:
+        raise ValueError(f"Kv must be >= 0, got {Kv}")
+    method = "sdm" if Kv > 0 else "sr"
+    gamma, eta = nonneg_scalar(o.gamma, "gamma"), nonneg_scalar(o.eta, "eta")
+    if method == "sdm" and eta <= 0:
+        raise ValueError("eta must be > 0 for SDM: with no ridge on cv the dense atoms absorb "
+                         "every pose and the sparse dictionary learns nothing")
+    steps = positive_int(o.steps, "steps")
+    if o.init not in ("data", "random"):
+        raise ValueError(f"init must be 'data' or 'random', got {o.init!r}")
+    if o.init == "data" and N < K + Kv:
+        raise ValueError(f"init='data' needs at least K + Kv = {K + Kv} training poses, got {N}")
+    eval_every = max(1, steps // 20) if o.eval_every is None else o.eval_every
+    return o._replace(K=K, Kv=Kv, method=method, gamma=gamma, eta=eta, steps=steps,
+                      batch_size=min(positive_int(o.batch_size, "batch_size"), N),
+                      eval_every=positive_int(eval_every, "eval_every"),
+                      eval_size=positive_int(o.eval_size, "eval_size"))
 
 
 def _init_atoms(D, n, rng):
@@ -381,49 +422,171 @@ def _init_atoms(D, n, rng):
     return (B / np.maximum(norms, _TINY)).astype(np.float32)
 
 
-def _array_hash(D) -> str:
-    return "sha256:" + hashlib.sha256(np.ascontiguousarray(D, np.float32).tobytes()).hexdigest()
+def _initial_params(D, o: LearnOptions, rng):
+    """``(Bu (K, 3, P), Bv (Kv, 3, P) or None)`` float32 starting atoms, feasible."""
+    if o.init == "data":
+        B0 = _init_atoms(D, o.K + o.Kv, rng)
+    else:
+        B0 = rng.standard_normal((o.K + o.Kv, 3, D.shape[2])).astype(np.float32)
+        B0 = np.asarray(project_atoms(jnp.asarray(B0 * 10.0)))
+    return jnp.asarray(B0[:o.K]), jnp.asarray(B0[o.K:]) if o.Kv else None
+
+
+def _default_schedule(steps: int, learning_rate: float):
+    """Warm-up then cosine decay of the step to 1 % over ``steps`` (an optax schedule)."""
+    warm = max(1, min(100, steps // 20))
+    return optax.warmup_cosine_decay_schedule(
+        init_value=learning_rate * 0.1, peak_value=learning_rate, warmup_steps=warm,
+        decay_steps=max(steps, warm + 1), end_value=learning_rate * 0.01)
 
 
 def default_optimizer(steps: int, learning_rate: float = 3e-3):
     """Adam with a cosine decay of the step to 1 % over ``steps`` (a short linear warm-up)."""
-    warm = max(1, min(100, steps // 20))
-    sched = optax.warmup_cosine_decay_schedule(
-        init_value=learning_rate * 0.1, peak_value=learning_rate, warmup_steps=warm,
-        decay_steps=max(steps, warm + 1), end_value=learning_rate * 0.01)
-    return optax.adam(sched)
+    return optax.adam(_default_schedule(steps, learning_rate))
 
 
-def learn_dictionary(D, *, K: int = 158, Kv: int | None = None, gamma: float = 0.01,
-                     eta: float = 1.0, method: str = "sdm", steps: int = 2000,
-                     batch_size: int = 256, seed: int = 0, optimizer=None,
-                     learning_rate: float = 3e-3, init: str = "data", code_iter: int = 50,
-                     code_tol: float = 1e-5, eval_every: int | None = None,
-                     eval_size: int = 2048, progress: bool = True, skeleton: str = "unknown",
-                     metadata: dict | None = None):
+def _optimizer(o: LearnOptions):
+    """``(transformation, step size or None, description)`` for :func:`sdm_jax.train.optimize`.
+
+    The default, :func:`default_optimizer`, runs as Adam's direction with its schedule traced,
+    so one compiled step serves every ``steps`` and ``learning_rate``.
+    """
+    if o.optimizer is not None:
+        return o.optimizer, None, "user-supplied optax transformation"
+    return (ADAM, _default_schedule(o.steps, float(o.learning_rate)),
+            f"adam, warmup-cosine step, peak {o.learning_rate:g}, end 1% after {o.steps}")
+
+
+class _Solve(NamedTuple):
+    """Traced settings of the code solve (one compiled program serves every value)."""
+
+    gamma: jax.Array      # ()  l1 weight
+    eta: jax.Array        # ()  ridge weight on cv
+    max_iter: jax.Array   # ()  int32 FISTA cap
+    tol: jax.Array        # ()  FISTA tolerance
+
+    @classmethod
+    def of(cls, gamma, eta, max_iter, tol):
+        return cls(jnp.asarray(gamma, jnp.float32), jnp.asarray(eta, jnp.float32),
+                   jnp.asarray(int(max_iter), jnp.int32), jnp.asarray(tol, jnp.float32))
+
+
+def _batch_loss(params, batch, codes):
+    """Training loss: ``(params, (D (N, 3P), idx (B,), _Solve), codes (N, K)) -> (loss, objective, codes)``.
+
+    The minibatch's codes are solved first (warm-started from the persistent ``codes``) and held
+    fixed: by the envelope theorem the reconstruction loss at those codes has the objective's
+    gradient in the atoms. ``objective`` ``()`` is the minibatch's mean per-pose objective.
+    """
+    D, idx, s = batch
+    d = D[idx]
+    Bu, Bv = jax.lax.stop_gradient(params)
+    met = _metric(Bu, Bv, s.eta)
+    cu, cv, r = _codes(Bu, Bv, met, d, codes[idx], s.gamma, s.max_iter, s.tol)
+    batch_obj = jnp.mean(_per_pose_objective(r, cu, cv, s.gamma, s.eta))
+    Bu, Bv = params
+    rec = cu @ _flat(Bu).T
+    if Bv is not None:
+        rec = rec + cv @ _flat(Bv).T
+    return 0.5 * jnp.mean(jnp.sum((d - rec) ** 2, axis=1)), batch_obj, codes.at[idx].set(cu)
+
+
+@jax.jit
+def _eval_codes(params, d, c0, s: _Solve):
+    """``(params, d (B, 3P), c0 (B, K), _Solve) -> (cu (B, K), cv (B, Kv), r (B, 3P))``."""
+    Bu, Bv = params
+    met = _metric(Bu, Bv, s.eta)
+    return _codes(Bu, Bv, met, d, c0, s.gamma, s.max_iter, s.tol)
+
+
+class _Monitor:
+    """The full objective on a fixed subset ``(E, 3P)`` of the training poses.
+
+    Called with the atoms, it returns the subset's mean per-pose objective and keeps the RMS
+    residual; the subset's codes are warm-started from one evaluation to the next.
+    """
+
+    def __init__(self, d, K, gamma, eta):
+        self.d, self.gamma, self.eta = jnp.asarray(d), gamma, eta
+        self.codes = jnp.zeros((d.shape[0], K), jnp.float32)
+        self.rms = []
+
+    def __call__(self, params) -> float:
+        cu, cv, r = _eval_codes(params, self.d, self.codes,
+                                _Solve.of(self.gamma, self.eta, 500, 1e-6))
+        self.codes = cu
+        self.rms.append(float(jnp.mean(jnp.sqrt(jnp.mean(r * r, axis=1)))))
+        return float(jnp.mean(_per_pose_objective(r, cu, cv, self.gamma, self.eta)))
+
+    def certificate(self, params) -> dict:
+        """Codes solved tightly for the final atoms: objective, lasso KKT violation, sparsity."""
+        cu, cv, r = _eval_codes(params, self.d, self.codes,
+                                _Solve.of(self.gamma, self.eta, 3000, 1e-7))
+        met = _metric(*params, self.eta)
+        return {
+            "final_objective": float(jnp.mean(_per_pose_objective(r, cu, cv, self.gamma,
+                                                                  self.eta))),
+            "final_kkt": float(_max_kkt(met, self.d, cu, self.gamma)),
+            "nnz_mean": float(jnp.mean(jnp.sum(cu != 0, axis=1))),
+            "final_rms": float(jnp.mean(jnp.sqrt(jnp.mean(r * r, axis=1)))),
+        }
+
+
+def _array_hash(D) -> str:
+    return "sha256:" + hashlib.sha256(np.ascontiguousarray(D, np.float32).tobytes()).hexdigest()
+
+
+def _learned_dictionary(params, o: LearnOptions, Dflat, opt_desc, history, final_rms):
+    """The :class:`Dictionary` with the recipe recorded in its metadata."""
+    Bu, Bv = params
+    meta = {
+        "method": o.method, "skeleton": str(o.skeleton), "K": o.K, "Kv": o.Kv,
+        "gamma": o.gamma, "eta": o.eta,
+        "penalty": "1/2||D - Bu cu - Bv cv||^2 + gamma||cu||_1 + eta/2||cv||^2 per pose",
+        "atom_constraint": "zero mean over joints, ||atom||_F <= 1",
+        "training_hash": _array_hash(Dflat), "num_training_poses": int(Dflat.shape[0]),
+        "steps": o.steps, "batch_size": o.batch_size, "seed": int(o.seed), "init": o.init,
+        "optimizer": opt_desc,
+        "code_version": code_version(),
+        "final_objective": history["final_objective"],
+        "final_rms": final_rms,
+        "learning_time_s": round(history["time_s"], 3),
+    }
+    meta.update(dict(o.metadata or {}))
+    return Dictionary.from_arrays(np.asarray(Bu), None if Bv is None else np.asarray(Bv),
+                                  skeleton=o.skeleton, metadata=meta)
+
+
+def learn_dictionary(D, options: LearnOptions | None = None, **overrides):
     """Learn ``Bu`` (sparse codes) and ``Bv`` (dense codes) jointly, or one SR dictionary.
+
+    Settings come as keywords (or a :class:`LearnOptions`, keywords overriding it):
 
     Args:
       D: ``(N, 3, P)`` training poses, prepared by :func:`prepare_training_poses` (centred,
         unit RMS, aligned). Cast to float32.
-      K: number of sparse atoms.
-      Kv: number of dense atoms; ``None`` means ``K``; ``0`` (or ``method="sr"``) means SR.
-      gamma: l1 weight on ``cu`` (>= 0). eta: ridge weight on ``cv`` (> 0), penalty eta/2.
-      method: ``"sdm"`` or ``"sr"``.
-      steps: minibatch steps. batch_size: poses per step (memory is O(batch_size * K)
-        besides the persistent ``(N, K)`` codes).
-      seed: seeds the initial atoms and the minibatch order; runs are bit-reproducible.
+      K: number of sparse atoms (158).
+      Kv: number of dense atoms; ``None`` (default) means ``K``; ``0`` (or ``method="sr"``)
+        means SR.
+      gamma: l1 weight on ``cu`` (>= 0, 0.01). eta: ridge weight on ``cv`` (> 0, 1.0), penalty
+        eta/2.
+      method: ``"sdm"`` (default) or ``"sr"``.
+      steps: minibatch steps (2000). batch_size: poses per step (256; memory is
+        O(batch_size * K) besides the persistent ``(N, K)`` codes).
+      seed: seeds the initial atoms and the minibatch order (0); runs are bit-reproducible.
       optimizer: an ``optax.GradientTransformation`` for ``(Bu, Bv)``; default
         :func:`default_optimizer` ``(steps, learning_rate)``. Adam's element-wise step moves
         rarely used atoms by a full ``learning_rate`` per step on noise, so a peak above ~3e-3
         made the objective *rise* with gamma >= 0.3 on Human3.6M (SGD with momentum, or Adam
-        at 1e-3, decreased it); 3e-3 was best at gamma = 0.01 on CMU.
-      init: ``"data"`` (atoms = random training poses, unit norm) or ``"random"`` (Gaussian).
-      code_iter, code_tol: FISTA cap and tolerance per step (warm-started, so few are used).
+        at 1e-3, decreased it); 3e-3 (the default) was best at gamma = 0.01 on CMU.
+      init: ``"data"`` (default; atoms = random training poses, unit norm) or ``"random"``
+        (Gaussian).
+      code_iter, code_tol: FISTA cap and tolerance per step (50, 1e-5; warm-started, so few
+        are used).
       eval_every: steps between evaluations of the full objective on a fixed subset of
-        ``eval_size`` poses (default: about 20 evaluations per run).
-      progress: show a tqdm bar with the latest objective.
-      skeleton: joint-set name stored in the dictionary.
+        ``eval_size`` (2048) poses (default: about 20 evaluations per run).
+      progress: show a tqdm bar with the latest loss and objective (True).
+      skeleton: joint-set name stored in the dictionary ("unknown").
       metadata: extra JSON-serialisable metadata (e.g. ``{"normalisation": info,
         "training_set": "..."}``), merged into what is recorded.
 
@@ -434,113 +597,45 @@ def learn_dictionary(D, *, K: int = 158, Kv: int | None = None, gamma: float = 0
       final codes), ``nnz_mean`` (mean active sparse atoms) and ``time_s``.
     """
     arr = _check_poses(D, "D")
-    N, _, P = arr.shape
-    if method not in ("sdm", "sr"):
-        raise ValueError(f"method must be 'sdm' or 'sr', got {method!r}")
-    K = positive_int(K, "K")
-    if method == "sr":
-        Kv = 0
-    Kv = K if Kv is None else int(Kv)
-    if Kv < 0:
-        raise ValueError(f"Kv must be >= 0, got {Kv}")
-    method = "sdm" if Kv > 0 else "sr"
-    gamma = nonneg_scalar(gamma, "gamma")
-    eta = nonneg_scalar(eta, "eta")
-    if method == "sdm" and eta <= 0:
-        raise ValueError("eta must be > 0 for SDM: with no ridge on cv the dense atoms absorb "
-                         "every pose and the sparse dictionary learns nothing")
-    steps = positive_int(steps, "steps")
-    batch_size = min(positive_int(batch_size, "batch_size"), N)
-    if init not in ("data", "random"):
-        raise ValueError(f"init must be 'data' or 'random', got {init!r}")
-    if init == "data" and N < K + Kv:
-        raise ValueError(f"init='data' needs at least K + Kv = {K + Kv} training poses, got {N}")
-    if eval_every is None:
-        eval_every = max(1, steps // 20)
-    eval_every = positive_int(eval_every, "eval_every")
-
-    rng = np.random.default_rng(seed)
-    Dflat = np.ascontiguousarray(arr.reshape(N, 3 * P), np.float32)
-    if init == "data":
-        B0 = _init_atoms(arr, K + Kv, rng)
-    else:
-        B0 = rng.standard_normal((K + Kv, 3, P)).astype(np.float32)
-        B0 = np.asarray(_project_atoms(jnp.asarray(B0 * 10.0)))
-    params = (jnp.asarray(B0[:K]), jnp.asarray(B0[K:]) if Kv else None)
-    if optimizer is None:
-        optimizer = default_optimizer(steps, learning_rate)
-        opt_desc = f"adam, warmup-cosine step, peak {learning_rate:g}, end 1% after {steps}"
-    else:
-        opt_desc = "user-supplied optax transformation"
-    opt_state = optimizer.init(params)
-    step_fn = _make_step(optimizer, gamma, eta, int(code_iter), float(code_tol))
-    eval_fn = _make_eval(gamma, eta, 500, 1e-6)
-
-    eval_idx = np.sort(rng.choice(N, size=min(eval_size, N), replace=False))
-    D_eval = jnp.asarray(Dflat[eval_idx])
-    c_eval = jnp.zeros((len(eval_idx), K), jnp.float32)
+    N = arr.shape[0]
+    o = _checked_options(_options(options, overrides), N)
+    # One generator, drawn in this order: initial atoms, the monitored subset, the minibatches.
+    rng = np.random.default_rng(o.seed)
+    Dflat = np.ascontiguousarray(arr.reshape(N, -1), np.float32)
+    params = _initial_params(arr, o, rng)
+    optimizer, learning_rate, opt_desc = _optimizer(o)
+    monitor = _Monitor(Dflat[np.sort(rng.choice(N, size=min(o.eval_size, N), replace=False))],
+                       o.K, o.gamma, o.eta)
     Dj = jnp.asarray(Dflat)
-    codes = jnp.zeros((N, K), jnp.float32)
+    solve = _Solve.of(o.gamma, o.eta, o.code_iter, o.code_tol)
+    res = optimize(_batch_loss, params, optimizer, o.steps, learning_rate=learning_rate,
+                   batches=((Dj, jnp.asarray(i), solve)
+                            for i in epoch_batches(N, o.batch_size, rng)),
+                   carry=jnp.zeros((N, o.K), jnp.float32), projection=_project_params,
+                   validate=monitor, validate_every=o.eval_every, select="last",
+                   progress=o.progress, desc=f"learn {o.method} K={o.K}")
+    history = {"step": [s for s, _ in res.validation],
+               "objective": [v for _, v in res.validation], "rms": monitor.rms,
+               "batch_objective": [float(b) for b in res.records], "time_s": res.wall_s}
+    final = monitor.certificate(res.params)
+    final_rms = final.pop("final_rms")
+    history.update(final)
+    return _learned_dictionary(res.params, o, Dflat, opt_desc, history, final_rms), history
 
-    history = {"step": [], "objective": [], "rms": [], "batch_objective": []}
 
-    def evaluate(params, c0):
-        cu, cv, r = eval_fn(params, D_eval, c0)
-        obj = float(jnp.mean(_per_pose_objective(r, cu, cv, gamma, eta)))
-        rms = float(jnp.mean(jnp.sqrt(jnp.mean(r * r, axis=1))))
-        return cu, cv, obj, rms
+def _signature_with_options(fn, *leading):
+    """``fn``'s signature listing every :class:`LearnOptions` field as a keyword (for help())."""
+    import inspect
 
-    from tqdm.auto import tqdm
+    P = inspect.Parameter
+    params = [P(n, P.POSITIONAL_OR_KEYWORD) for n in leading]
+    params.append(P("options", P.POSITIONAL_OR_KEYWORD, default=None))
+    params += [P(n, P.KEYWORD_ONLY, default=v) for n, v in LearnOptions._field_defaults.items()]
+    fn.__signature__ = inspect.Signature(params)
+    return fn
 
-    t0 = time.perf_counter()
-    order = rng.permutation(N)
-    pos = 0
-    c_eval, _, obj, rms = evaluate(params, c_eval)
-    history["step"].append(0), history["objective"].append(obj), history["rms"].append(rms)
-    bar = tqdm(range(1, steps + 1), disable=not progress, desc=f"learn {method} K={K}",
-               mininterval=0.5)
-    for it in bar:
-        if pos + batch_size > N:
-            order, pos = rng.permutation(N), 0
-        idx = jnp.asarray(order[pos:pos + batch_size])
-        pos += batch_size
-        params, opt_state, codes, bobj = step_fn(params, opt_state, codes, Dj, idx)
-        history["batch_objective"].append(bobj)
-        if it % eval_every == 0 or it == steps:
-            c_eval, _, obj, rms = evaluate(params, c_eval)
-            history["step"].append(it), history["objective"].append(obj)
-            history["rms"].append(rms)
-            bar.set_postfix(objective=f"{obj:.4f}", rms=f"{rms:.4f}")
-    bar.close()
-    history["batch_objective"] = [float(b) for b in jax.device_get(history["batch_objective"])]
-    history["time_s"] = time.perf_counter() - t0
 
-    # Final codes of the subset, solved tightly for the final atoms: the KKT certificate.
-    Bu, Bv = params
-    final_eval = _make_eval(gamma, eta, 3000, 1e-7)
-    cu, cv, r = final_eval(params, D_eval, c_eval)
-    met = _metric(Bu, Bv, eta)
-    history["final_objective"] = float(jnp.mean(_per_pose_objective(r, cu, cv, gamma, eta)))
-    history["final_kkt"] = float(_max_kkt(met, D_eval, cu, gamma))
-    history["nnz_mean"] = float(jnp.mean(jnp.sum(cu != 0, axis=1)))
-
-    meta = {
-        "method": method, "skeleton": str(skeleton), "K": K, "Kv": Kv,
-        "gamma": gamma, "eta": eta,
-        "penalty": "1/2||D - Bu cu - Bv cv||^2 + gamma||cu||_1 + eta/2||cv||^2 per pose",
-        "atom_constraint": "zero mean over joints, ||atom||_F <= 1",
-        "training_hash": _array_hash(Dflat), "num_training_poses": int(N),
-        "steps": steps, "batch_size": batch_size, "seed": int(seed), "init": init,
-        "optimizer": opt_desc,
-        "code_version": code_version(),
-        "final_objective": history["final_objective"],
-        "final_rms": float(jnp.mean(jnp.sqrt(jnp.mean(r * r, axis=1)))),
-        "learning_time_s": round(history["time_s"], 3),
-    }
-    meta.update(dict(metadata or {}))
-    dic = Dictionary.from_arrays(np.asarray(Bu), None if Bv is None else np.asarray(Bv),
-                                 skeleton=skeleton, metadata=meta)
-    return dic, history
+_signature_with_options(learn_dictionary, "D")
 
 
 def _max_kkt(met, d, cu, gamma):
@@ -583,13 +678,14 @@ def encode(dictionary: Dictionary, D, gamma: float = 0.01, eta: float = 1.0, *,
     if dictionary.Bv is not None and eta <= 0:
         raise ValueError("eta must be > 0 for an SDM dictionary")
     params = _dict_params(dictionary)
-    ev = _make_eval(gamma, eta, int(max_iter), float(tol))
+    solve = _Solve.of(gamma, eta, max_iter, tol)
     N, _, P = arr.shape
     flat = arr.reshape(N, 3 * P).astype(np.float32)
     out_cu, out_cv, out_r = [], [], []
     for s in range(0, N, chunk):
         d = jnp.asarray(flat[s:s + chunk])
-        cu, cv, r = ev(params, d, jnp.zeros((d.shape[0], dictionary.K), jnp.float32))
+        cu, cv, r = _eval_codes(params, d, jnp.zeros((d.shape[0], dictionary.K), jnp.float32),
+                                solve)
         out_cu.append(np.asarray(cu)), out_cv.append(np.asarray(cv)), out_r.append(np.asarray(r))
     return (np.concatenate(out_cu), np.concatenate(out_cv),
             np.concatenate(out_r).reshape(N, 3, P))

@@ -14,7 +14,6 @@ projected back to the dictionary constraint after every step).
 
 from __future__ import annotations
 
-import time
 from typing import NamedTuple
 
 import equinox as eqx
@@ -24,10 +23,12 @@ import numpy as np
 import optax
 
 from sdm_jax._checks import as_array, positive_int
-from sdm_jax.dictionary import Dictionary
+from sdm_jax.dictionary import Dictionary, resolve_hyperparameters
 from sdm_jax.implicit import DiffSolution, solve_differentiable
+from sdm_jax.learn import project_atoms
 from sdm_jax.metrics import pa_mpjpe
 from sdm_jax.solvers import alternating as alt
+from sdm_jax.train import ADAM, epoch_batches, optimize
 
 OUTPUTS = ("camera", "canonical")
 
@@ -60,11 +61,16 @@ class SDMLayer(eqx.Module):
                              f"{jnp.shape(self.Bv)}")
 
     @classmethod
-    def from_dictionary(cls, dictionary: Dictionary, alpha: float = 0.1, beta: float = 1.0,
-                        **kwargs) -> SDMLayer:
-        """Start from an SDM :class:`Dictionary` (its dtype is kept) and hyperparameters > 0."""
+    def from_dictionary(cls, dictionary: Dictionary, alpha: float | None = None,
+                        beta: float | None = None, **kwargs) -> SDMLayer:
+        """Start from an SDM :class:`Dictionary` (its dtype is kept) and hyperparameters > 0.
+
+        ``alpha``/``beta`` default to the values the dictionary records
+        (:func:`sdm_jax.dictionary.resolve_hyperparameters`), else the package defaults.
+        """
         if not isinstance(dictionary, Dictionary) or dictionary.Bv is None:
             raise ValueError("SDMLayer needs an SDM Dictionary (with Bv)")
+        alpha, beta = resolve_hyperparameters(dictionary, alpha, beta)
         if not (alpha > 0 and beta > 0):
             raise ValueError(f"alpha and beta must be > 0 (log-parametrised), got {alpha}, {beta}")
         dt = dictionary.Bu.dtype
@@ -110,14 +116,10 @@ class SDMLayer(eqx.Module):
         return out[0] if single else out
 
     def project(self) -> SDMLayer:
-        """Atoms back to the dictionary constraint: zero mean over joints, ``||atom||_F <= 1``."""
-
-        def proj(B):
-            B = B - jnp.mean(B, axis=2, keepdims=True)
-            n = jnp.sqrt(jnp.sum(B * B, axis=(1, 2), keepdims=True))
-            return B / jnp.maximum(n, 1.0)
-
-        return eqx.tree_at(lambda m: (m.Bu, m.Bv), self, (proj(self.Bu), proj(self.Bv)))
+        """Atoms back to the dictionary constraint: zero mean over joints, ``||atom||_F <= 1``
+        (:func:`sdm_jax.learn.project_atoms`, the projection dictionary learning uses)."""
+        return eqx.tree_at(lambda m: (m.Bu, m.Bv), self,
+                           (project_atoms(self.Bu), project_atoms(self.Bv)))
 
     def to_dictionary(self, skeleton: str = "unknown", metadata: dict | None = None) -> Dictionary:
         """The current atoms as a :class:`Dictionary` (for ``lift`` or ``save``)."""
@@ -206,67 +208,49 @@ def fit(layer: SDMLayer, x2d, gt3d, *, steps: int = 30,
         if val[0].shape[2] != X.shape[2]:
             raise ValueError(f"validation has {val[0].shape[2]} joints, training {X.shape[2]}")
     dt = layer.Bu.dtype
-    params, static = eqx.partition(layer, eqx.is_inexact_array)
-    opt = optax.adam(learning_rate)
-    state = opt.init(params)
-
-    @eqx.filter_jit
-    def step(params, state, x, g, r):
-        def loss_fn(p):
-            return pa_mpjpe_loss(eqx.combine(p, static), x, g, r)
-
-        loss, grads = jax.value_and_grad(loss_fn)(params)
-        if not train_hyper:
-            grads = eqx.tree_at(lambda m: (m.log_alpha, m.log_beta), grads,
-                                (jnp.zeros((), dt), jnp.zeros((), dt)))
-        # a degenerate support in one frame must not wreck the atoms: drop non-finite steps
-        finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(leaf))
-                                    for leaf in jax.tree.leaves(grads)]))
-        updates, new_state = opt.update(grads, state, params)
-        new = eqx.combine(optax.apply_updates(params, updates), static).project()
-        new = eqx.partition(new, eqx.is_inexact_array)[0]
-        keep = lambda a, b: jnp.where(finite, a, b)
-        return (jax.tree.map(keep, new, params), jax.tree.map(keep, new_state, state), loss)
-
-    history, best = [], (np.inf, params, int(steps))
+    F = X.shape[0]
+    # Missing start cameras are the identity (the solver's own default), and train_hyper is a
+    # traced flag: every fit call at given shapes then runs one compiled step.
+    R = np.broadcast_to(np.eye(2, 3), (F, 2, 3)) if R is None else R
+    hyper = jnp.asarray(bool(train_hyper))
+    rng = np.random.default_rng(seed)
+    batches = ((jnp.asarray(X[b], dt), jnp.asarray(G[b], dt), jnp.asarray(R[b], dt), hyper)
+               for b in epoch_batches(F, min(int(batch_size), F), rng))
+    validate = None
     if val is not None:
         vx, vg = jnp.asarray(val[0], dt), jnp.asarray(val[1], dt)
-        vr = None if val[2] is None else jnp.asarray(val[2], dt)
-        evaluate = eqx.filter_jit(lambda p: pa_mpjpe_loss(eqx.combine(p, static), vx, vg, vr))
+        vr = jnp.asarray(np.broadcast_to(np.eye(2, 3), (len(vx), 2, 3)) if val[2] is None
+                         else val[2], dt)
+        validate = lambda m: _mean_pa_mpjpe(m, _solve_frames(m, vx, vr), vg)
+    res = optimize(_fit_loss, layer, ADAM, int(steps), learning_rate=learning_rate,
+                   batches=batches,
+                   projection=SDMLayer.project, validate=validate, validate_every=int(eval_every),
+                   nonfinite="skip", progress=progress, desc="fit SDMLayer")
+    return FitResult(layer=res.params, losses=res.history.tolist(), wall_s=res.wall_s,
+                     validation=res.validation, best_step=res.best_step)
 
-        def checkpoint(k, p, best):
-            v = float(evaluate(p))
-            history.append((k, v))
-            return (v, p, k) if v < best[0] else best
 
-        best = checkpoint(0, params, best)
+def _fit_loss(layer, batch, carry):
+    """Training loss of :func:`fit`: mean PA-MPJPE of a batch ``(x2d (B, 2, P), gt3d (B, 3, P),
+    R0 (B, 2, 3), train_hyper ())``; without ``train_hyper`` the gradient in ``log_alpha`` and
+    ``log_beta`` is exactly 0 (``where``, not a product, so a non-finite one cannot leak)."""
+    x, g, r, hyper = batch
+    gate = lambda a: jnp.where(hyper, a, jax.lax.stop_gradient(a))
+    layer = eqx.tree_at(lambda m: (m.log_alpha, m.log_beta), layer, replace_fn=gate)
+    return pa_mpjpe_loss(layer, x, g, r), None, carry
 
-    rng = np.random.default_rng(seed)
-    order = rng.permutation(X.shape[0])
-    pos, losses = 0, []
-    t0 = time.perf_counter()
-    it = range(int(steps))
-    if progress:
-        from tqdm import tqdm
 
-        it = tqdm(it, desc="fit SDMLayer", leave=False)
-    for k in it:
-        if pos + batch_size > X.shape[0]:
-            order, pos = rng.permutation(X.shape[0]), 0
-        b = order[pos:pos + batch_size]
-        pos += batch_size
-        r = None if R is None else jnp.asarray(R[b], dt)
-        params, state, loss = step(params, state, jnp.asarray(X[b], dt), jnp.asarray(G[b], dt), r)
-        losses.append(float(loss))
-        if val is not None and ((k + 1) % eval_every == 0 or k + 1 == steps):
-            best = checkpoint(k + 1, params, best)
-        if hasattr(it, "set_postfix"):
-            it.set_postfix(loss=f"{losses[-1]:.2f}",
-                           **({"val": f"{history[-1][1]:.2f}"} if history else {}))
-    if val is None:
-        best = (None, params, int(steps))
-    return FitResult(layer=eqx.combine(best[1], static), losses=losses,
-                     wall_s=time.perf_counter() - t0, validation=history, best_step=best[2])
+@jax.jit
+def _solve_frames(layer: SDMLayer, x2d, R0) -> DiffSolution:
+    """``layer.solve`` of ``(F, 2, P)`` frames from ``(F, 2, 3)`` start cameras, jit-compiled
+    once per shape and shared by every :func:`fit` call (its validation)."""
+    return layer.solve(x2d, R0=R0)
+
+
+def _mean_pa_mpjpe(layer: SDMLayer, sol: DiffSolution, gt3d) -> float:
+    """Mean PA-MPJPE of the layer's output pose in ``sol`` against ``(F, 3, P)`` ``gt3d``."""
+    pose = sol.pose3d_camera if layer.output == "camera" else sol.pose3d
+    return float(jnp.mean(pa_mpjpe(pose, gt3d)))
 
 
 __all__ = ["FitResult", "SDMLayer", "fit", "pa_mpjpe_loss"]

@@ -12,19 +12,21 @@ the subject) from ``positions_3d.npz``.
 
 from __future__ import annotations
 
+import functools
+import itertools
 import time
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 
 from sdm_jax._checks import as_array, nonneg_scalar, positive_int
-from sdm_jax.dictionary import Dictionary
+from sdm_jax.dictionary import Dictionary, resolve_hyperparameters
 from sdm_jax.implicit import solve_differentiable
 from sdm_jax.metrics import pa_mpjpe
 from sdm_jax.solvers import alternating as alt
+from sdm_jax.train import ADAM, optimize
 
 #: The paper's ranges, alpha in [0, 5] and beta in [0, 20], sampled densely near 0 where the
 #: error changes fastest.
@@ -99,66 +101,84 @@ def validation_loss(log_params, x2d, gt3d, Bu, Bv, *, config: alt.Config | None 
     return jnp.mean(pa_mpjpe(jax.vmap(one)(x2d), gt3d))
 
 
-def evaluate(x2d, gt3d, dictionary: Dictionary, alpha: float, beta: float, **lift_kwargs):
-    """Mean PA-MPJPE of :func:`sdm_jax.lift` on ``(F, 2, P)`` input against ``(F, 3, P)``."""
+def evaluate(x2d, gt3d, dictionary: Dictionary, alpha: float | None = None,
+             beta: float | None = None, **lift_kwargs):
+    """Mean PA-MPJPE of :func:`sdm_jax.lift` on ``(F, 2, P)`` input against ``(F, 3, P)``.
+
+    ``alpha``/``beta``: ``None`` means the dictionary's recorded values (as in ``lift``).
+    """
     from sdm_jax.lift import lift
 
     res = lift(x2d, dictionary, alpha=alpha, beta=beta, **lift_kwargs)
     return float(np.mean(np.asarray(pa_mpjpe(res.pose3d_camera, gt3d))))
 
 
-def tune_gradient(x2d, gt3d, dictionary: Dictionary, *, alpha0: float = 0.1, beta0: float = 1.0,
-                  steps: int = 25, learning_rate: float = 0.15, optimizer=None,
-                  config: alt.Config | None = None, polish: int = 1,
+def _tune_loss_fn(config, polish):
+    """``(log_params (2,), (x2d, gt3d, Bu, Bv), carry) -> (loss, None, carry)`` for the loop."""
+
+    def loss(log_params, batch, carry):
+        return validation_loss(log_params, *batch, config=config, polish=polish), None, carry
+
+    return loss
+
+
+_tune_loss_cached = functools.lru_cache(maxsize=16)(_tune_loss_fn)
+
+
+def _tune_loss(config, polish):
+    try:  # the same function for equal settings, so the compiled step is reused
+        return _tune_loss_cached(config, polish)
+    except TypeError:  # unhashable settings
+        return _tune_loss_fn(config, polish)
+
+
+def _params_and_grads(params, grads, aux):
+    return params, grads
+
+
+def tune_gradient(x2d, gt3d, dictionary: Dictionary, *, alpha0: float | None = None,
+                  beta0: float | None = None, steps: int = 25, learning_rate: float = 0.15,
+                  optimizer=None, config: alt.Config | None = None, polish: int = 1,
                   progress: bool = True) -> TuneResult:
     """Learn ``(log alpha, log beta)`` by an Optax optimiser on the validation PA-MPJPE.
 
     Args:
       x2d: ``(F, 2, P)`` validation 2D; gt3d: ``(F, 3, P)`` camera-frame ground truth.
       dictionary: SDM :class:`Dictionary` (its dtype sets the computation dtype).
-      alpha0, beta0: start (> 0). steps: optimiser steps (= solver calls).
+      alpha0, beta0: start (> 0); ``None`` means the dictionary's recorded values
+        (:func:`sdm_jax.dictionary.resolve_hyperparameters`). steps: optimiser steps (= solver
+        calls).
       learning_rate: Adam step on the log parameters (ignored when ``optimizer`` is given).
       optimizer: any ``optax.GradientTransformation``.
       config: primal solver settings (default: those of :func:`sdm_jax.lift`).
       progress: tqdm bar.
     Returns:
-      :class:`TuneResult` with the best iterate seen.
+      :class:`TuneResult` with the best iterate seen. A non-finite gradient (a degenerate
+      support at that iterate) ends the search there.
     """
     X, G = _check_data(x2d, gt3d, dictionary)
     positive_int(steps, "steps")
+    alpha0, beta0 = resolve_hyperparameters(dictionary, alpha0, beta0)
     for v, n in ((alpha0, "alpha0"), (beta0, "beta0")):
         if nonneg_scalar(v, n) <= 0:
             raise ValueError(f"{n} must be > 0 (the search is over its logarithm)")
     dtype = dictionary.Bu.dtype
     config = alt.Config() if config is None else config
-    opt = optax.adam(learning_rate) if optimizer is None else optimizer
-    Xj, Gj = jnp.asarray(X, dtype), jnp.asarray(G, dtype)
-    vg = jax.jit(jax.value_and_grad(
-        lambda p, x, g, Bu, Bv: validation_loss(p, x, g, Bu, Bv, config=config, polish=polish)))
-    params = jnp.log(jnp.asarray([alpha0, beta0], dtype))
-    state = opt.init(params)
-    history, best = [], (np.inf, params)
-    t0 = time.perf_counter()
-    bar = _progress(range(int(steps)), progress, "tune (gradient)")
-    for step in bar:
-        loss, grad = vg(params, Xj, Gj, dictionary.Bu, dictionary.Bv)
-        loss = float(loss)
-        history.append({"step": step, "alpha": float(jnp.exp(params[0])),
-                        "beta": float(jnp.exp(params[1])), "loss": loss,
-                        "grad_log_alpha": float(grad[0]), "grad_log_beta": float(grad[1])})
-        if loss < best[0]:
-            best = (loss, params)
-        if not np.all(np.isfinite(np.asarray(grad))):
-            break  # a degenerate support at this iterate; keep the best so far
-        updates, state = opt.update(grad, state, params)
-        params = optax.apply_updates(params, updates)
-        if hasattr(bar, "set_postfix"):
-            bar.set_postfix(loss=f"{loss:.2f}", alpha=f"{history[-1]['alpha']:.3g}",
-                            beta=f"{history[-1]['beta']:.3g}")
-    loss, p = best
-    return TuneResult(alpha=float(jnp.exp(p[0])), beta=float(jnp.exp(p[1])), loss=float(loss),
-                      history=history, solver_calls=len(history),
-                      wall_s=time.perf_counter() - t0)
+    # Adam's direction with a traced step: one compiled program for every learning_rate
+    opt, lr = (ADAM, learning_rate) if optimizer is None else (optimizer, None)
+    batch = (jnp.asarray(X, dtype), jnp.asarray(G, dtype), dictionary.Bu, dictionary.Bv)
+    res = optimize(_tune_loss(config, int(polish)), jnp.log(jnp.asarray([alpha0, beta0], dtype)),
+                   opt, int(steps), learning_rate=lr, batches=itertools.repeat(batch),
+                   select="loss", nonfinite="stop", record=_params_and_grads, progress=progress,
+                   desc="tune (gradient)")
+    history = [{"step": k, "alpha": float(jnp.exp(p[0])), "beta": float(jnp.exp(p[1])),
+                "loss": float(loss), "grad_log_alpha": float(g[0]), "grad_log_beta": float(g[1])}
+               for k, (loss, (p, g)) in enumerate(zip(res.history, res.records, strict=True))]
+    best = res.history[res.best_step]
+    p = res.params
+    return TuneResult(alpha=float(jnp.exp(p[0])), beta=float(jnp.exp(p[1])),
+                      loss=float(best) if np.isfinite(best) else float("inf"), history=history,
+                      solver_calls=len(history), wall_s=res.wall_s)
 
 
 def grid_search(x2d, gt3d, dictionary: Dictionary, alphas=GRID_ALPHAS, betas=GRID_BETAS, *,

@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 
 from sdm_jax.dictionary import Dictionary
 from sdm_jax.learn import (
-    _project_atoms,
+    project_atoms,
     align_to_reference,
     encode,
     learn_dictionary,
@@ -150,7 +150,7 @@ def test_projection_matches_numpy(B):
     ref = B.astype(np.float64) - B.astype(np.float64).mean(axis=2, keepdims=True)
     n = np.linalg.norm(ref.reshape(len(ref), -1), axis=1)[:, None, None]
     ref = ref / np.maximum(n, 1.0)
-    np.testing.assert_allclose(np.asarray(_project_atoms(B)), ref, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(project_atoms(B)), ref, atol=1e-5)
 
 
 # -- learning -------------------------------------------------------------------------------------

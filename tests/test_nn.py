@@ -1,4 +1,10 @@
-"""The SDMLayer Equinox module: shapes, gradients to every parameter, and a training loop."""
+"""The SDMLayer Equinox module: shapes, gradients to every parameter, and the training loop.
+
+Compiling the implicit solver dominates this file, so every test runs at one set of shapes
+(K = 8, Kv = 3, P = 9, four training and four validation frames, batches of 4): two programs in
+all, the batched solve and one training step (``fit`` traces ``train_hyper`` and always passes
+start cameras, so every ``fit`` call below reuses that step).
+"""
 
 from __future__ import annotations
 
@@ -11,83 +17,121 @@ import pytest
 
 from sdm_jax import Dictionary
 from sdm_jax.camera import complete_rotation
-from sdm_jax.nn import SDMLayer, fit, pa_mpjpe_loss
-from tests._problems import synthetic_frames as _synthetic
+from sdm_jax.dictionary import DEFAULT_ALPHA, DEFAULT_BETA
+from sdm_jax.nn import SDMLayer, _mean_pa_mpjpe, _solve_frames, fit
+from tests._problems import synthetic_frames
+
+LR = 0.05
+EYE = np.tile(np.eye(2, 3, dtype=np.float32), (4, 1, 1))
 
 
-def test_layer_shapes_outputs_and_gradients():
-    x2d, gt, Bu, Bv = _synthetic()
-    layer = SDMLayer.from_dictionary(Dictionary.from_arrays(Bu, Bv), 0.1, 1.0)
-    both = eqx.filter_jit(lambda m, x: (m(x), m.solve(x)))
-    cam, s = both(layer, x2d)
-    assert cam.shape == (8, 3, 9) and cam.dtype == jnp.float32
-    assert eqx.filter_eval_shape(layer, x2d[0]).shape == (3, 9)
-    Q = jax.vmap(complete_rotation)(s.R)
-    # the camera-frame output is the canonical pose rotated by the full camera rotation
-    np.testing.assert_allclose(cam, jnp.einsum("fij,fjp->fip", Q, s.pose3d), atol=1e-5)
-    grads = eqx.filter_jit(eqx.filter_grad(pa_mpjpe_loss))(layer, x2d, gt)
-    for name in ("Bu", "Bv", "log_alpha", "log_beta"):
-        g = np.asarray(getattr(grads, name))
-        assert np.all(np.isfinite(g)) and np.any(g != 0), name
-
-
-# slow: about 75 s of compiling (a fit step and the eager loss); the default suite keeps
-# test_fit_can_freeze_the_hyperparameters, which runs the same training step
-@pytest.mark.slow
-def test_fit_lowers_the_loss_and_keeps_the_atom_constraint():
-    x2d, gt, Bu, Bv = _synthetic(1)
-    rng = np.random.default_rng(5)
-    start = SDMLayer.from_dictionary(
-        Dictionary.from_arrays(Bu + 0.15 * rng.standard_normal(Bu.shape), Bv), 0.1, 1.0).project()
-    before = float(pa_mpjpe_loss(start, x2d, gt))
-    res = fit(start, x2d, gt, steps=5, learning_rate=0.01, batch_size=8, progress=False)
-    after = float(pa_mpjpe_loss(res.layer, x2d, gt))
-    assert len(res.losses) == 5 and res.losses[0] == pytest.approx(before, rel=1e-5)
-    assert after < 0.9 * before, (before, after)
-    B = np.asarray(res.layer.Bu)
-    np.testing.assert_allclose(B.mean(axis=2), 0.0, atol=1e-6)
-    assert np.all(np.linalg.norm(B, axis=(1, 2)) <= 1 + 1e-5)
-    d = res.layer.to_dictionary(skeleton="test")
-    assert isinstance(d, Dictionary) and d.K == 8 and d.Kv == 3
-
-
-def test_fit_can_freeze_the_hyperparameters():
-    x2d, gt, Bu, Bv = _synthetic(2, F=4)
-    layer = SDMLayer.from_dictionary(Dictionary.from_arrays(Bu, Bv), 0.2, 2.0)
-    # the start-camera path of fit (tests/test_implicit.py checks that the primal uses R0)
-    R0 = np.tile(np.eye(2, 3, dtype=np.float32), (4, 1, 1))
-    res = fit(layer, x2d, gt, steps=1, learning_rate=0.05, batch_size=4, train_hyper=False,
-              progress=False, R0=R0)
-    assert float(res.layer.alpha) == pytest.approx(0.2) and float(res.layer.beta) == pytest.approx(2.0)
-    assert not np.allclose(res.layer.Bu, layer.Bu)
-
-
-# slow: about 135 s here, compiling the validation evaluation beside the training step
-@pytest.mark.slow
-def test_fit_follows_a_schedule_and_keeps_the_best_validation_checkpoint():
-    x2d, gt, Bu, Bv = _synthetic(3, F=8)
+@pytest.fixture(scope="module")
+def problem():
+    """Training ``(4, 2, 9)``/``(4, 3, 9)`` pairs, validation pairs, and a perturbed start layer."""
+    x2d, gt, Bu, Bv = synthetic_frames(3, F=8)
     rng = np.random.default_rng(3)
     start = SDMLayer.from_dictionary(
         Dictionary.from_arrays(Bu + 0.2 * rng.standard_normal(Bu.shape), Bv), 0.1, 1.0).project()
-    val = (x2d[4:], gt[4:])
+    return x2d[:4], gt[:4], x2d[4:], gt[4:], start
+
+
+@pytest.fixture(scope="module")
+def one_step(problem):
+    """One Adam step from ``start``: hyperparameters trained, frozen, and frozen from explicit
+    identity start cameras (which is what ``R0=None`` means)."""
+    x, g, _, _, start = problem
+    kw = {"steps": 1, "learning_rate": LR, "batch_size": 4, "progress": False}
+    return (fit(start, x, g, **kw), fit(start, x, g, train_hyper=False, **kw),
+            fit(start, x, g, train_hyper=False, R0=EYE, **kw))
+
+
+def test_layer_shapes_and_outputs(problem):
+    _, _, vx, _, start = problem
+    s = _solve_frames(start, jnp.asarray(vx, jnp.float32), EYE)
+    assert s.pose3d_camera.shape == s.pose3d.shape == (4, 3, 9)
+    assert s.pose3d_camera.dtype == jnp.float32
+    # the camera-frame output is the canonical pose rotated by the full camera rotation
+    Q = jax.vmap(complete_rotation)(s.R)
+    np.testing.assert_allclose(s.pose3d_camera, jnp.einsum("fij,fjp->fip", Q, s.pose3d),
+                               atol=1e-5)
+    # the call path (one frame or a batch, either output) has the documented shapes
+    assert eqx.filter_eval_shape(start, vx[0]).shape == (3, 9)
+    canonical = SDMLayer(start.Bu, start.Bv, start.log_alpha, start.log_beta, output="canonical")
+    assert eqx.filter_eval_shape(canonical, vx).shape == (4, 3, 9)
+
+
+def test_one_step_reaches_every_parameter(problem, one_step):
+    _, _, _, _, start = problem
+    free, frozen, frozen_eye = one_step
+    # Adam's first step moves a parameter by exactly lr * |g| / (|g| + 1e-8): lr for every
+    # parameter whose gradient is finite and nonzero, 0 for a zero gradient
+    for name in ("log_alpha", "log_beta"):
+        moved = abs(float(getattr(free.layer, name)) - float(getattr(start, name)))
+        assert moved == pytest.approx(LR, rel=1e-4), name
+    for name in ("Bu", "Bv"):
+        assert np.mean(np.abs(getattr(free.layer, name) - getattr(start, name))) > 0.2 * LR, name
+        B = np.asarray(getattr(free.layer, name))
+        np.testing.assert_allclose(B.mean(axis=2), 0.0, atol=1e-6)     # the atom constraint
+        assert np.all(np.linalg.norm(B, axis=(1, 2)) <= 1 + 1e-5)
+    # frozen hyperparameters stay exactly; the atoms' step does not depend on that choice
+    assert float(frozen.layer.log_alpha) == float(start.log_alpha)
+    assert float(frozen.layer.log_beta) == float(start.log_beta)
+    np.testing.assert_allclose(frozen.layer.Bu, free.layer.Bu, rtol=1e-6, atol=1e-7)
+    np.testing.assert_array_equal(frozen_eye.layer.Bu, frozen.layer.Bu)
+    assert frozen.losses == free.losses == frozen_eye.losses
+    d = free.layer.to_dictionary(skeleton="test")
+    assert isinstance(d, Dictionary) and d.K == 8 and d.Kv == 3
+
+
+def test_fit_lowers_the_training_loss(problem):
+    x, g, _, _, start = problem
+    res = fit(start, x, g, steps=6, learning_rate=0.02, batch_size=4, progress=False,
+              validation=(x, g), eval_every=6)
+    (s0, before), (s1, after) = res.validation
+    assert (s0, s1) == (0, 6) and len(res.losses) == 6
+    # the first training loss is the loss of the starting layer (one batch = all four frames)
+    assert res.losses[0] == pytest.approx(before, rel=1e-4)
+    assert after < 0.9 * before, (before, after)
+
+
+def test_fit_follows_a_schedule_and_keeps_the_best_validation_checkpoint(problem):
+    x, g, vx, vg, start = problem
     # a zero first step must leave the parameters (and so the validation loss) unchanged
-    res = fit(start, x2d[:4], gt[:4], steps=3, learning_rate=optax.linear_schedule(0.0, 0.05, 1),
-              batch_size=4, progress=False, validation=val, eval_every=1)
+    res = fit(start, x, g, steps=3, learning_rate=optax.linear_schedule(0.0, LR, 1),
+              batch_size=4, progress=False, validation=(vx, vg), eval_every=1)
     steps, losses = zip(*res.validation)
     assert steps == (0, 1, 2, 3)
     assert losses[1] == losses[0] and losses[2] != losses[1]
     assert res.best_step == steps[int(np.argmin(losses))]
-    kept = float(pa_mpjpe_loss(res.layer, *val))
-    assert kept == pytest.approx(min(losses), rel=1e-4, abs=1e-6)
+    kept = _mean_pa_mpjpe(res.layer, _solve_frames(res.layer, jnp.asarray(vx, jnp.float32),
+                                                   EYE), vg)
+    assert kept == pytest.approx(min(losses), rel=1e-6)
     if res.best_step == 0:
         np.testing.assert_array_equal(res.layer.Bu, start.Bu)
+    else:   # the kept layer is the one after best_step steps: rerun that many
+        again = fit(start, x, g, steps=res.best_step,
+                    learning_rate=optax.linear_schedule(0.0, LR, 1), batch_size=4,
+                    progress=False)
+        np.testing.assert_array_equal(res.layer.Bu, again.layer.Bu)
 
 
-def test_bad_inputs():
-    _, _, Bu, Bv = _synthetic()
-    d = Dictionary.from_arrays(Bu, Bv)
+def test_from_dictionary_defaults_to_the_recorded_hyperparameters(problem):
+    _, _, _, _, start = problem
+    d = start.to_dictionary()
+    plain = SDMLayer.from_dictionary(d)
+    assert float(plain.alpha) == pytest.approx(DEFAULT_ALPHA)
+    assert float(plain.beta) == pytest.approx(DEFAULT_BETA)
+    tuned = SDMLayer.from_dictionary(d.with_hyperparameters(0.3, 4.0, "test"))
+    assert (float(tuned.alpha), float(tuned.beta)) == pytest.approx((0.3, 4.0))
+    mixed = SDMLayer.from_dictionary(d.with_hyperparameters(0.3, 4.0, "test"), beta=2.0)
+    assert (float(mixed.alpha), float(mixed.beta)) == pytest.approx((0.3, 2.0))
+
+
+def test_bad_inputs(problem):
+    _, _, _, _, start = problem
+    d = start.to_dictionary()
     with pytest.raises(ValueError, match="SDM Dictionary"):
-        SDMLayer.from_dictionary(Dictionary.from_arrays(Bu))
+        SDMLayer.from_dictionary(Dictionary.from_arrays(d.Bu))
     with pytest.raises(ValueError, match="> 0"):
         SDMLayer.from_dictionary(d, 0.0, 1.0)
     with pytest.raises(ValueError, match="output"):
