@@ -190,7 +190,7 @@ def case_jax(n, repeats, batch_size, block, working_set=None, workers=1, anderso
     scheduler threads, default one per core). The first call includes compilation; ``fps`` is
     from the repeats after it."""
     from sdm_jax import lift
-    from sdm_jax._scheduler import lift_parallel
+    from sdm_jax.lift import lift_parallel
     d = _dictionary(dictionary)
     x, gt = frames(n)
     times = []
@@ -226,7 +226,7 @@ def case_jax(n, repeats, batch_size, block, working_set=None, workers=1, anderso
                     "startup_s": max(2 * warm - t2, 0.0)}
     kkt_max, kkt_median = _kkt(x, res)
     rot_max, rot_median = _rotation_gradient(x, res)
-    from sdm_jax._scheduler import default_threads
+    from sdm_jax.engine import default_threads
     return {"frames": n, "dictionary": dictionary, "init": init, "working_set": working_set,
             "anderson": anderson, "workers": workers,
             "threads": (threads or default_threads()) if workers == 1 else 1,
@@ -242,7 +242,7 @@ def case_jax(n, repeats, batch_size, block, working_set=None, workers=1, anderso
 
 
 def case_stream(n, chunk, batch_size, block, dictionary="repro", init="auto"):
-    from sdm_jax._scheduler import lift_stream
+    from sdm_jax.lift import lift_stream
     d = _dictionary(dictionary)
     x, gt = frames(n)
     chunks = (x[i:i + chunk] for i in range(0, n, chunk))
@@ -322,7 +322,8 @@ def case_waste(n, batch_size, block, dictionary="repro", init="auto"):
     import jax
     import jax.numpy as jnp
 
-    from sdm_jax import _scheduler as sch
+    from sdm_jax import engine
+    from sdm_jax.lift import solve_frames
     from sdm_jax.solvers import alternating as alt
     d = _dictionary(dictionary)
     x, _ = frames(n)
@@ -334,16 +335,16 @@ def case_waste(n, batch_size, block, dictionary="repro", init="auto"):
     stats = {}
     w = np.ones((n, 17), np.float32)
     start = _start_state(Xn, d, init, atoms)
-    sch.schedule(Xn, w, atoms, a, b, cfg, np.float32, batch_size, block, False, stats=stats,
-                 init=start)
+    run = lambda: solve_frames(Xn, w, atoms, a, b, cfg, dtype=np.float32, batch_size=batch_size,
+                               block=block, start=start, stats=stats, threads=1)
+    run()
     t = time.perf_counter()
-    st = sch.schedule(Xn, w, atoms, a, b, cfg, np.float32, batch_size, block, False, stats=stats,
-                      init=start)
+    st = run()
     t_sched = time.perf_counter() - t
     B = min(batch_size, 1024)
     R0 = np.broadcast_to(np.eye(2, 3, dtype=np.float32), (n, 2, 3)) if start is None else start[0]
-    naive = jax.jit(jax.vmap(lambda X, R: alt.solve(X, None, atoms, a, b, cfg, alt.init_state(
-        atoms, jnp.float32, R0=R, anderson=cfg.anderson))))
+    naive = jax.jit(jax.vmap(lambda X, R: alt.solve(X, None, atoms, a, b, cfg, alt.init(
+        atoms, jnp.float32, cfg, R0=R))))
     jax.block_until_ready(naive(jnp.asarray(Xn[:B]), jnp.asarray(R0[:B])))
     t = time.perf_counter()
     for i in range(0, n, B):
@@ -352,7 +353,7 @@ def case_waste(n, batch_size, block, dictionary="repro", init="auto"):
     need = int(st.iterations.sum())
     return {"frames": n, "dictionary": dictionary, "init": init, "needed": need,
             "scheduler_executed": stats["slot_iterations"],
-            "naive_executed": sch.naive_slot_iterations(st.iterations, B), "naive_batch": B,
+            "naive_executed": engine.naive_slot_iterations(st.iterations, B), "naive_batch": B,
             "scheduler_s": t_sched, "naive_s": t_naive}
 
 
@@ -372,8 +373,8 @@ def case_flops(n, working_set=None, anderson=3, dictionary="repro", init="auto")
                      working_set=working_set, anderson=anderson)
     start = _start_state(Xn, d, init, atoms)
     R0 = np.broadcast_to(np.eye(2, 3, dtype=np.float32), (n, 2, 3)) if start is None else start[0]
-    st = jax.jit(jax.vmap(lambda X, R: alt.solve(X, None, atoms, ALPHA, BETA, cfg, alt.init_state(
-        atoms, jnp.float32, R0=R, anderson=cfg.anderson))))(jnp.asarray(Xn, jnp.float32),
+    st = jax.jit(jax.vmap(lambda X, R: alt.solve(X, None, atoms, ALPHA, BETA, cfg, alt.init(
+        atoms, jnp.float32, cfg, R0=R))))(jnp.asarray(Xn, jnp.float32),
                                                             jnp.asarray(R0))
     inner = st.fista
     outer, inner = np.asarray(st.iterations, float), np.asarray(inner, float)

@@ -12,8 +12,8 @@ except PackageNotFoundError:  # running from a source tree that was not installe
     __version__ = "0.0.0+local"
 
 from sdm_jax import data, io, metrics
-from sdm_jax._scheduler import lift_parallel, lift_stream
-from sdm_jax.dictionary import Dictionary
+from sdm_jax.adjoint import Implicit, Unrolled
+from sdm_jax.dictionary import DEFAULT_ALPHA, DEFAULT_BETA, DEFAULT_INIT, Dictionary
 from sdm_jax.implicit import DiffSolution, solve_differentiable
 from sdm_jax.learn import (
     align_to_reference,
@@ -22,7 +22,16 @@ from sdm_jax.learn import (
     prepare_training_poses,
     reconstruction_error,
 )
-from sdm_jax.lift import LiftResult, lift, mean_shape, mean_shape_cameras
+from sdm_jax.lift import (
+    LiftOptions,
+    LiftResult,
+    concat_results,
+    lift,
+    lift_parallel,
+    lift_stream,
+    mean_shape,
+    mean_shape_cameras,
+)
 from sdm_jax.metrics import mpjpe, n_mpjpe, pa_mpjpe
 from sdm_jax.nn import SDMLayer
 from sdm_jax.objective import compose, sdm_objective, sr_objective
@@ -33,18 +42,25 @@ from sdm_jax.solvers.pmp import PMPResult, pmp
 from sdm_jax.solvers.rotation import shape_camera
 
 __all__ = [
+    "DEFAULT_ALPHA",
+    "DEFAULT_BETA",
+    "DEFAULT_INIT",
     "SKELETONS",
     "ConvexResult",
     "Dictionary",
     "DiffSolution",
+    "Implicit",
+    "LiftOptions",
     "LiftResult",
     "PMPResult",
     "SDMLayer",
+    "Unrolled",
     "Skeleton",
     "__version__",
     "align_to_reference",
     "build_protocol",
     "compose",
+    "concat_results",
     "convert",
     "convex_init",
     "convex_relaxation",

@@ -66,3 +66,26 @@ def positive_int(value, name: str) -> int:
     if isinstance(value, bool) or int(value) != value or int(value) < 1:
         raise ValueError(f"{name} must be a positive integer, got {value!r}")
     return int(value)
+
+
+def check_cameras(R0, F: int | None, name: str = "R0", tol: float = 1e-4) -> np.ndarray:
+    """Weak-perspective start cameras: ``(F, 2, 3)`` float64 with orthonormal rows.
+
+    ``R0`` may be one ``(2, 3)`` camera (broadcast to ``F`` frames) or ``(F, 2, 3)``; with
+    ``F = None`` only a single ``(2, 3)`` camera is accepted (and returned as ``(2, 3)``).
+    """
+    R0 = as_array(R0, name, ndim=(2, 3) if F is not None else 2)
+    if F is None:
+        if R0.shape != (2, 3):
+            raise ValueError(f"{name} must have shape (2, 3), got {R0.shape}")
+    else:
+        if R0.ndim == 2:
+            R0 = np.broadcast_to(R0, (F, 2, 3))
+        if R0.shape != (F, 2, 3):
+            raise ValueError(f"{name} cameras must have shape (F, 2, 3) = {(F, 2, 3)}, got "
+                             f"{R0.shape}")
+    err = np.abs(np.einsum("...ij,...kj->...ik", R0, R0) - np.eye(2)).max()
+    if err > tol:
+        raise ValueError(f"{name} cameras must have orthonormal rows (a weak-perspective camera; "
+                         f"max deviation {err:.2g})")
+    return np.ascontiguousarray(R0, np.float64)

@@ -1,26 +1,38 @@
 """The front door: ``lift`` 2D joints to 3D with a :class:`~sdm_jax.Dictionary`.
 
-Validation (NumPy, before any tracing), normalisation, batching and the batch scheduler live
-here; the mathematics lives in :mod:`sdm_jax.solvers`.
+Validate (NumPy, before any tracing, with messages a user can act on) -> plan (normalise, pick
+the start, build the batched programs) -> execute (:mod:`sdm_jax.engine` over the per-frame
+kernels of :mod:`sdm_jax.solvers`) -> assemble a :class:`LiftResult`. Also here:
+:func:`lift_stream` (inputs larger than memory) and :func:`lift_parallel` (worker processes).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import multiprocessing as mp
+import os
+import tempfile
+from collections.abc import Iterable, Iterator
+from functools import partial
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sdm_jax._checks import as_array, nonneg_scalar, positive_int
-from sdm_jax._scheduler import default_threads, schedule
+from sdm_jax import engine
+from sdm_jax._checks import as_array, check_cameras, nonneg_scalar, positive_int
 from sdm_jax.camera import complete_rotation, residual_operator
 from sdm_jax.dictionary import DEFAULT_INIT, Dictionary, resolve_hyperparameters
+from sdm_jax.skeletons import get_skeleton
 from sdm_jax.solvers import alternating as alt
+from sdm_jax.solvers.convex import convex_init, convex_relaxation
+from sdm_jax.solvers.pmp import pmp
 from sdm_jax.solvers.rotation import shape_camera
 
 METHODS = ("sdm", "sr", "convex", "pmp")
 INITS = ("auto", "mean", "identity", "multistart", "convex")
+ROTATIONS = ("exact", "svd", "ls")
 
 
 class LiftResult(NamedTuple):
@@ -34,6 +46,8 @@ class LiftResult(NamedTuple):
     coef_sparse: ``(F, K)`` sparse codes (normalised units). coef_dense: ``(F, Kv)``.
     objective: ``(F,)`` final objective (normalised problem). iterations: ``(F,)`` int.
     converged: ``(F,)`` bool. scale: ``(F,)`` 2D normalisation scale. centre: ``(F, 2)``.
+    result: ``(F,)`` int8 why each solve stopped
+      (:class:`sdm_jax.solvers.alternating.RESULTS`: 0 converged, 1 iteration cap, 2 non-finite).
     """
 
     pose3d: np.ndarray
@@ -46,6 +60,74 @@ class LiftResult(NamedTuple):
     converged: np.ndarray
     scale: np.ndarray
     centre: np.ndarray
+    result: np.ndarray
+
+
+@dataclasses.dataclass(frozen=True)
+class LiftOptions:
+    """Solver and batching settings of :func:`lift` (every keyword of ``lift`` but the model).
+
+    max_iter, tol: outer iterations and relative objective tolerance (paper: 1e-6); traced, so
+      changing them compiles nothing new. inner_max_iter, inner_tol: FISTA budget per outer step.
+    rotation: ``"exact"``, ``"svd"`` or ``"ls"`` (see :mod:`sdm_jax.solvers.rotation`).
+    working_set: atoms in the lasso's working set (``None``: ``2P + 8``; 0: FISTA on all atoms).
+    anderson: memory of the safeguarded Anderson acceleration of the outer (camera) iteration;
+      0 is the paper's plain alternation.
+    normalize: centre and scale each frame (undone on output); ``False`` solves the objective on
+      ``x2d`` exactly as given.
+    dtype: float32 (default) or float64 (needs ``jax_enable_x64``).
+    batch_size: slots solved at once per engine thread (default: 256 on CPU, where smaller
+      batches refill sooner, 4096 on accelerators); block: outer iterations between refills.
+    n_starts: cameras tried by ``init="multistart"``; n_bases: atoms chosen by ``"pmp"``.
+    threads: engine threads (default: one per usable core on CPU, 1 on accelerators).
+    """
+
+    max_iter: int = 1000
+    tol: float = 1e-6
+    inner_max_iter: int = 50
+    inner_tol: float = 1e-6
+    rotation: str = "exact"
+    working_set: int | None = None
+    anderson: int = 3
+    normalize: bool = True
+    dtype: object = None
+    batch_size: int | None = None
+    block: int = 10
+    n_starts: int = 8
+    n_bases: int = 10
+    threads: int | None = None
+
+    def checked(self) -> LiftOptions:
+        """A copy with every field validated and the ``None`` defaults resolved."""
+        positive_int(self.max_iter, "max_iter")
+        positive_int(self.inner_max_iter, "inner_max_iter")
+        for v, name in ((self.tol, "tol"), (self.inner_tol, "inner_tol")):
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {v}")
+        if self.rotation not in ROTATIONS:
+            raise ValueError(f"unknown rotation {self.rotation!r}; use one of {ROTATIONS}")
+        batch = self.batch_size
+        if batch is None:
+            batch = 256 if jax.default_backend() == "cpu" else 4096
+        return dataclasses.replace(
+            self, batch_size=positive_int(batch, "batch_size"),
+            block=positive_int(self.block, "block"),
+            n_starts=positive_int(self.n_starts, "n_starts"),
+            n_bases=positive_int(self.n_bases, "n_bases"),
+            threads=(engine.default_threads() if self.threads is None
+                     else positive_int(self.threads, "threads")),
+            working_set=(None if self.working_set is None
+                         else _nonneg_int(self.working_set, "working_set")),
+            anderson=_nonneg_int(self.anderson, "anderson"), dtype=_resolve_dtype(self.dtype))
+
+    def config(self) -> alt.Config:
+        return alt.Config(max_iter=int(self.max_iter), tol=float(self.tol),
+                          inner_max_iter=int(self.inner_max_iter),
+                          inner_tol=float(self.inner_tol), rotation=self.rotation,
+                          working_set=self.working_set, anderson=self.anderson)
+
+
+_OPTION_NAMES = frozenset(f.name for f in dataclasses.fields(LiftOptions))
 
 
 def _refuse_tracers(*args):
@@ -75,6 +157,14 @@ def _resolve_dtype(dtype):
     if dtype not in (jnp.float32, jnp.float64):
         raise ValueError(f"dtype must be float32 or float64, got {dtype}")
     return dtype
+
+
+def _weighted_moments(X, w):
+    """Per-frame weighted centre ``(F, 2)`` and per-axis variance ``(F, 2)`` (NumPy float64)."""
+    wn = w / w.sum(axis=1, keepdims=True)
+    c = np.einsum("fdp,fp->fd", X, wn)
+    var = np.einsum("fdp,fp->fd", (X - c[..., None]) ** 2, wn)
+    return c, var
 
 
 def validate_inputs(x2d, dictionary, weights):
@@ -113,9 +203,8 @@ def validate_inputs(x2d, dictionary, weights):
             raise ValueError(f"{few.size} frame(s) have fewer than 3 joints with positive weight "
                              f"(first: frame {few[0]}); such frames cannot be lifted")
     # coincident joints leave the scale undefined
-    wn = w / w.sum(axis=1, keepdims=True)
-    c = np.einsum("fdp,fp->fd", X, wn)
-    spread = np.einsum("fdp,fp->f", (X - c[..., None]) ** 2, wn)
+    _, var = _weighted_moments(X, w)
+    spread = var.sum(axis=1)
     flat = np.flatnonzero(spread <= 1e-12 * np.maximum(np.abs(X).max(axis=(1, 2)) ** 2, 1e-300))
     if flat.size:
         raise ValueError(f"{flat.size} frame(s) have all (weighted) joints coincident (first: frame "
@@ -125,12 +214,9 @@ def validate_inputs(x2d, dictionary, weights):
 
 def _normalise(X, w):
     """Per-frame weighted centring and scale (mean of the two axis stds), in NumPy float64."""
-    wn = w / w.sum(axis=1, keepdims=True)
-    c = np.einsum("fdp,fp->fd", X, wn)
-    Xc = X - c[..., None]
-    var = np.einsum("fdp,fp->fd", Xc**2, wn)
+    c, var = _weighted_moments(X, w)
     s = np.sqrt(var).mean(axis=1)
-    return Xc / s[:, None, None], c, s
+    return (X - c[..., None]) / s[:, None, None], c, s
 
 
 def yaw_starts(n, vertical_axis=1):
@@ -144,18 +230,6 @@ def yaw_starts(n, vertical_axis=1):
         Q[a, a], Q[a, b], Q[b, a], Q[b, b] = np.cos(t), np.sin(t), -np.sin(t), np.cos(t)
         out[j] = Q[:2]
     return out
-
-
-def _check_cameras(R0, F):
-    R0 = as_array(R0, "init", ndim=(2, 3))
-    if R0.ndim == 2:
-        R0 = np.broadcast_to(R0, (F, 2, 3))
-    if R0.shape != (F, 2, 3):
-        raise ValueError(f"init cameras must have shape (F, 2, 3) = {(F, 2, 3)}, got {R0.shape}")
-    err = np.abs(np.einsum("fij,fkj->fik", R0, R0) - np.eye(2)).max()
-    if err > 1e-4:
-        raise ValueError(f"init cameras must have orthonormal rows (max deviation {err:.2g})")
-    return np.ascontiguousarray(R0)
 
 
 def mean_shape(dictionary: Dictionary) -> np.ndarray | None:
@@ -179,14 +253,11 @@ def mean_shape(dictionary: Dictionary) -> np.ndarray | None:
     return mean - mean.mean(axis=1, keepdims=True)
 
 
-@jax.jit
-def _shape_cameras_unit(X, Y, starts):
-    return jax.vmap(lambda x: shape_camera(x, Y, None, starts))(X)
-
-
-@jax.jit
-def _shape_cameras_weighted(X, w, Y, starts):
-    return jax.vmap(lambda x, wi: shape_camera(x, Y, residual_operator(wi), starts))(X, w)
+# -- batched programs (module level, so every call with the same shapes reuses them) -----------
+@partial(jax.jit, static_argnames=("unit",))
+def _shape_cameras(X, w, Y, starts, unit):
+    S = (lambda wi: None) if unit else residual_operator
+    return jax.vmap(lambda x, wi: shape_camera(x, Y, S(wi), starts))(X, w)
 
 
 def mean_shape_cameras(Xn, w, Ybar, starts=None, dtype=None):
@@ -194,112 +265,192 @@ def mean_shape_cameras(Xn, w, Ybar, starts=None, dtype=None):
 
     Per frame, :func:`~sdm_jax.solvers.rotation.shape_camera` (rotation and scale) from each of
     ``starts`` ``(n, 2, 3)`` (default: the identity alone, as ``lift`` uses: the rotation step
-    adds the Procrustes and least-squares cameras of the data itself, and 8 yaw starts were no
-    better on Human3.6M and HumanEva, 0.4 mm on CMU, at 8x the cost; README,
-    "Initialisation"), computed in ``dtype`` (default float32, or float64 under x64). Runs in chunks of 1024 frames (fewer frames: padded to 64 or 256)
-    so that repeated calls do not compile again; the rows are re-orthonormalised in float64.
+    adds the Procrustes and least-squares cameras of the data itself; docs/performance.md),
+    computed in ``dtype`` (default float32, or float64 under x64) in fixed-size chunks; the rows
+    are re-orthonormalised in float64.
 
     Args:
       Xn: ``(F, 2, P)`` 2D joints; w: ``(F, P)`` weights; Ybar: ``(3, P)`` shape.
     """
-    F = Xn.shape[0]
-    unit = bool(np.all(w == 1.0))
     dtype = jnp.result_type(float) if dtype is None else dtype
-    starts = yaw_starts(1) if starts is None else starts
-    starts, Y = jnp.asarray(starts, dtype), jnp.asarray(Ybar, dtype)
-    out = np.empty((F, 2, 3))
-    B = min(_bucket_size(F), 1024)
-
-    def chunk(a, i, n):  # padded with its first frame: same program, no recompilation
-        a = a[i:i + n]
-        return jnp.asarray(np.concatenate([a, np.repeat(a[:1], B - n, axis=0)]) if n < B else a,
-                           dtype)
-
-    for i in range(0, F, B):
-        n = min(B, F - i)
-        X = chunk(Xn, i, n)
-        R = (_shape_cameras_unit(X, Y, starts) if unit else
-             _shape_cameras_weighted(X, chunk(w, i, n), Y, starts))
-        out[i:i + n] = np.asarray(R, np.float64)[:n]
-    U, _, Vt = np.linalg.svd(out, full_matrices=False)
+    starts = jnp.asarray(yaw_starts(1) if starts is None else starts, dtype)
+    Y, unit = jnp.asarray(Ybar, dtype), bool(np.all(w == 1.0))
+    fn = lambda X, wi: _shape_cameras(X, wi, Y, starts, unit)
+    R = engine.map_chunks(fn, (np.asarray(Xn, dtype), np.asarray(w, dtype)), 1024)
+    U, _, Vt = np.linalg.svd(np.asarray(R, np.float64), full_matrices=False)
     return U @ Vt
 
 
-def _map_frames(fn, arrays, batch_size):
-    """``jit(vmap(fn))`` over frames in fixed-size chunks (the last padded) -> NumPy pytree.
+@partial(jax.jit, static_argnames=("max_iter",))
+def _convex_frames(X, w, Bu, lam, max_iter):
+    return jax.vmap(lambda x, wi: convex_relaxation(x, Bu, lam, weights=wi,
+                                                    max_iter=max_iter))(X, w)
 
-    One thread, unlike the SDM scheduler: these baselines batch LAPACK calls (Cholesky,
-    inverse), and on XLA CPU (jax 0.10.2) two threads running a program with a batched Cholesky
-    at the same time can hang for good (benchmarks/lapack_threads_hang.py reproduces it;
-    benchmarks/results/throughput.md, "Multi-core").
+
+@jax.jit
+def _convex_init_frames(X, w, Bu, lam):
+    return jax.vmap(lambda x, wi: convex_init(x, Bu, lam, weights=wi))(X, w)
+
+
+@partial(jax.jit, static_argnames=("parents", "n_bases"))
+def _pmp_frames(X, w, Bu, mean, parents, n_bases):
+    return jax.vmap(lambda x, wi: pmp(x, Bu, parents, mean=mean, n_bases=n_bases,
+                                      weights=wi))(X, w)
+
+
+@partial(jax.jit, static_argnames=("n_steps", "unit"))
+def _sdm_block(state, X, w, atoms, alpha, beta, config, n_steps, unit):
+    # unit weights: S is the centring operator, applied as a mean subtraction (S = None)
+    S = None if unit else jax.vmap(residual_operator)(w)
+    state = jax.vmap(alt.run_block, in_axes=(0, 0, None if unit else 0) + (None,) * 5)(
+        state, X, S, atoms, alpha, beta, config, n_steps)
+    return state, jax.vmap(lambda s: alt.terminate(s, config)[0])(state)
+
+
+def needs_lapack(atoms: alt.Atoms, beta, config: alt.Config) -> bool:
+    """Whether a solver step calls batched LAPACK (the metric's ``eigh`` at ``beta`` ~ 0, or the
+    ``"svd"`` / ``"ls"`` rotation steps): such programs must not run on two engine threads at
+    once (XLA CPU can deadlock; ``benchmarks/lapack_threads_hang.py``)."""
+    return config.rotation != "exact" or (
+        atoms.Bv.shape[0] > 0 and not bool(alt.gauss_jordan_metric(beta, atoms.Gv)))
+
+
+def solve_frames(Xn, w, atoms: alt.Atoms, alpha, beta, config: alt.Config, *, dtype,
+                 batch_size: int, block: int, threads: int = 1, start=None,
+                 progress: bool = False, bar=None, stats: dict | None = None) -> alt.State:
+    """Algorithm 1 on every frame through the engine (slot refilling, threads).
+
+    Args:
+      Xn: ``(F, 2, P)`` normalised 2D joints; w: ``(F, P)`` weights (all ones selects the
+        unit-weight kernel, which never forms ``S``); atoms: :class:`~alt.Atoms`; alpha, beta:
+        ``()``; config: :class:`~alt.Config`; batch_size, block, threads: engine settings
+        (one thread whenever :func:`needs_lapack`).
+      start: optional per-frame start ``(R0 (F,2,3), cu0 (F,K), cv0 (F,Kv))`` (NumPy); the
+        identity start of :func:`alt.init` otherwise.
+      stats: if a dict, receives ``slot_iterations`` (outer iterations executed, padding and
+        frozen slots included), ``frame_iterations``, ``blocks`` and ``threads``.
+    Returns:
+      :class:`~alt.State` with a leading frame axis ``F`` (NumPy arrays).
     """
-    F = arrays[0].shape[0]
-    B = min(_bucket_size(F), batch_size)
-    f = jax.jit(jax.vmap(fn))  # baselines are compiled per call: their closures hold the atoms
-    outs = []
-    for i in range(0, F, B):
-        chunk = [a[i:i + B] for a in arrays]
-        n = chunk[0].shape[0]
-        if n < B:  # pad by repeating the first frame: same program, no recompilation
-            chunk = [np.concatenate([c, np.repeat(c[:1], B - n, axis=0)]) for c in chunk]
-        out = jax.device_get(f(*map(jnp.asarray, chunk)))
-        outs.append(jax.tree.map(lambda a, n=n: np.asarray(a)[:n], out))
-    return jax.tree.map(lambda *a: np.concatenate(a), *outs)
+    unit = bool(np.all(w == 1))
+    alpha, beta = jnp.asarray(alpha, dtype), jnp.asarray(beta, dtype)
+    if needs_lapack(atoms, beta, config):
+        threads = 1
+    row = jax.tree.map(np.asarray, alt.init(atoms, dtype, config))
+
+    def starts(idx):
+        st = alt.State(*[np.repeat(a[None], idx.size, 0) for a in row])
+        if start is not None:
+            st = st._replace(R=start[0][idx].astype(dtype), cu=start[1][idx].astype(dtype),
+                             cv=start[2][idx].astype(dtype))
+        return st
+
+    def run(state, X, w):
+        return _sdm_block(state, X, w, atoms, alpha, beta, config, block, unit)
+
+    own = {}
+    out = engine.run(run, starts, (np.asarray(Xn, dtype), np.asarray(w, dtype)),
+                     batch_size=batch_size, threads=threads, progress=progress, bar=bar,
+                     stats=own, desc="lift")
+    if stats is not None:
+        stats.update(slot_iterations=own["slot_blocks"] * block,
+                     frame_iterations=int(out.iterations.sum()), blocks=own["blocks"],
+                     threads=own["threads"])
+    return out
 
 
-def _bucket_size(F):
-    b = 64
-    while b < F:
-        b *= 4
-    return b
+# -- plan and execute -------------------------------------------------------------------------
+def _result(pose_norm, Q, R, cu, cv, obj, its, conv, code, scale, centre, dtype) -> LiftResult:
+    pose3d = (pose_norm * scale[:, None, None]).astype(dtype)
+    return LiftResult(
+        pose3d=pose3d, pose3d_camera=np.einsum("fij,fjp->fip", Q, pose3d).astype(dtype),
+        rotation=np.asarray(R, dtype), coef_sparse=np.asarray(cu, dtype),
+        coef_dense=np.asarray(cv, dtype), objective=np.asarray(obj, dtype),
+        iterations=np.asarray(its), converged=np.asarray(conv, bool),
+        scale=scale.astype(dtype), centre=centre.astype(dtype),
+        result=np.asarray(code, np.int8))
 
 
-def _lift_baseline(method, Xn, w, d, alpha, scale, centre, dtype, batch_size, max_iter, n_bases):
-    """The paper's baselines on ``Bu``: convex relaxation (Zhou et al.) and PMP (Ramakrishna)."""
-    from sdm_jax.skeletons import get_skeleton
+def _lift_baseline(method, Xn, w, d, alpha, scale, centre, opts: LiftOptions) -> LiftResult:
+    """The paper's baselines on ``Bu``: convex relaxation (Zhou et al.) and PMP (Ramakrishna).
 
-    Xn, w = Xn.astype(dtype), w.astype(dtype)
-    F = Xn.shape[0]
+    One engine thread: both batch LAPACK calls (see :func:`needs_lapack`)."""
+    dtype, F = opts.dtype, Xn.shape[0]
+    arrays = (Xn.astype(dtype), w.astype(dtype))
     if method == "convex":
-        from sdm_jax.solvers.convex import convex_relaxation
-
-        r = _map_frames(lambda x, wi: convex_relaxation(x, d.Bu, alpha, weights=wi,
-                                                        max_iter=max_iter),
-                        (Xn, w), batch_size)
+        fn = lambda X, wi: _convex_frames(X, wi, d.Bu, jnp.asarray(alpha, dtype), opts.max_iter)
+        r = engine.map_chunks(fn, arrays, opts.batch_size)
         Y, Q, R, coef = r.Y, r.rotation, r.R, r.coef_signed
         obj, its, conv = r.objective, r.iterations, r.converged
         cam_scale = np.ones(F, dtype)
     else:
-        from sdm_jax.solvers.pmp import pmp
-
-        parents = get_skeleton(d.skeleton).parents if d.skeleton != "unknown" else None
-        if parents is None:
+        if d.skeleton == "unknown":
             raise ValueError("method='pmp' needs the dictionary's skeleton (limb lengths)")
-        mean = d.metadata.get("normalisation", {}).get("mean_shape")
-        mean = None if mean is None else jnp.asarray(mean, dtype)
-        r = _map_frames(lambda x, wi: pmp(x, d.Bu, parents, mean=mean, n_bases=n_bases,
-                                          weights=wi), (Xn, w), batch_size)
+        parents = tuple(int(p) for p in get_skeleton(d.skeleton).parents)
+        m = mean_shape(d)
+        mean = None if m is None else jnp.asarray(m, dtype)
+        fn = lambda X, wi: _pmp_frames(X, wi, d.Bu, mean, parents, opts.n_bases)
+        r = engine.map_chunks(fn, arrays, opts.batch_size)
         Y, Q, R, coef = r.Y, r.rotation, r.R, r.coef
         obj, its = r.reprojection_error, np.asarray(r.n_selected)
         conv = np.ones(F, bool)
         cam_scale = np.asarray(r.scale, dtype)
-    s = scale.astype(dtype)[:, None, None]
-    pose3d = (np.asarray(Y) * s * cam_scale[:, None, None]).astype(dtype)
-    return LiftResult(
-        pose3d=pose3d, pose3d_camera=np.einsum("fij,fjp->fip", np.asarray(Q), pose3d).astype(dtype),
-        rotation=np.asarray(R, dtype), coef_sparse=np.asarray(coef, dtype),
-        coef_dense=np.zeros((F, 0), dtype), objective=np.asarray(obj, dtype),
-        iterations=np.asarray(its), converged=np.asarray(conv, bool), scale=scale.astype(dtype),
-        centre=centre.astype(dtype))
+    code = np.where(conv, alt.RESULTS.successful, alt.RESULTS.max_steps_reached)
+    return _result(np.asarray(Y) * cam_scale[:, None, None], np.asarray(Q), R, coef,
+                   np.zeros((F, 0), dtype), obj, its, conv, code, scale, centre, dtype)
+
+
+def _start(init, Xn, w, d, atoms, alpha, Ybar, opts: LiftOptions):
+    """``(Xj, wj, start, n)``: the frames to solve (each repeated ``n`` times for multistart)
+    and their start ``(R0, cu0, cv0)`` (``None``: the identity camera, codes 0)."""
+    dtype, F = opts.dtype, Xn.shape[0]
+    K, Kv = atoms.Bu.shape[0], atoms.Bv.shape[0]
+    zeros = lambda n: (np.zeros((n, K), dtype), np.zeros((n, Kv), dtype))
+    if isinstance(init, np.ndarray):
+        return Xn, w, (init, *zeros(F)), 1
+    if init == "identity":
+        return Xn, w, None, 1
+    if init == "mean":
+        return Xn, w, (mean_shape_cameras(Xn, w, Ybar, dtype=dtype), *zeros(F)), 1
+    if init == "convex":
+        fn = lambda X, wi: _convex_init_frames(X, wi, d.Bu, jnp.asarray(alpha, dtype))
+        R0, cu0 = engine.map_chunks(fn, (Xn.astype(dtype), w.astype(dtype)), opts.batch_size)
+        return Xn, w, (np.asarray(R0), np.asarray(cu0, dtype), zeros(F)[1]), 1
+    n = opts.n_starts  # multistart: frame-major copies, one per yawed camera
+    starts = yaw_starts(n, d.metadata.get("vertical_axis", 1))
+    R0 = np.repeat(starts[None], F, axis=0).reshape(-1, 2, 3)
+    return (np.repeat(Xn, n, axis=0), np.repeat(w, n, axis=0), (R0, *zeros(F * n)), n)
+
+
+def _plan_init(init, method, dictionary, F):
+    """Validated ``(init, Ybar)``: a start name (``"auto"`` resolved) or an ``(F, 2, 3)`` array
+    of cameras, and the mean shape when the start needs it."""
+    if not isinstance(init, str):
+        if method in ("convex", "pmp"):
+            raise ValueError(f"method={method!r} has no init option (it is an initialiser itself)")
+        return check_cameras(init, F, "init"), None
+    if init not in INITS:
+        raise ValueError(f"unknown init {init!r}; choose one of {INITS} or pass an (F, 2, 3) "
+                         "array of starting cameras")
+    if method in ("convex", "pmp"):
+        if init not in ("auto", "identity"):
+            raise ValueError(f"method={method!r} has no init option (it is an initialiser itself)")
+        return init, None
+    Ybar = mean_shape(dictionary) if init in ("auto", "mean") else None
+    if init == "mean" and Ybar is None:
+        raise ValueError("init='mean' needs the dictionary's mean training shape "
+                         "(metadata['normalisation']['mean_shape'], recorded by "
+                         "prepare_training_poses); this dictionary has none: use init='identity', "
+                         "'multistart' or 'convex'")
+    if init == "auto":
+        init = "identity" if Ybar is None else "mean"
+    return init, Ybar
 
 
 def lift(x2d, dictionary: Dictionary, *, alpha: float | None = None, beta: float | None = None,
-         method: str = "sdm", init: str = DEFAULT_INIT, weights=None, max_iter: int = 1000,
-         tol: float = 1e-6, inner_max_iter: int = 50, inner_tol: float = 1e-6,
-         rotation: str = "exact", normalize: bool = True, dtype=None, batch_size: int | None = None,
-         block: int = 10, n_starts: int = 8, n_bases: int = 10, working_set: int | None = None,
-         anderson: int = 3, threads: int | None = None, progress: bool = False) -> LiftResult:
-    """Lift 2D joints to 3D with the SDM (or the SR baseline).
+         method: str = "sdm", init=DEFAULT_INIT, weights=None, options: LiftOptions | None = None,
+         progress: bool = False, **option_overrides) -> LiftResult:
+    """Lift 2D joints to 3D with the SDM (or a baseline).
 
     Args:
       x2d: ``(F, 2, P)`` or ``(2, P)`` 2D joints (pixels or any unit), columns in the
@@ -313,131 +464,156 @@ def lift(x2d, dictionary: Dictionary, *, alpha: float | None = None, beta: float
       method: ``"sdm"`` (needs ``dictionary.Bv``), ``"sr"`` (uses ``Bu`` only), ``"convex"``
         (Zhou et al.'s convex relaxation on ``Bu`` with ``lam = alpha``) or ``"pmp"``
         (Ramakrishna et al.'s projected matching pursuit on ``Bu``).
-      init: ``"mean"`` (the camera and scale that best fit the dictionary's mean training
-        shape to each frame, :func:`mean_shape_cameras`: a weak-perspective PnP of about 30 us
-        a frame, then one solve; on Human3.6M S9 within 0.2 mm of ``"multistart"`` at a
-        quarter of its cost, 61 mm better than ``"identity"``: README, "Initialisation");
-        ``"auto"`` (the default: ``"mean"`` when the dictionary records its mean shape, see
-        :func:`mean_shape`, otherwise ``"identity"``); ``"identity"`` (``R = [I|0]``, codes
-        0: the paper's "Ours"); ``"multistart"``
-        (``n_starts`` cameras yawed about the body's vertical axis, all solved in one batch,
-        the lowest objective kept per frame); or an ``(F, 2, 3)`` / ``(2, 3)`` array of
-        starting cameras (orthonormal rows); ``"convex"`` (the convex relaxation's camera and
-        codes, with ``lam = alpha``: the paper's "Ours+refined").
+      init: ``"auto"`` (the default: ``"mean"`` when the dictionary records its mean shape, see
+        :func:`mean_shape`, otherwise ``"identity"``); ``"mean"`` (each frame's camera and
+        scale fitted to the dictionary's mean training shape, :func:`mean_shape_cameras`, then
+        one solve); ``"identity"`` (``R = [I|0]``, codes 0: the paper's "Ours");
+        ``"multistart"`` (``n_starts`` cameras yawed about the body's vertical axis, solved in
+        one batch, the lowest objective kept per frame); ``"convex"`` (the convex relaxation's
+        camera and codes: the paper's "Ours+refined"); or an ``(F, 2, 3)`` / ``(2, 3)`` array
+        of starting cameras (orthonormal rows).
       weights: ``(F, P)`` or ``(P,)`` per-joint confidences >= 0 (0 = missing).
-      max_iter, tol: outer iterations and relative objective tolerance (paper: 1e-6).
-      inner_max_iter, inner_tol: FISTA budget per outer iteration.
-      working_set: atoms in the lasso's working set (default ``2P + 8``: FISTA on their small
-        Gram, 3x faster at K = 258 with the same accuracy); 0 runs FISTA on all atoms.
-      anderson: memory of the safeguarded Anderson acceleration of the outer (camera)
-        iteration (default 3: about 1.5x fewer outer iterations on Human3.6M, objectives as low
-        or lower); 0 is the paper's plain alternation.
-      rotation: ``"exact"``, ``"svd"`` or ``"ls"`` (see :mod:`sdm_jax.solvers.rotation`).
-      normalize: centre and scale each frame (undone on output). With ``False`` the objective
-        is solved on ``x2d`` exactly as given.
-      dtype: float32 (default) or float64 (needs ``jax_enable_x64``).
-      batch_size: frames solved at once (default: 256 on CPU, where smaller batches let the
-        scheduler refill slots sooner (1,000 Human3.6M frames: 195 frames/s at 256 vs 147 at
-        1024), and 4096 on accelerators); block: outer iterations between scheduler checks.
-      n_starts: cameras tried by ``init="multistart"``; n_bases: atoms chosen by ``"pmp"``.
-      threads: scheduler threads, each with its own batch of ``batch_size`` slots (default: one
-        per usable core on CPU, 1 on accelerators). On 2 cores, 10,000 Human3.6M frames: 276
-        frames/s on 1 thread, 563 on 2 (README, Throughput).
+      options: :class:`LiftOptions` (solver and batching settings); ``option_overrides``: any
+        of its fields as keywords (``max_iter=300``, ``dtype=jnp.float64``, ...), applied on top.
       progress: show a progress bar.
     Returns:
       :class:`LiftResult` (NumPy arrays; a leading axis of 1 is kept for a single frame input).
+    Raises:
+      ValueError: bad shapes, NaN/inf, unknown options (before anything is traced);
+      TypeError: called under ``jax.grad`` / ``jit`` / ``vmap`` (use
+        :func:`~sdm_jax.adjoint.solve_differentiable` or :class:`~sdm_jax.nn.SDMLayer`).
     """
     _refuse_tracers(x2d, dictionary, alpha, beta, weights)
-    X, w, _single = validate_inputs(x2d, dictionary, weights)
+    unknown = sorted(set(option_overrides) - _OPTION_NAMES)
+    if unknown:
+        raise TypeError(f"lift() got unknown option(s) {unknown}; the options are "
+                        f"{sorted(_OPTION_NAMES)}")
+    opts = dataclasses.replace(options or LiftOptions(), **option_overrides).checked()
+    X, w, _ = validate_inputs(x2d, dictionary, weights)
     alpha, beta = resolve_hyperparameters(dictionary, alpha, beta)
-    alpha = nonneg_scalar(alpha, "alpha")
-    beta = nonneg_scalar(beta, "beta")
-    positive_int(max_iter, "max_iter")
-    if batch_size is None:
-        batch_size = 256 if jax.default_backend() == "cpu" else 4096
-    positive_int(batch_size, "batch_size")
-    positive_int(block, "block")
-    threads = default_threads() if threads is None else positive_int(threads, "threads")
+    alpha, beta = nonneg_scalar(alpha, "alpha"), nonneg_scalar(beta, "beta")
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose one of {METHODS}")
-    R0 = None
-    if isinstance(init, str):
-        if init not in INITS:
-            raise ValueError(f"unknown init {init!r}; choose one of {INITS} or pass an "
-                             "(F, 2, 3) array of starting cameras")
-    else:
-        R0 = _check_cameras(init, X.shape[0])
-        init = "given"
-    positive_int(n_starts, "n_starts")
-    if method in ("convex", "pmp") and (not isinstance(init, str) or
-                                        init not in ("auto", "identity")):
-        raise ValueError(f"method={method!r} has no init option (it is an initialiser itself)")
-    Ybar = (mean_shape(dictionary) if init in ("auto", "mean") and method in ("sdm", "sr")
-            else None)
-    if init == "mean" and Ybar is None:
-        raise ValueError("init='mean' needs the dictionary's mean training shape "
-                         "(metadata['normalisation']['mean_shape'], recorded by "
-                         "prepare_training_poses); this dictionary has none: use init='identity', "
-                         "'multistart' or 'convex'")
-    if init == "auto":
-        init = "identity" if Ybar is None else "mean"
     if method == "sdm" and dictionary.Bv is None:
         raise ValueError("method='sdm' needs a dictionary with a deformation part Bv; this one is "
                          "an SR dictionary (use method='sr')")
-    if tol < 0 or not np.isfinite(tol):
-        raise ValueError(f"tol must be a finite number >= 0, got {tol}")
-    dtype = _resolve_dtype(dtype)
-    if normalize:
+    init, Ybar = _plan_init(init, method, dictionary, X.shape[0])
+    F, dtype = X.shape[0], opts.dtype
+    if opts.normalize:
         Xn, centre, scale = _normalise(X, w)
     else:
-        Xn, centre, scale = X, np.zeros((X.shape[0], 2)), np.ones(X.shape[0])
-    F = X.shape[0]
+        Xn, centre, scale = X, np.zeros((F, 2)), np.ones(F)
     d = dictionary.astype(dtype)
-    atoms = alt.Atoms.build(d.Bu, d.Bv if method == "sdm" else None)
-    config = alt.Config(max_iter=int(max_iter), tol=float(tol), inner_max_iter=int(inner_max_iter),
-                        inner_tol=float(inner_tol), rotation=rotation,
-                        working_set=None if working_set is None else _nonneg_int(working_set,
-                                                                                 "working_set"),
-                        anderson=_nonneg_int(anderson, "anderson"))
-    if rotation not in ("exact", "svd", "ls"):
-        raise ValueError(f"unknown rotation {rotation!r}; use 'exact', 'svd' or 'ls'")
     if method in ("convex", "pmp"):
-        return _lift_baseline(method, Xn, w, d, alpha, scale, centre, dtype, int(batch_size),
-                              int(max_iter), n_bases)
-    if init == "convex":
-        from sdm_jax.solvers.convex import convex_init
-
-        R0, cu0 = _map_frames(lambda x, wi: convex_init(x, d.Bu, alpha, weights=wi),
-                              (Xn.astype(dtype), w.astype(dtype)), int(batch_size))
-        cu0 = np.asarray(cu0, dtype)
-    if init == "mean":
-        R0 = mean_shape_cameras(Xn, w, Ybar, dtype=dtype)
-    if init == "multistart":
-        starts = yaw_starts(n_starts, dictionary.metadata.get("vertical_axis", 1))  # (n, 2, 3)
-        R0 = np.repeat(starts[None], F, axis=0).reshape(-1, 2, 3)                  # frame-major
-        Xj, wj = np.repeat(Xn, n_starts, axis=0), np.repeat(w, n_starts, axis=0)
-    else:
-        Xj, wj = Xn, w
-    start = None
-    if R0 is not None:
-        start = (np.asarray(R0, dtype), cu0 if init == "convex" else
-                 np.zeros((Xj.shape[0], atoms.Bu.shape[0]), dtype),
-                 np.zeros((Xj.shape[0], atoms.Bv.shape[0]), dtype))
-    st = schedule(Xj.astype(dtype), wj.astype(dtype), atoms, jnp.asarray(alpha, dtype),
-                  jnp.asarray(beta, dtype), config, dtype, int(batch_size), int(block), progress,
-                  init=start, threads=threads)
-    if init == "multistart":
-        best = st.objective.reshape(F, n_starts).argmin(axis=1) + n_starts * np.arange(F)
+        return _lift_baseline(method, Xn, w, d, alpha, scale, centre, opts)
+    atoms = alt.Atoms.build(d.Bu, d.Bv if method == "sdm" else None)
+    Xj, wj, start, n = _start(init, Xn, w, d, atoms, alpha, Ybar, opts)
+    config = opts.config()
+    st = solve_frames(Xj, wj, atoms, alpha, beta, config, dtype=dtype,
+                      batch_size=opts.batch_size, block=opts.block, threads=opts.threads,
+                      start=start, progress=progress)
+    if n > 1:  # multistart: keep each frame's lowest objective
+        best = st.objective.reshape(F, n).argmin(axis=1) + n * np.arange(F)
         st = alt.State(*[a[best] for a in st])
-    Y = np.einsum("fk,kj->fj", st.cu, np.asarray(atoms.Bu))
-    if atoms.Bv.shape[0]:
-        Y = Y + np.einsum("fk,kj->fj", st.cv, np.asarray(atoms.Bv))
-    Y = Y.reshape(X.shape[0], 3, -1)
-    Q = np.asarray(jax.vmap(complete_rotation)(jnp.asarray(st.R)))
-    s = scale.astype(dtype)[:, None, None]
-    pose3d = (Y * s).astype(dtype)
-    return LiftResult(
-        pose3d=pose3d, pose3d_camera=np.einsum("fij,fjp->fip", Q, pose3d).astype(dtype),
-        rotation=st.R, coef_sparse=st.cu, coef_dense=st.cv, objective=st.objective,
-        iterations=st.iterations, converged=st.converged, scale=scale.astype(dtype),
-        centre=centre.astype(dtype))
+    sol = jax.vmap(lambda s: alt.postprocess(s, atoms, config))(jax.tree.map(jnp.asarray, st))
+    Q = np.asarray(jax.vmap(complete_rotation)(sol.R))
+    return _result(np.asarray(sol.Y), Q, st.R, st.cu, st.cv, st.objective, st.iterations,
+                   st.converged, sol.result, scale, centre, dtype)
+
+
+# -- streaming and worker processes -----------------------------------------------------------
+def lift_stream(chunks: Iterable, dictionary, *, total: int | None = None,
+                progress: bool = True, **lift_kwargs) -> Iterator[LiftResult]:
+    """Lift an iterable of ``(F_i, 2, P)`` chunks (e.g. a generator reading from disk), yielding
+    one :class:`LiftResult` per chunk.
+
+    Memory is bounded by one chunk and its result (the compiled programs are shared, so later
+    chunks do not compile again). ``total`` (frames, if known) sizes the progress bar. Chunks
+    of a few thousand frames keep the engine's batches full; each chunk's last blocks run on a
+    shrinking batch, so very small chunks waste some work.
+    """
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=total, desc="lift", unit="frame")
+    try:
+        for chunk in chunks:
+            res = lift(chunk, dictionary, progress=False, **lift_kwargs)
+            if bar is not None:
+                bar.update(res.iterations.shape[0])
+            yield res
+    finally:
+        if bar is not None:
+            bar.close()
+
+
+def concat_results(results: Iterable[LiftResult]) -> LiftResult:
+    """Concatenate :class:`LiftResult` s along frames."""
+    results = list(results)
+    return LiftResult(*[np.concatenate(f) for f in zip(*results)])
+
+
+_SINGLE_CORE_FLAGS = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+
+
+def _worker(args):
+    x2d, dict_path, kwargs, cache_dir, cpu = args
+    if cpu is not None:
+        # one core per worker: unpinned, single-threaded workers share cores part of the time
+        os.sched_setaffinity(0, {cpu})
+    kwargs = dict(kwargs)
+    kwargs.setdefault("threads", 1)  # this worker has one core
+    if str(kwargs.get("dtype")) == "float64":
+        jax.config.update("jax_enable_x64", True)  # this worker's own process
+    if cache_dir:  # the parent's persistent compilation cache: workers then skip compiling
+        jax.config.update("jax_compilation_cache_dir", cache_dir)
+    return tuple(lift(x2d, Dictionary.load(dict_path), **kwargs))
+
+
+def lift_parallel(x2d, dictionary, *, n_workers: int | None = None, weights=None,
+                  **lift_kwargs) -> LiftResult:
+    """:func:`lift` with the frames split into ``n_workers`` contiguous parts, each run by its
+    own process on one XLA CPU thread, pinned to its own core when there are enough (default:
+    one worker per core).
+
+    :func:`lift` itself uses every core through its engine threads, without the workers'
+    start-up cost; this is for workloads that must be isolated per process. Each frame's
+    iterates do not depend on the other frames, so the result equals one process's up to float
+    rounding of batched products. Each worker compiles its own programs unless JAX's persistent
+    compilation cache is configured in this process (``jax_compilation_cache_dir``; the ``sdm``
+    CLI sets one), which the workers then share.
+
+    Returns:
+      one :class:`LiftResult` for all frames, in input order.
+    """
+    x = np.asarray(x2d)
+    n_workers = engine.usable_cores() if n_workers is None else positive_int(n_workers,
+                                                                             "n_workers")
+    n_workers = min(n_workers, x.shape[0] if x.ndim == 3 else 1)
+    if n_workers == 1 or x.ndim != 3:
+        return lift(x, dictionary, weights=weights, **lift_kwargs)
+    parts = np.array_split(np.arange(x.shape[0]), n_workers)
+    cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    wts = None if weights is None else np.asarray(weights)
+    lift_kwargs = dict(lift_kwargs, progress=False)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = dictionary.save(os.path.join(tmp, "dictionary.npz"))
+        jobs = []
+        for i, p in enumerate(parts):
+            kw = dict(lift_kwargs)
+            if wts is not None:
+                kw["weights"] = wts[p] if wts.ndim == 2 else wts
+            cpu = cpus[i] if len(cpus) >= n_workers else None
+            jobs.append((x[p], str(path), kw, jax.config.jax_compilation_cache_dir, cpu))
+        old = os.environ.get("XLA_FLAGS")
+        # children read XLA_FLAGS when they import jax; spawn gives each a fresh interpreter
+        os.environ["XLA_FLAGS"] = ((old + " ") if old else "") + _SINGLE_CORE_FLAGS
+        try:
+            with mp.get_context("spawn").Pool(n_workers) as pool:
+                outs = pool.map(_worker, jobs)
+        finally:
+            if old is None:
+                os.environ.pop("XLA_FLAGS", None)
+            else:
+                os.environ["XLA_FLAGS"] = old
+    return LiftResult(*[np.concatenate(f) for f in zip(*outs)])

@@ -18,6 +18,13 @@ def compose(cu, cv, Bu, Bv=None):
     return Y
 
 
+def penalised(r, cu, cv, alpha, beta):
+    """``1/2||r||^2 + alpha||cu||_1 + beta/2||cv||^2`` for a residual ``r`` of any shape, codes
+    ``(K,)``, ``(Kv,)`` (``Kv = 0`` for SR): the one definition of the SDM objective's form,
+    which every solver evaluates."""
+    return 0.5 * jnp.sum(r * r) + alpha * jnp.sum(jnp.abs(cu)) + 0.5 * beta * jnp.sum(cv * cv)
+
+
 def sdm_objective(X, R, cu, cv, Bu, Bv, alpha, beta, w=None):
     """SDM objective ``1/2||(X - R Y) S||^2 + alpha||cu||_1 + beta/2||cv||^2``.
 
@@ -32,10 +39,7 @@ def sdm_objective(X, R, cu, cv, Bu, Bv, alpha, beta, w=None):
         w = jnp.ones(X.shape[1], X.dtype)
     S = residual_operator(w)
     r = (X - R @ compose(cu, cv, Bu, Bv)) @ S
-    f = 0.5 * jnp.sum(r * r) + alpha * jnp.sum(jnp.abs(cu))
-    if Bv is not None and Bv.shape[0] > 0:
-        f = f + 0.5 * beta * jnp.sum(cv * cv)
-    return f
+    return penalised(r, cu, cv if Bv is not None else jnp.zeros((0,), X.dtype), alpha, beta)
 
 
 def sr_objective(X, R, c, B, alpha, w=None):

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from sdm_jax.adjoint import Implicit, Unrolled
 from sdm_jax.implicit import DiffSolution, lasso_differentiable, solve_differentiable
 from sdm_jax.solvers import alternating as alt
 
@@ -274,13 +275,13 @@ def test_float32_gradients_are_finite():
     ({"R0": np.eye(3)}, "R0 must have shape"),
     ({"R0": 2 * np.eye(2, 3)}, "orthonormal"),
     ({"R0": np.full((2, 3), np.nan)}, "R0 contains NaN"),
-    ({"R0": np.eye(2, 3), "mode": "unrolled"}, "implicit"),
+    ({"adjoint": "implicit"}, "adjoint must be"),
 ])
 def test_bad_input_raises(bad, match):
     x2d, Bu, Bv = _problem(0)
     kw = {"x2d": x2d, "Bu": Bu, "Bv": Bv}
     kw.update(bad)
-    with pytest.raises(ValueError, match=match):
+    with pytest.raises((ValueError, TypeError), match=match):
         solve_differentiable(kw.pop("x2d"), kw.pop("Bu"), kw.pop("Bv"), 0.3, 0.5, **kw)
 
 
@@ -297,3 +298,30 @@ def test_start_camera_reaches_the_primal():
         assert int(ident.iterations) > 5
         assert int(warm.iterations) < int(ident.iterations) / 2, (warm.iterations,
                                                                   ident.iterations)
+
+
+def test_forward_builds_no_implicit_system():
+    """The IFT Hessian and its LU exist only when a derivative is asked for: a plain forward
+    call (``polish=0``) has no linear solve, its gradient has one."""
+    x2d, Bu, Bv = _problem(0)
+    f = lambda a: solve_differentiable(jnp.asarray(x2d, jnp.float32), Bu, Bv, a, 0.5,
+                                       adjoint=Implicit(polish=0)).cu
+    assert " lu" not in str(jax.make_jaxpr(f)(0.3))
+    assert " lu" in str(jax.make_jaxpr(jax.jacrev(f))(0.3))
+
+
+def test_unrolled_forward_is_the_production_solver():
+    """``Unrolled(n)`` differentiates the production iterations: its value equals ``n`` steps
+    of :func:`alternating.solve` (plain alternation) to rounding."""
+    with jax.enable_x64(True):
+        x2d, Bu, Bv = _problem(1)
+        cfg = alt.Config(max_iter=7, tol=0.0, inner_max_iter=30, inner_tol=1e-12, anderson=0)
+        s = solve_differentiable(x2d, Bu, Bv, 0.3, 0.5, config=cfg, normalize=False,
+                                 adjoint=Unrolled(n_steps=7, n_inner=30))
+        atoms = alt.Atoms.build(jnp.asarray(Bu), jnp.asarray(Bv))
+        from sdm_jax.camera import residual_operator
+        ref = alt.solve(jnp.asarray(x2d), residual_operator(jnp.ones(x2d.shape[1])), atoms, 0.3,
+                        0.5, cfg)
+        assert int(ref.iterations) == 7
+        np.testing.assert_allclose(s.cu, ref.cu, atol=1e-10)
+        np.testing.assert_allclose(s.R, ref.R, atol=1e-10)

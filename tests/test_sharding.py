@@ -14,7 +14,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from sdm_jax import Dictionary, lift
-from sdm_jax._scheduler import lift_parallel
+from sdm_jax.lift import lift_parallel
 
 
 # slow: about 40 s, two spawned interpreters each importing jax and compiling lift

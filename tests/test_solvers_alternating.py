@@ -30,7 +30,7 @@ def _random_frame(rng, K=20, Kv=10, P=9):
 def step_fns():
     coef = jax.jit(lambda X, S, R, atoms, a, b, cu0: alt.coefficient_step(X, S, R, atoms, a, b,
                                                                           cu0, CFG))
-    outer = jax.jit(lambda st, X, S, atoms, a, b: alt.outer_step(st, X, S, atoms, a, b, CFG))
+    outer = jax.jit(lambda st, X, S, atoms, a, b: alt.step(st, X, S, atoms, a, b, CFG))
     return coef, outer
 
 
@@ -67,7 +67,7 @@ def test_working_set_lasso_reaches_the_full_lasso(weighted):
     K, Kv, P = 150, 40, 9
     ws = jax.jit(lambda X, S, R, atoms, cu0: alt.coefficient_step(X, S, R, atoms, 0.05, 0.5,
                                                                   cu0, CFG))
-    full_cfg = CFG._replace(working_set=0)
+    full_cfg = CFG.replace(working_set=0)
     full = jax.jit(lambda X, S, R, atoms, cu0: alt.coefficient_step(X, S, R, atoms, 0.05, 0.5,
                                                                     cu0, full_cfg))
     with jax.enable_x64(True):
@@ -101,7 +101,7 @@ def test_outer_objective_never_increases(step_fns):
         for _ in range(3):
             _, _, X, atoms = _random_frame(rng)
             S = residual_operator(jnp.ones(X.shape[1]))
-            st = alt.init_state(atoms, jnp.float64)
+            st = alt.init(atoms, jnp.float64)
             prev = 0.5 * float(np.sum(np.asarray(jnp.asarray(X) @ S) ** 2))   # f at codes 0
             for _ in range(25):
                 st = outer(st, jnp.asarray(X), S, atoms, 0.1, 1.0)
@@ -145,7 +145,7 @@ def test_anderson_needs_fewer_outer_iterations(record_property):
     in another local minimum (when written: 1 of 12 lower with Anderson, 1 of 12 higher)."""
     rng = np.random.default_rng(5)
     plain_cfg = alt.Config(max_iter=2000, tol=1e-8, anderson=0)
-    aa_cfg = plain_cfg._replace(anderson=3)
+    aa_cfg = plain_cfg.replace(anderson=3)
     its, objs = {0: [], 3: []}, {0: [], 3: []}
     with jax.enable_x64(True):
         problems = [planted(rng) for _ in range(12)]
@@ -172,7 +172,7 @@ def test_planted_problem(record_property):
     rng = np.random.default_rng(2)
     alpha, beta = 0.01, 0.05
     solve = jax.jit(jax.vmap(lambda X, S, R0, atoms: alt.solve(
-        X, S, atoms, alpha, beta, CFG, alt.init_state(atoms, X.dtype, R0=R0)),
+        X, S, atoms, alpha, beta, CFG, alt.init(atoms, X.dtype, R0=R0)),
         in_axes=(0, None, 0, None)))
     worse_from_identity = 0
     n = 12

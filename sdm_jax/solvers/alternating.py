@@ -16,12 +16,16 @@ reached, so the objective still never increases and only plain steps can stop th
 
 from __future__ import annotations
 
+import dataclasses
+import enum
 from typing import NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 
 from sdm_jax.camera import complete_rotation
+from sdm_jax.objective import penalised
 from sdm_jax.solvers.dense import RidgeFactor, lambda_max_bound, spd_inverse
 from sdm_jax.solvers.rotation import _mm, expm_so3, moments, rotation_step
 from sdm_jax.solvers.sparse import fista
@@ -54,21 +58,45 @@ class Atoms(NamedTuple):
         return self.Bu.shape[1] // 3
 
 
-class Config(NamedTuple):
-    """Static solver settings (hashable: they select the compiled program)."""
+class Config(eqx.Module):
+    """Solver settings (a pytree).
 
-    max_iter: int = 1000
-    tol: float = 1e-6
-    inner_max_iter: int = 50
-    inner_tol: float = 1e-6
-    rotation: str = "exact"
-    # Newton steps per rotation start: warm-started from the last camera, 4 reached the same
-    # objectives as 8 on 2,000 Human3.6M frames, 13 % faster overall (README, Throughput)
-    n_newton: int = 4
+    The numbers ``max_iter``, ``tol``, ``inner_max_iter`` and ``inner_tol`` are leaves, so they
+    are traced under ``jit``: one compiled program serves every tolerance and iteration cap. The
+    remaining fields are static (they change the program). ``fixed_inner`` runs exactly
+    ``inner_max_iter`` FISTA iterations per outer step (no early stop), which reverse-mode
+    differentiation needs (:class:`~sdm_jax.adjoint.Unrolled`); ``inner_max_iter`` must then be a
+    Python int.
+    """
+
+    max_iter: int | jax.Array = 1000
+    tol: float | jax.Array = 1e-6
+    inner_max_iter: int | jax.Array = 50
+    inner_tol: float | jax.Array = 1e-6
+    rotation: str = eqx.field(static=True, default="exact")
+    # Newton steps per rotation start, warm-started from the last camera (docs/performance.md)
+    n_newton: int = eqx.field(static=True, default=4)
     # atoms in the lasso's working set (see _working_set_lasso); None: 2P + 8; 0: FISTA on all K
-    working_set: int | None = None
+    working_set: int | None = eqx.field(static=True, default=None)
     # Anderson memory of the outer (camera) iteration; 0: plain alternation (Algorithm 1)
-    anderson: int = 3
+    anderson: int = eqx.field(static=True, default=3)
+    fixed_inner: bool = eqx.field(static=True, default=False)
+
+    def __check_init__(self):
+        if self.rotation not in ("exact", "svd", "ls"):
+            raise ValueError(f"unknown rotation {self.rotation!r}; use 'exact', 'svd' or 'ls'")
+
+    def replace(self, **changes) -> Config:
+        """A copy with ``changes`` applied (field names as in the class)."""
+        return dataclasses.replace(self, **changes)
+
+
+class RESULTS(enum.IntEnum):
+    """Why a frame's solve stopped (``int8`` codes in results)."""
+
+    successful = 0          # the relative objective change fell below ``tol``
+    max_steps_reached = 1   # ``max_iter`` outer iterations without meeting ``tol``
+    nonfinite = 2           # the objective became NaN or inf (degenerate input or settings)
 
 
 class State(NamedTuple):
@@ -95,11 +123,25 @@ class State(NamedTuple):
     n_hist: jax.Array
 
 
-def init_state(atoms: Atoms, dtype, R0=None, cu0=None, cv0=None, anderson: int = 3) -> State:
-    """Identity start ``R = [I|0]``, ``cu = cv = 0`` unless given (the paper's "Ours").
+class Solution(NamedTuple):
+    """:func:`postprocess` output for one frame: R ``(2, 3)``, cu ``(K,)``, cv ``(Kv,)``, Y
+    ``(3, P)`` the shape, objective ``()``, iterations ``()`` int32, result ``()`` int8
+    (:class:`RESULTS`)."""
 
-    ``anderson``: the history length of :class:`Config` (it sets the state's shapes).
-    """
+    R: jax.Array
+    cu: jax.Array
+    cv: jax.Array
+    Y: jax.Array
+    objective: jax.Array
+    iterations: jax.Array
+    result: jax.Array
+
+
+def init(atoms: Atoms, dtype, config: Config | None = None, R0=None, cu0=None, cv0=None) -> State:
+    """Start state: ``R0`` ``(2, 3)`` (identity ``[I|0]`` when ``None``, the paper's "Ours") and
+    codes ``cu0`` ``(K,)``, ``cv0`` ``(Kv,)`` (zeros when ``None``). ``config`` sets the Anderson
+    history's length (default :class:`Config`)."""
+    anderson = (Config() if config is None else config).anderson
     K, Kv = atoms.Bu.shape[0], atoms.Bv.shape[0]
     R = jnp.eye(2, 3, dtype=dtype) if R0 is None else jnp.asarray(R0, dtype)
     cu = jnp.zeros(K, dtype) if cu0 is None else jnp.asarray(cu0, dtype)
@@ -108,12 +150,6 @@ def init_state(atoms: Atoms, dtype, R0=None, cu0=None, cv0=None, anderson: int =
     zero = jnp.zeros((), jnp.int32)
     hist = jnp.zeros((3, 3, int(anderson) + 1), dtype)
     return State(R, cu, cv, inf, inf, zero, jnp.zeros((), bool), zero, hist, hist, zero)
-
-
-def _projector(R, S):
-    """``T = R kron S^T`` ``(2P, 3P)``: ``vec(R Y S) = T vec(Y)`` (row-major vec). Reference only:
-    the kernels apply ``T`` factor by factor and never form it."""
-    return jnp.kron(R, S.T)
 
 
 def _apply_S(Z, S):
@@ -138,7 +174,8 @@ def _rmul(R, Y):
 
 
 def _matvec(A, x):
-    # a batched (m, m) @ (m,) is a fast dot on XLA CPU (about 5x the broadcast-and-sum)
+    # a batched (m, m) @ (m,) is a fast dot on XLA CPU, unlike the broadcast-and-sum
+    # (docs/performance.md)
     return A @ x
 
 
@@ -167,7 +204,7 @@ def projected_gram(G, R, S):
 def gauss_jordan_metric(beta, Gv):
     """``()`` bool: whether :func:`_metric` takes the Gauss-Jordan branch for this ``beta`` and
     dictionary Gram ``Gv`` ``(3P, 3P)`` (otherwise it calls LAPACK's ``eigh``, which the batch
-    scheduler must not run from several threads at once; see :func:`~sdm_jax._scheduler.schedule`)."""
+    scheduler must not run from several threads at once; see :func:`~sdm_jax.lift.needs_lapack`)."""
     return beta > 1e3 * jnp.finfo(Gv.dtype).eps * jnp.maximum(jnp.trace(Gv), 1.0)
 
 
@@ -245,9 +282,11 @@ def _working_set_lasso(b, R, S, atoms: Atoms, alpha, metric, grad, c0, config: C
     H = MA @ Aw.T
     hw = MA @ b
     # power 2: one m x m squaring; at most m^(1/4) loose, and iterations are cheap here
-    L = _numerically_zero_as_inf(lambda_max_bound(H, power=2), jnp.sum(Aw * Aw))
-    res = fista(lambda x: H @ x - hw, c0[idx], alpha, L,
-                max_iter=config.inner_max_iter, tol=config.inner_tol)
+    # the step size is a setting of the algorithm, not a function of the model: no derivative
+    L = jax.lax.stop_gradient(_numerically_zero_as_inf(lambda_max_bound(H, power=2),
+                                                       jnp.sum(Aw * Aw)))
+    res = fista(lambda x: H @ x - hw, c0[idx], alpha, L, max_iter=config.inner_max_iter,
+                tol=config.inner_tol, fixed=config.fixed_inner)
     return jnp.zeros_like(c0).at[idx].set(res.x), res.iterations
 
 
@@ -283,9 +322,10 @@ def coefficient_step(X, S, R, atoms: Atoms, alpha, beta, cu0, config: Config):
         cu, iters = _working_set_lasso(b, R, S, atoms, alpha, metric, grad, cu0, config)
     else:
         Gu_t = projected_gram(atoms.Gu, R, S)
-        L = _numerically_zero_as_inf(lambda_max_bound(Gu_t if M is None else M @ Gu_t),
-                                     jnp.trace(Gu_t))
-        res = fista(grad, cu0, alpha, L, max_iter=config.inner_max_iter, tol=config.inner_tol)
+        L = jax.lax.stop_gradient(_numerically_zero_as_inf(
+            lambda_max_bound(Gu_t if M is None else M @ Gu_t), jnp.trace(Gu_t)))
+        res = fista(grad, cu0, alpha, L, max_iter=config.inner_max_iter, tol=config.inner_tol,
+                    fixed=config.fixed_inner)
         cu, iters = res.x, res.iterations
     if atoms.Bv.shape[0] > 0:
         r = _matvec(Ainv, b - Au(cu))
@@ -306,11 +346,11 @@ def shape(atoms: Atoms, cu, cv):
 def objective(X, S, R, cu, cv, atoms: Atoms, alpha, beta, Y=None):
     """The SDM objective of docs/ALGORITHM.md for one frame: ``()`` (``S = None``: unit weights).
 
-    ``Y``: the shape ``(3, P)`` of ``(cu, cv)`` if the caller has it already.
+    ``Y``: the shape ``(3, P)`` of ``(cu, cv)`` if the caller has it already (``atoms`` is then
+    not used and may be ``None``).
     """
     Y = shape(atoms, cu, cv) if Y is None else Y
-    r = _apply_S(X - _rmul(R, Y), S)
-    return 0.5 * jnp.sum(r * r) + alpha * jnp.sum(jnp.abs(cu)) + 0.5 * beta * jnp.sum(cv * cv)
+    return penalised(_apply_S(X - _rmul(R, Y), S), cu, cv, alpha, beta)
 
 
 def _log_so3(Q):
@@ -324,7 +364,7 @@ def _log_so3(Q):
 
 
 # Ridge on the Anderson fit, relative to its trace: the differences become nearly collinear
-# near convergence. 1e-15 to 1e-3 gave the same iteration counts on Human3.6M (throughput.md).
+# near convergence (the ridge's effect on iteration counts: docs/performance.md).
 _ANDERSON_RIDGE = 1e-6
 
 
@@ -359,7 +399,7 @@ def _anderson_candidate(state: State):
     return jnp.where(use, Qc, G), use
 
 
-def outer_step(state: State, X, S, atoms: Atoms, alpha, beta, config: Config) -> State:
+def step(state: State, X, S, atoms: Atoms, alpha, beta, config: Config) -> State:
     """One iteration of Algorithm 1 (coefficients, then rotation) with the stopping test.
 
     With ``config.anderson > 0`` the coefficients are computed at the Anderson proposal instead
@@ -397,38 +437,59 @@ def outer_step(state: State, X, S, atoms: Atoms, alpha, beta, config: Config) ->
     return new
 
 
-def _active(state: State, config: Config):
-    return (~state.converged) & (state.iterations < config.max_iter)
+def terminate(state: State, config: Config):
+    """``(done () bool, result () int8)``: whether the frame stops, and why (:class:`RESULTS`).
+
+    A frame stops when the objective change met ``tol`` (judged by plain steps only, see
+    :func:`step`), after ``max_iter`` outer iterations, or as soon as its objective is not
+    finite (a NaN never meets ``tol``: without this it would run to ``max_iter``).
+    """
+    started = state.iterations > 0
+    bad = started & ~jnp.isfinite(state.objective)
+    capped = state.iterations >= config.max_iter
+    done = state.converged | capped | bad
+    result = jnp.where(bad, RESULTS.nonfinite,
+                       jnp.where(state.converged, RESULTS.successful,
+                                 RESULTS.max_steps_reached)).astype(jnp.int8)
+    return done, result
+
+
+def postprocess(state: State, atoms: Atoms, config: Config) -> Solution:
+    """The :class:`Solution` of a final state (the shape assembled, the result code set)."""
+    _, result = terminate(state, config)
+    return Solution(state.R, state.cu, state.cv, shape(atoms, state.cu, state.cv),
+                    state.objective, state.iterations, result)
 
 
 def run_block(state: State, X, S, atoms: Atoms, alpha, beta, config: Config, n_steps: int):
-    """Up to ``n_steps`` outer iterations; a converged frame is left unchanged (frozen).
-
-    Used by the front door's batch scheduler, which swaps finished frames out between blocks so
-    a batch never waits for its slowest frame.
-    """
+    """Up to ``n_steps`` (static) :func:`step` s; a frame that :func:`terminate` stops is left
+    unchanged (frozen). The batch engine runs blocks and swaps finished frames out between them,
+    so a batch never waits for its slowest frame; ``n_steps`` fixed also makes this the unrolled
+    computation that reverse-mode differentiation follows."""
 
     def body(_, s):
-        new = outer_step(s, X, S, atoms, alpha, beta, config)
-        keep = _active(s, config)
+        new = step(s, X, S, atoms, alpha, beta, config)
+        keep = ~terminate(s, config)[0]
         return jax.tree.map(lambda a, b: jnp.where(keep, a, b), new, s)
 
     return jax.lax.fori_loop(0, n_steps, body, state)
 
 
 def solve(X, S, atoms: Atoms, alpha, beta, config: Config | None = None, state: State | None = None):
-    """Algorithm 1 to convergence for one frame (``lax.while_loop``; jit/vmap friendly).
+    """Algorithm 1 to termination for one frame (``lax.while_loop`` over :func:`step`;
+    jit/vmap friendly; not reverse-differentiable: see :mod:`sdm_jax.adjoint`).
 
     Args:
-      X: ``(2, P)`` centred 2D joints (normalised units); S: ``(P, P)`` residual operator;
-      atoms: :class:`Atoms`; alpha, beta: ``()``; state: start (identity when ``None``).
+      X: ``(2, P)`` centred 2D joints (normalised units); S: ``(P, P)`` residual operator, or
+        ``None`` for unit weights; atoms: :class:`Atoms`; alpha, beta: ``()``; state: start
+        (:func:`init` with the identity camera when ``None``).
     Returns:
-      Final :class:`State`.
+      Final :class:`State` (:func:`postprocess` turns it into a :class:`Solution`).
     """
     config = Config() if config is None else config
     if state is None:
-        state = init_state(atoms, X.dtype, anderson=config.anderson)
+        state = init(atoms, X.dtype, config)
     return jax.lax.while_loop(
-        lambda s: _active(s, config),
-        lambda s: outer_step(s, X, S, atoms, alpha, beta, config),
+        lambda s: ~terminate(s, config)[0],
+        lambda s: step(s, X, S, atoms, alpha, beta, config),
         state)

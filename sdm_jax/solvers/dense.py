@@ -32,14 +32,6 @@ class RidgeFactor:
         """``(G + beta I)^-1 r`` for ``r`` ``(m,)``."""
         return self.U @ (self.inv * (self.U.T @ r))
 
-    def apply_metric(self, r):
-        """``M r`` with ``M = beta (G + beta I)^-1``."""
-        return self.U @ (self.metric * (self.U.T @ r))
-
-    def sqrt_metric(self):
-        """``M^{1/2}`` ``(m, m)``."""
-        return (self.U * jnp.sqrt(self.metric)) @ self.U.T
-
 
 def ridge(A, r, beta):
     """Ridge solution ``c = argmin 1/2||r - A c||^2 + beta/2||c||^2`` via the ``(m, m)`` system.

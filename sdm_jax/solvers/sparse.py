@@ -25,7 +25,8 @@ class FistaResult(NamedTuple):
 
 
 def fista(grad_fn: Callable[[jax.Array], jax.Array], x0: jax.Array, alpha, L, *,
-          max_iter: int = 200, tol: float = 1e-7, restart: bool = True) -> FistaResult:
+          max_iter: int = 200, tol: float = 1e-7, restart: bool = True,
+          fixed: bool = False) -> FistaResult:
     """FISTA with gradient-based adaptive restart (O'Donoghue & Candes, 2015).
 
     Args:
@@ -37,6 +38,9 @@ def fista(grad_fn: Callable[[jax.Array], jax.Array], x0: jax.Array, alpha, L, *,
       tol: stop when ``||x_k - x_{k-1}||_inf <= tol * max(||x_k||_inf, 1)``.
       restart: reset the momentum whenever it points uphill, which keeps FISTA monotone in
         practice and gives linear convergence on strongly convex pieces.
+      fixed: run a ``fori_loop`` of exactly ``max_iter`` (a Python int) iterations, the
+        iterate frozen once the stopping test holds: the same values as the early-stopping
+        ``while_loop``, and reverse-mode differentiable.
 
     Returns:
       :class:`FistaResult`; ``x`` has the dtype of ``x0``.
@@ -64,7 +68,11 @@ def fista(grad_fn: Callable[[jax.Array], jax.Array], x0: jax.Array, alpha, L, *,
         return x_new, y_new, t_new, it + 1, done
 
     init = (x0, x0, jnp.ones((), dtype), jnp.zeros((), jnp.int32), jnp.zeros((), bool))
-    x, _, _, it, done = jax.lax.while_loop(cond, body, init)
+    if fixed:
+        frozen = lambda _, s: jax.tree.map(lambda a, b: jnp.where(cond(s), a, b), body(s), s)
+        x, _, _, it, done = jax.lax.fori_loop(0, int(max_iter), frozen, init)
+    else:
+        x, _, _, it, done = jax.lax.while_loop(cond, body, init)
     return FistaResult(x=x, iterations=it, converged=done)
 
 

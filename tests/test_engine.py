@@ -1,8 +1,8 @@
-"""Batch scheduler and the fast solver kernels behind it, against float64 NumPy references.
+"""The batch engine (through ``lift.solve_frames``) and the fast solver kernels behind it, against float64 NumPy references.
 
 The kernels (closed-form 3x3 algebra, Gauss-Jordan inverse, lambda_max bound, structured
 projected Gram) replaced LAPACK calls for speed; each is checked here against an independent
-NumPy/SciPy computation, and the scheduler against plain per-frame solves.
+NumPy/SciPy computation, and the engine against plain per-frame solves.
 """
 
 from __future__ import annotations
@@ -15,7 +15,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from sdm_jax import _scheduler as sch
+from sdm_jax import engine
+from sdm_jax import lift as lift_mod
+from sdm_jax.lift import concat_results, lift_stream, solve_frames
 from sdm_jax.camera import residual_operator
 from sdm_jax.solvers import alternating as alt
 from sdm_jax.solvers import dense
@@ -196,13 +198,13 @@ def test_beta_zero_uses_pseudo_inverse_branch():
 
 # -- scheduler ---------------------------------------------------------------------------------
 def test_naive_slot_iterations_hand_example():
-    assert sch.naive_slot_iterations([1, 5, 2, 2], 2) == 2 * 5 + 2 * 2
-    assert sch.naive_slot_iterations([3], 8) == 3
+    assert engine.naive_slot_iterations([1, 5, 2, 2], 2) == 2 * 5 + 2 * 2
+    assert engine.naive_slot_iterations([3], 8) == 3
 
 
-def _scheduler_problem(weights):
+def _engine_problem(weights):
     """70 planted frames (K = 10, Kv = 6, P = 4), unit or random weights, float64 atoms and the
-    solver settings both scheduler tests use; call inside ``jax.enable_x64``."""
+    solver settings both engine tests use; call inside ``jax.enable_x64``."""
     Bu, Bv = _atoms(10, 6, 4)
     X = _frames(Bu, Bv, 70, 5)
     F, _, P = X.shape
@@ -212,14 +214,15 @@ def _scheduler_problem(weights):
 
 
 @pytest.mark.parametrize("weights", ["unit", "random"])
-def test_scheduler_matches_per_frame_solve(weights):
+def test_engine_matches_per_frame_solve(weights):
     """Slot refilling, blocks and shrinking buckets change nothing per frame (float64, where a
     stop at tol 1e-6 is far from rounding; in float32 it is within a few ulps, so batch shape
     can move a stop by an iteration or two)."""
     with jax.enable_x64(True):
-        X, w, atoms, cfg, a, b = _scheduler_problem(weights)
+        X, w, atoms, cfg, a, b = _engine_problem(weights)
         stats = {}
-        out = sch.schedule(X, w, atoms, a, b, cfg, np.float64, 64, 3, False, stats=stats)
+        out = solve_frames(X, w, atoms, a, b, cfg, dtype=np.float64, batch_size=64, block=3,
+                           stats=stats)
         S_of = (lambda w: None) if weights == "unit" else residual_operator
         ref = jax.vmap(lambda x, w: alt.solve(x, S_of(w), atoms, a, b, cfg))(
             jnp.asarray(X), jnp.asarray(w))
@@ -241,12 +244,12 @@ def test_threads_sharing_the_queue_equal_one_thread(weights):
     codes by up to 1e-3 at objectives equal to 3e-7, as in float32 at tol 1e-6; hence the
     comparison at equal batch size.)"""
     with jax.enable_x64(True):
-        X, w, atoms, cfg, a, b = _scheduler_problem(weights)
+        X, w, atoms, cfg, a, b = _engine_problem(weights)
         runs = []
         for threads in (1, 3):
             stats = {}
-            runs.append(sch.schedule(X, w, atoms, a, b, cfg, np.float64, 16, 3, False,
-                                     stats=stats, threads=threads))
+            runs.append(solve_frames(X, w, atoms, a, b, cfg, dtype=np.float64, batch_size=16,
+                                     block=3, stats=stats, threads=threads))
             assert stats["threads"] == threads
             assert stats["frame_iterations"] == int(runs[-1].iterations.sum())
     one, three = runs
@@ -276,8 +279,8 @@ def test_lift_stream_equals_lift():
         # iterations for one of 30 frames); streaming itself changes nothing
         kw = {"max_iter": 60, "dtype": "float64", "anderson": 0}
         whole = lift(X, d, **kw)
-        parts = sch.concat_results(sch.lift_stream((X[i:i + 11] for i in range(0, 30, 11)), d,
-                                                   progress=False, **kw))
+        parts = concat_results(lift_stream((X[i:i + 11] for i in range(0, 30, 11)), d,
+                                           progress=False, **kw))
     np.testing.assert_array_equal(parts.iterations, whole.iterations)
     # chunks of 11 and the whole 30 run in different batch buckets (16 vs 64), whose batched
     # products round differently; 60 alternations amplify that to about 1e-8
@@ -285,7 +288,7 @@ def test_lift_stream_equals_lift():
 
 
 def test_a_failing_thread_raises_in_the_caller(monkeypatch):
-    """An error inside a scheduler thread reaches the caller (no hang, no partial result)."""
+    """An error inside an engine thread reaches the caller (no hang, no partial result)."""
     from sdm_jax import Dictionary, lift
     d = Dictionary.default("sdm")
     X = _toy_inputs(d, 40, 3)
@@ -295,7 +298,7 @@ def test_a_failing_thread_raises_in_the_caller(monkeypatch):
         calls.append(1)
         raise RuntimeError("block failed")
 
-    monkeypatch.setattr(sch, "_block", broken)
+    monkeypatch.setattr(lift_mod, "_sdm_block", broken)
     with pytest.raises(RuntimeError, match="block failed"):
         lift(X, d, threads=2, batch_size=16, max_iter=5)
     assert calls  # the failure came from the worker's block, not from validation
@@ -313,7 +316,7 @@ def _within(seconds, fn):
         except BaseException as e:  # noqa: BLE001 - re-raised by the caller
             out["error"] = e
 
-    t = threading.Thread(target=sch._in_callers_context(run), daemon=True)  # keeps enable_x64
+    t = threading.Thread(target=engine._in_callers_context(run), daemon=True)  # keeps enable_x64
     t.start()
     t.join(seconds)
     assert not t.is_alive(), f"no result after {seconds} s: the threads hang"
@@ -325,7 +328,7 @@ def _within(seconds, fn):
 def test_lift_threads_equal_one_thread():
     """``lift(threads=2)``: the same per-frame results as one thread (float64), with unit and
     random weights, and with ``beta = 0``, whose metric takes the ``eigh`` branch (a LAPACK call
-    inside the programs, which XLA CPU cannot run from two threads at once: the scheduler then
+    inside the programs, which XLA CPU cannot run from two threads at once: the engine then
     uses one thread, checked below)."""
     from sdm_jax import Dictionary, lift
     d = Dictionary.default("sdm")
@@ -347,9 +350,9 @@ def test_lift_threads_equal_one_thread():
                                      (1.0, "ls", 1)):
             stats = {}
             Xb = _frames(Bu, Bv, 40, 6)
-            sch.schedule(Xb, np.ones(Xb[:, 0].shape), atoms, jnp.float64(0.05),
-                         jnp.float64(beta), alt.Config(max_iter=5, rotation=rotation),
-                         np.float64, 16, 3, False, stats=stats, threads=2)
+            solve_frames(Xb, np.ones(Xb[:, 0].shape), atoms, 0.05, beta,
+                         alt.Config(max_iter=5, rotation=rotation), dtype=np.float64,
+                         batch_size=16, block=3, stats=stats, threads=2)
             assert stats["threads"] == used
 
 
@@ -360,3 +363,33 @@ def test_threads_must_be_a_positive_integer():
     for bad in (0, -1, 1.5):
         with pytest.raises(ValueError, match="threads must be a positive integer"):
             lift(X, d, threads=bad)
+
+
+def test_bucket_sizes_come_from_a_small_set():
+    assert [engine.bucket(n, 256) for n in (1, 16, 17, 64, 65, 300)] == [16, 16, 64, 64, 256, 256]
+    assert engine.bucket(5000, 4096) == 4096
+    assert engine.bucket(10, 1024, smallest=64) == 64
+
+
+def test_map_chunks_pads_and_trims():
+    calls = []
+
+    def fn(a, b):
+        calls.append(a.shape[0])
+        return {"s": a + b}
+
+    a, b = np.arange(150.0)[:, None], np.ones((150, 1))
+    out = engine.map_chunks(fn, (a, b), 64)
+    np.testing.assert_array_equal(out["s"], a + 1)
+    assert calls == [64, 64, 64]  # one program size for every chunk, the last padded
+
+
+def test_a_frame_with_a_nonfinite_objective_stops_with_its_code():
+    """A NaN objective never meets the tolerance: the frame must stop at once with
+    ``RESULTS.nonfinite`` instead of running to ``max_iter``."""
+    st = alt.init(alt.Atoms.build(jnp.ones((2, 3, 4))), jnp.float32)
+    st = st._replace(iterations=jnp.int32(3), objective=jnp.float32(jnp.nan))
+    done, code = alt.terminate(st, alt.Config(max_iter=100))
+    assert bool(done) and int(code) == alt.RESULTS.nonfinite
+    done, code = alt.terminate(st._replace(objective=jnp.float32(1.0)), alt.Config(max_iter=3))
+    assert bool(done) and int(code) == alt.RESULTS.max_steps_reached

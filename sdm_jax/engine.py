@@ -1,0 +1,243 @@
+"""The batch engine: runs any per-frame iterative solver over many frames.
+
+``vmap`` of a ``while_loop`` runs every frame until the slowest converges. Here a solver runs in
+fixed blocks of iterations on a fixed-size batch of slots; between blocks, finished frames are
+written out and their slots refilled from the queue, and once the queue is empty the batch
+shrinks to a smaller bucket, so total work tracks each frame's own iteration count.
+
+The engine knows nothing of poses or dictionaries: it moves NumPy pytrees with a leading frame
+axis between a queue, slots and a jitted block function. :func:`sdm_jax.lift` plans the work
+and calls it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import threading
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def bucket(n: int, batch_size: int, smallest: int = 16) -> int:
+    """The slot count for ``n`` frames: ``smallest`` times a power of 4, at most ``batch_size``.
+
+    Batch sizes come from this small set so that few programs get compiled (each new shape
+    compiles a new one).
+    """
+    b = smallest
+    while b < n and b < batch_size:
+        b *= 4
+    return min(b, batch_size) if n > smallest else b
+
+
+def usable_cores() -> int:
+    """CPU cores this process may run on (its affinity mask where the OS has one)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
+        os.cpu_count() or 1)
+
+
+def default_threads() -> int:
+    """Engine threads: one per usable core on the CPU backend (each thread runs its own batch of
+    slots, and XLA CPU executes the threads' programs concurrently), one on accelerators (one
+    device, already parallel inside each program)."""
+    return usable_cores() if jax.default_backend() == "cpu" else 1
+
+
+def _pad_rows(a: np.ndarray, n: int) -> np.ndarray:
+    """``a`` with its first row repeated to ``n`` rows: the same program, and finite data."""
+    return a if a.shape[0] >= n else np.concatenate([a, np.repeat(a[:1], n - a.shape[0], 0)])
+
+
+def map_chunks(fn: Callable, arrays, chunk: int):
+    """``fn`` (a jitted batched function) over ``arrays`` (tuple of ``(F, ...)`` NumPy arrays) in
+    chunks of a fixed size ``bucket(F, chunk, 64)`` (the last padded), so repeated calls reuse
+    one compiled program. Returns ``fn``'s output pytree as NumPy arrays with leading axis F."""
+    F = arrays[0].shape[0]
+    B = bucket(F, chunk, smallest=64)
+    outs = []
+    for i in range(0, F, B):
+        part = [a[i:i + B] for a in arrays]
+        n = part[0].shape[0]
+        out = jax.device_get(fn(*(jnp.asarray(_pad_rows(p, B)) for p in part)))
+        outs.append(jax.tree.map(lambda a, n=n: np.asarray(a)[:n], out))
+    return jax.tree.map(lambda *a: np.concatenate(a), *outs)
+
+
+class _Queue:
+    """Frame indices handed out in order to the engine's threads (thread-safe)."""
+
+    def __init__(self, n):
+        self.n, self.next = n, 0
+        self.lock = threading.Lock()
+
+    def take(self, k):
+        with self.lock:
+            lo = self.next
+            self.next = min(self.n, lo + k)
+            return np.arange(lo, self.next)
+
+    def remaining(self):
+        with self.lock:
+            return self.n - self.next
+
+
+def _in_callers_context(fn):
+    """``fn`` wrapped to run under the calling thread's JAX settings: ``jax.enable_x64``,
+    ``jax.default_device`` and ``jax.default_matmul_precision`` are thread-local, so a worker
+    thread would otherwise silently fall back to float32 under a caller's ``enable_x64``."""
+    x64 = jax.config.jax_enable_x64
+    device = jax.config.jax_default_device
+    precision = jax.config.jax_default_matmul_precision
+
+    def wrapped(*args):
+        with contextlib.ExitStack() as stack:
+            stack.enter_context(jax.enable_x64(x64))
+            if device is not None:
+                stack.enter_context(jax.default_device(device))
+            if precision is not None:
+                stack.enter_context(jax.default_matmul_precision(precision))
+            return fn(*args)
+
+    return wrapped
+
+
+def _rows(tree, idx):
+    return jax.tree.map(lambda a: a[idx], tree)
+
+
+def _set_rows(tree, idx, rows):
+    for a, r in zip(jax.tree.leaves(tree), jax.tree.leaves(rows)):
+        a[idx] = r
+
+
+def run(block: Callable, start: Callable, inputs: tuple, *, batch_size: int,
+        threads: int = 1, progress: bool = False, bar=None, stats: dict | None = None,
+        desc: str = "solve"):
+    """Run an iterative solver over every frame with slot refilling.
+
+    A finished frame's slot is handed to the next waiting frame, and the batch shrinks once the
+    queue is empty. With ``threads > 1`` that many threads each run their own batch of slots,
+    refilled from one shared queue; a batch row's arithmetic does not depend on the other rows,
+    so the result equals one thread's. Programs with batched LAPACK calls must run with
+    ``threads=1``: XLA CPU can deadlock when two threads run them at once
+    (``benchmarks/lapack_threads_hang.py``).
+
+    Args:
+      block: ``(state, *inputs) -> (state, done)`` on a batch of slots (jitted; runs a fixed
+        number of iterations, leaving finished rows unchanged; ``done`` ``(B,)`` bool says which
+        rows have finished).
+      start: ``idx (n,) -> state`` NumPy pytree of the start states of frames ``idx``.
+      inputs: tuple of NumPy arrays ``(F, ...)``, the per-frame data ``block`` reads.
+      batch_size: slots per thread (at most); threads: engine threads (at most one per 16
+        frames); progress: show a tqdm bar (or advance ``bar``, an open one, by frames).
+      stats: if a dict, receives ``slot_blocks`` (blocks times slots run, padding included),
+        ``blocks`` and ``threads``.
+    Returns:
+      the final state pytree, NumPy arrays with leading axis ``F`` in input order.
+    """
+    F = inputs[0].shape[0]
+    threads = max(1, min(int(threads), -(-F // 16)))
+    queue = _Queue(F)
+    own_bar = progress and bar is None
+    if own_bar:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=F, desc=desc, unit="frame")
+    shared = {"out": None, "slot_blocks": 0, "blocks": 0}
+    errors = []
+    lock = threading.Lock()
+    # the first thread compiles the batch program alone; the others would compile it again
+    compiled = threading.Event()
+    B0 = bucket(-(-F // threads), batch_size)
+
+    def work(first):
+        B = B0
+        # shrinking a batch of 64 to 16 would compile one more program to save less
+        floor = 16 if B >= 256 else B
+        slot = np.full(B, -1)
+        idx0 = queue.take(B)
+        slot[:idx0.size] = idx0
+        if idx0.size == 0:
+            return
+        fill = np.where(slot >= 0, slot, idx0[0])  # padding slots repeat a live frame
+        xs = [np.array(a[fill]) for a in inputs]
+        state = jax.tree.map(np.array, start(fill))
+        if not first:
+            compiled.wait()
+        while not errors:  # another thread failed: stop, the caller re-raises its error
+            new, done = jax.device_get(block(jax.tree.map(jnp.asarray, state),
+                                             *map(jnp.asarray, xs)))
+            state = jax.tree.map(np.array, new)
+            compiled.set()
+            finished = np.flatnonzero(np.asarray(done) & (slot >= 0))
+            with lock:
+                shared["slot_blocks"] += B
+                shared["blocks"] += 1
+                if shared["out"] is None:
+                    shared["out"] = jax.tree.map(
+                        lambda a: np.zeros((F,) + a.shape[1:], a.dtype), state)
+                out = shared["out"]
+            if finished.size:
+                _set_rows(out, slot[finished], _rows(state, finished))
+                slot[finished] = -1
+                if bar is not None:
+                    bar.update(finished.size)
+            empty = np.flatnonzero(slot < 0)
+            idx = queue.take(empty.size)
+            if idx.size:
+                fresh = empty[:idx.size]
+                slot[fresh] = idx
+                for x, a in zip(xs, inputs):
+                    x[fresh] = a[idx]
+                _set_rows(state, fresh, start(idx))
+            waiting = queue.remaining()
+            live = np.flatnonzero(slot >= 0)
+            if live.size == 0:
+                break
+            if waiting == 0:  # the queue is drained: shrink the batch
+                nb = max(bucket(live.size, batch_size), floor)
+                if nb < B:
+                    keep = np.concatenate([live, np.flatnonzero(slot < 0)[: nb - live.size]])
+                    slot, state = slot[keep], _rows(state, keep)
+                    xs = [x[keep] for x in xs]
+                    B = nb
+
+    def guarded(first):
+        try:
+            work(first)
+        except BaseException as e:  # noqa: BLE001 - re-raised in the caller's thread
+            errors.append(e)
+        finally:
+            compiled.set()  # never leave the other threads waiting on a failed first block
+
+    try:
+        if threads == 1:
+            work(True)
+        else:
+            target = _in_callers_context(guarded)
+            pool = [threading.Thread(target=target, args=(i == 0,), daemon=True)
+                    for i in range(threads)]
+            for t in pool:
+                t.start()
+            for t in pool:
+                t.join()
+            if errors:
+                raise errors[0]
+    finally:
+        if own_bar:
+            bar.close()
+    if stats is not None:
+        stats.update(slot_blocks=int(shared["slot_blocks"]), blocks=int(shared["blocks"]),
+                     threads=threads)
+    return shared["out"]
+
+
+def naive_slot_iterations(iterations, batch_size: int) -> int:
+    """Iterations that ``vmap(while_loop)`` over consecutive batches of ``batch_size`` frames
+    executes: each batch runs until its slowest frame stops. ``iterations``: ``(F,)``."""
+    it = np.asarray(iterations)
+    return int(sum(len(c) * c.max() for c in np.array_split(it, max(1, -(-len(it) // batch_size)))
+                   if len(c)))
