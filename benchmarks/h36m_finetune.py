@@ -15,10 +15,11 @@ Training pairs: ``--train-frames`` evenly spaced frames of ``--train-subjects`` 
 S6, S7, all four cameras; S8 is the reproduction's tuning subject and stays out), started from
 their true cameras (a training-time choice: the gradient is then that of the solution in the
 right basin). alpha and beta stay at the reproduction's tuned values. The starting dictionary is
-the reproduction's (reused from its cache, or learned with its settings when absent). Settings
+the reproduction's (reused from its cache, or learned with its settings when absent). The
+fine-tuning itself is :func:`sdm_jax.finetune.finetune` (``sdm finetune``). Settings
 (``--schedule``, steps, frames, peak step; optional checkpoint selection on other S8 frames with
 ``--select-frames``) are compared on the reproduction's S8 validation frames, never on the test
-set. ``benchmarks.reproduce`` runs the chosen recipe (``reproduce.FINETUNE``) itself.
+set. ``benchmarks.reproduce`` runs the chosen recipe (``sdm_jax.recipes.FINETUNE_RECIPES``) itself.
 
     python benchmarks/h36m_finetune.py --data-root ../shared/data --out benchmarks/results/
 """
@@ -36,6 +37,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
+
+from sdm_jax.recipes import TUNED  # noqa: E402
 
 
 def _log(msg):
@@ -74,8 +77,10 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true",
                     help="smoke run: K = 16 dictionary (40 learning steps), 32 training frames, "
                          "2 steps, 12 validation / test frames; checks the plumbing only")
-    ap.add_argument("--alpha", type=float, default=0.1, help="the reproduction's tuned alpha")
-    ap.add_argument("--beta", type=float, default=1.0, help="the reproduction's tuned beta")
+    ap.add_argument("--alpha", type=float, default=TUNED["h36m"][0],
+                    help="the reproduction's tuned alpha (sdm_jax.recipes.TUNED)")
+    ap.add_argument("--beta", type=float, default=TUNED["h36m"][1],
+                    help="the reproduction's tuned beta (sdm_jax.recipes.TUNED)")
     args = ap.parse_args(argv)
     K, learn_steps = None, None
     if args.quick:
@@ -86,7 +91,9 @@ def main(argv=None) -> int:
     import jax
 
     from benchmarks import reproduce as rep
+    from sdm_jax.finetune import check_subjects, finetune
 
+    check_subjects("h36m", args.train_subjects, "fine-tuning")   # S9, S11: before learning
     t0 = time.perf_counter()
     s = rep.SETTINGS["h36m"]
     learn = dict(rep.LEARN, **s["learn"])
@@ -95,8 +102,6 @@ def main(argv=None) -> int:
     D, info, skeleton, desc = rep.training_set("h36m", args.data_root, s["train_every"], False)
     dic, _ = rep.learn_or_load("h36m", D, info, skeleton, desc, method="sdm", K=K, Kv=K,
                                learn=learn, cache=args.cache)
-    if set(args.train_subjects) & {"S9", "S11"}:
-        raise SystemExit("S9 and S11 are the test subjects: not for training")
     held_out = not (set(args.train_subjects) & set(s["val_subjects"]))
     if args.select_frames > 0 and not held_out:
         raise SystemExit("--select-frames needs S8 held out of --train-subjects")
@@ -116,27 +121,26 @@ def main(argv=None) -> int:
         rest = np.setdiff1d(np.arange(s8.num_frames), used)
         pick = np.random.default_rng(2).choice(rest, size=min(args.select_frames, rest.size),
                                                replace=False)
-        sel = s8.take(np.sort(pick))
-        select = (sel.x2d.astype(np.float32), sel.gt3d.astype(np.float32),
-                  rep.oracle_cameras(sel, dic).astype(np.float32))
+        select = s8.take(np.sort(pick))     # true-camera starts come with it (finetune)
     _log(f"validation {val.num_frames} (S8), checkpoint selection "
-         f"{0 if select is None else select[0].shape[0]} (S8), test {test.num_frames} (S9)")
+         f"{0 if select is None else select.num_frames} (S8), test {test.num_frames} (S9)")
 
     t = time.perf_counter()
-    tuned, res, n_train = rep.finetune(
-        "h36m", dic, args.data_root, alpha=args.alpha, beta=args.beta,
-        train_subjects=args.train_subjects, train_frames=args.train_frames, steps=args.steps,
+    tuned, res = finetune(
+        dic, args.data_root / s["train_file"], protocol="h36m", subjects=args.train_subjects,
+        validation=select, train_frames=args.train_frames, steps=args.steps,
         batch_size=args.batch_size, learning_rate=args.learning_rate, schedule=args.schedule,
-        seed=args.seed, train_hyper=args.train_hyper, validation=select,
+        seed=args.seed, alpha=args.alpha, beta=args.beta, train_hyper=args.train_hyper,
         eval_every=args.eval_every)
+    n_train = res.train_frames
     fit_s = time.perf_counter() - t
     _log(f"fit: {n_train} frames of {' '.join(args.train_subjects)}, {args.steps} steps in "
          f"{fit_s:.0f} s; loss first 10 {np.mean(res.losses[:10]):.1f}, last 10 "
          f"{np.mean(res.losses[-10:]):.1f} mm")
-    if res.validation:
+    if res.checkpoints:
         _log("checkpoint selection (S8, true camera): " + ", ".join(
-            f"{k}: {v:.2f}" for k, v in res.validation) + f"; kept step {res.best_step}")
-    alpha_ft, beta_ft = float(res.layer.alpha), float(res.layer.beta)
+            f"{k}: {v:.2f}" for k, v in res.checkpoints) + f"; kept step {res.best_step}")
+    alpha_ft, beta_ft = res.alpha, res.beta
     if args.save_dictionary is not None:
         tuned.save(args.save_dictionary)
 
@@ -169,13 +173,13 @@ def main(argv=None) -> int:
                   "steps": args.steps, "batch_size": args.batch_size,
                   "learning_rate": args.learning_rate, "schedule": args.schedule,
                   "seed": args.seed, "select_frames": 0 if select is None else
-                  select[0].shape[0], "eval_every": args.eval_every,
+                  select.num_frames, "eval_every": args.eval_every,
                   "alpha": args.alpha, "beta": args.beta,
                   "train_hyper": args.train_hyper,
                   "start": "true camera (training only)", "loss": "PA-MPJPE (mm)",
                   "jax": jax.__version__, "backend": jax.default_backend()},
         "losses": [float(v) for v in res.losses], "fit_s": fit_s, "results": rows,
-        "checkpoints": [[int(k), float(v)] for k, v in res.validation],
+        "checkpoints": [[int(k), float(v)] for k, v in res.checkpoints],
         "best_step": int(res.best_step),
         "wall_s": time.perf_counter() - t0,
     }

@@ -185,10 +185,11 @@ def learn_or_load(protocol, D, info, skeleton, desc, *, method, K, Kv, learn, ca
 # PA-MPJPE through the implicit layer closes most of it. The recipe (cosine decay from 1e-3 over
 # 1,500 steps of 32 frames, true-camera starts) was chosen with S8 held out
 # (benchmarks/h36m_finetune.py, h36m_gap.md section 8); with it the last iterate is as good as the
-# best checkpoint, so the final dictionary is retrained on all five training subjects.
-FINETUNE = {"h36m": {"train_subjects": ["S1", "S5", "S6", "S7", "S8"], "train_frames": 25000,
-                     "steps": 1500, "batch_size": 32, "learning_rate": 1e-3,
-                     "schedule": "cosine", "seed": 0}}
+# best checkpoint, so the final dictionary is retrained on all five training subjects, with no
+# validation split. Its one home is sdm_jax.recipes.FINETUNE_RECIPES (sdm finetune's defaults).
+from sdm_jax.recipes import FINETUNE_RECIPES  # noqa: E402
+
+FINETUNE = {"h36m": dict(FINETUNE_RECIPES["h36m"])}
 FINETUNE_QUICK = {"train_frames": 32, "steps": 2, "batch_size": 8}
 FT_ROWS = (("Ours, mean start", "mean"), ("Ours multistart", "multistart"),
            ("Ours+refined", "convex"), ("from the true camera", None))
@@ -197,44 +198,27 @@ FT_ROWS = (("Ours, mean start", "mean"), ("Ours multistart", "multistart"),
 def finetune(protocol, dic, data_root, *, alpha, beta, train_subjects, train_frames, steps,
              batch_size, learning_rate, schedule, seed, train_hyper=False, validation=None,
              eval_every=100, progress=True):
-    """Fine-tune an SDM dictionary through the solver (:func:`sdm_jax.nn.fit`).
+    """The reproduction's fine-tuning: :func:`sdm_jax.finetune.finetune` on every frame of
+    ``train_subjects`` (all cameras) of ``data_root``'s Human3.6M file, true-camera starts.
 
-    Training pairs: ``train_frames`` evenly spaced 2D/3D frames of ``train_subjects`` (all
-    cameras), each started from its true camera so the gradient is that of the solution in the
-    right basin. ``schedule``: ``"constant"`` or ``"cosine"`` (decay from ``learning_rate`` to 0).
-    ``validation``: optional ``(x2d, gt3d, R0)`` frames for checkpoint selection.
+    ``validation``: ``None`` (the recipe: no held-out split, the last iterate is kept) or a
+    :class:`sdm_jax.protocols.ProtocolSet` of frames for checkpoint selection.
 
-    Returns ``(Dictionary, FitResult, number of training frames)``; the dictionary keeps
-    ``dic``'s metadata plus a ``fine_tuned`` record of these settings.
+    Returns ``(Dictionary, FinetuneReport, number of training frames)``; the dictionary keeps
+    ``dic``'s metadata plus a ``fine_tuned`` record of these settings and the solver weights.
     """
-    import optax
-
-    from sdm_jax.nn import SDMLayer, fit
+    from sdm_jax.finetune import finetune as finetune_dictionary
 
     if protocol != "h36m":
-        raise ValueError(f"fine-tuning needs 2D/3D training pairs; only h36m has them here, "
+        raise ValueError(f"the reproduction fine-tunes only h36m (the recipe was chosen there), "
                          f"not {protocol!r}")
-    if set(train_subjects) & {"S9", "S11"}:
-        raise ValueError("S9 and S11 are the Human3.6M test subjects: not for training")
-    if schedule not in ("constant", "cosine"):
-        raise ValueError(f"schedule must be 'constant' or 'cosine', got {schedule!r}")
-    train = build_set(protocol, data_root, stride=1, max_frames=train_frames,
-                      subjects=list(train_subjects))
-    R0 = oracle_cameras(train, dic).astype(np.float32)
-    lr = optax.cosine_decay_schedule(learning_rate, steps) if schedule == "cosine" else \
-        learning_rate
-    res = fit(SDMLayer.from_dictionary(dic, alpha, beta), train.x2d.astype(np.float32),
-              train.gt3d.astype(np.float32), steps=steps, learning_rate=lr,
-              batch_size=batch_size, train_hyper=train_hyper, R0=R0, progress=progress,
-              seed=seed, validation=validation, eval_every=eval_every)
-    record = {"train_subjects": list(train_subjects), "train_frames": train.num_frames,
-              "steps": steps, "batch_size": batch_size, "learning_rate": learning_rate,
-              "schedule": schedule, "seed": seed, "alpha": alpha, "beta": beta,
-              "train_hyper": train_hyper, "best_step": res.best_step,
-              "loss": "PA-MPJPE (mm)", "start": "true camera (training only)"}
-    tuned = res.layer.to_dictionary(skeleton=dic.skeleton,
-                                    metadata={**dic.metadata, "fine_tuned": record})
-    return tuned, res, train.num_frames
+    tuned, report = finetune_dictionary(
+        dic, data_root / SETTINGS["h36m"]["train_file"], protocol="h36m",
+        subjects=list(train_subjects), validation=validation, train_frames=train_frames,
+        steps=steps, batch_size=batch_size, learning_rate=learning_rate, schedule=schedule,
+        seed=seed, alpha=alpha, beta=beta, train_hyper=train_hyper, eval_every=eval_every,
+        progress=progress)
+    return tuned, report, report.train_frames
 
 
 def finetune_or_load(protocol, dic, alpha, beta, data_root, cache: Path, quick=False):

@@ -1,15 +1,21 @@
-"""benchmarks/h36m_finetune.py: the report helpers on a known result, and a smoke run on the real
-Human3.6M files (skips without ../shared; slow: it learns a K = 16 dictionary and compiles the
-implicit layer)."""
+"""benchmarks/h36m_finetune.py: the report helpers on a known result, the reproduction's
+fine-tuning as a call of :func:`sdm_jax.finetune.finetune` with its cache key unchanged, and a
+smoke run on the real Human3.6M files (skips without ../shared; slow: it learns a K = 16
+dictionary and compiles the implicit layer)."""
 
 from __future__ import annotations
 
 import json
+from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
+import sdm_jax.finetune
 from benchmarks import h36m_finetune as ft
+from benchmarks import reproduce as rp
+from sdm_jax import Dictionary
 
 LABELS = ("Ours+refined", "Ours multistart", "from the true camera")
 
@@ -50,3 +56,34 @@ def test_quick_run_writes_finite_results(shared_dir, tmp_path):
             assert np.isfinite(row[lb]["pa_mpjpe_mm"]) and row[lb]["pa_mpjpe_mm"] > 0
     assert (tmp_path / "h36m_finetune_quick.md").exists()
     assert (tmp_path / "h36m_finetune_quick.png").exists()
+
+
+def test_the_reproduction_recipe_and_its_cache_key_are_unchanged():
+    # the settings hashed into the cached fine-tuned dictionary's name: the literal values the
+    # reproduction has always used, now read from sdm_jax.recipes.FINETUNE_RECIPES
+    assert rp.FINETUNE["h36m"] == {"train_subjects": ["S1", "S5", "S6", "S7", "S8"],
+                                   "train_frames": 25000, "steps": 1500, "batch_size": 32,
+                                   "learning_rate": 1e-3, "schedule": "cosine", "seed": 0}
+    settings = {**rp.FINETUNE["h36m"], "alpha": 0.1, "beta": 1.0, "code_version": "0.1.0"}
+    # the key the code before sdm_jax.finetune gave these atoms and settings
+    assert rp._cache_key(np.arange(6, dtype=np.float32), settings) == "3098fc2066e4859b"
+
+
+def test_the_reproduction_calls_the_package(monkeypatch):
+    calls = []
+
+    def fake(dictionary, data, **kw):
+        calls.append((data, kw))
+        return dictionary, SimpleNamespace(train_frames=7, losses=[1.0], wall_s=0.5)
+
+    monkeypatch.setattr(sdm_jax.finetune, "finetune", fake)
+    d = Dictionary.default("sdm")
+    out, rep, n = rp.finetune("h36m", d, Path("/data"), alpha=0.2, beta=3.0,
+                              **rp.FINETUNE["h36m"])
+    assert out is d and n == 7 == rep.train_frames
+    data, kw = calls[0]
+    assert data == Path("/data/h36m/positions_3d_10hz.npz") and kw["protocol"] == "h36m"
+    assert kw["validation"] is None and kw["subjects"] == ["S1", "S5", "S6", "S7", "S8"]
+    assert (kw["alpha"], kw["beta"], kw["steps"], kw["schedule"]) == (0.2, 3.0, 1500, "cosine")
+    with pytest.raises(ValueError, match="only h36m"):
+        rp.finetune("cmu", d, Path("/data"), alpha=0.2, beta=3.0, **rp.FINETUNE["h36m"])

@@ -1,0 +1,185 @@
+"""``sdm finetune``: fine-tune a dictionary through the solver on a protocol's training subjects.
+
+A thin layer over :func:`sdm_jax.finetune.finetune`; every training setting defaults to
+:data:`sdm_jax.recipes.FINETUNE_RECIPES` (the reproduction's Human3.6M recipe). The written
+dictionary records its alpha/beta, so ``sdm eval --dictionary OUT`` needs no solver flags; a JSON
+report (losses, checkpoints, the kept step) is written beside it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from sdm_jax.finetune import STARTS, TEST_SUBJECTS
+from sdm_jax.recipes import FINETUNE_RECIPES, PROTOCOLS
+
+# flag -> recipe key
+_FLAGS = {"train_frames": "train_frames", "steps": "steps", "batch_size": "batch_size",
+          "lr": "learning_rate", "schedule": "schedule", "seed": "seed"}
+VALIDATION_DEFAULT = 0.1
+
+
+def _per_protocol(key: str) -> str:
+    vals = {p: FINETUNE_RECIPES[p][key] for p in PROTOCOLS}
+    show = lambda v: " ".join(v) if isinstance(v, list) else f"{v:g}" if isinstance(v, float) \
+        else str(v)
+    if len({show(v) for v in vals.values()}) == 1:
+        return f"{show(next(iter(vals.values())))} for every protocol"
+    return "; ".join(f"{p} {show(v)}" for p, v in vals.items())
+
+
+def parse_validation(words):
+    """``--validation`` words -> a fraction (float), ``None`` ("none") or subject names."""
+    if words is None:
+        return VALIDATION_DEFAULT
+    if len(words) == 1 and words[0].lower() == "none":
+        return None
+    if len(words) == 1:
+        try:
+            return float(words[0])
+        except ValueError:
+            pass
+    return list(words)
+
+
+def add_data_flags(p, *, subjects_help: str) -> None:
+    """The protocol and data flags shared by ``sdm finetune`` and ``sdm tune``."""
+    p.add_argument("--protocol", required=True, choices=PROTOCOLS)
+    p.add_argument("--data", required=True, type=Path,
+                   help="the protocol's 3D file: h36m positions_3d_10hz.npz (or VideoPose3D / "
+                        "h5 layout), humaneva data_3d_humaneva15.npz, cmu positions_3d.npz")
+    p.add_argument("--cameras", type=Path, default=None,
+                   help="h36m: cameras.h5 (default: next to --data)")
+    p.add_argument("--views", nargs="+", default=None,
+                   help="h36m: cameras to project into, 1..4 or ids (default all four)")
+    p.add_argument("--data2d", type=Path, default=None,
+                   help="humaneva: 2D file (default data_2d_humaneva15_gt.npz next to --data)")
+    p.add_argument("--camera", type=int, default=None, help="humaneva: 0/1/2 = C1/C2/C3 "
+                                                            "(default C1)")
+    p.add_argument("--allow-pickle", action="store_true",
+                   help="allow reading pickled files (VideoPose3D / HumanEva); trusted files only")
+    p.add_argument("--subjects", nargs="+", default=None, help=subjects_help)
+    test = "; ".join(f"{p} {' '.join(s)}" for p, s in TEST_SUBJECTS.items())
+    p.add_argument("--allow-test-subjects", action="store_true",
+                   help=f"allow the protocol's test subjects ({test}), refused by default")
+
+
+def build_options(args) -> dict:
+    """The protocol builder's options from the data flags (only those that apply)."""
+    opts = {}
+    if args.protocol == "h36m":
+        if args.views is not None:
+            opts["views"] = args.views
+    elif args.views is not None:
+        raise ValueError("--views applies to h36m only")
+    if args.protocol == "humaneva":
+        if args.data2d is not None:
+            opts["data2d"] = args.data2d
+        if args.camera is not None:
+            opts["camera"] = args.camera
+    elif args.data2d is not None or args.camera is not None:
+        raise ValueError("--data2d and --camera apply to humaneva only")
+    if args.protocol != "cmu":
+        opts["allow_pickle"] = args.allow_pickle
+    if args.cameras is not None and args.protocol != "h36m":
+        raise ValueError("--cameras applies to h36m only")
+    return opts
+
+
+def register(subparsers) -> argparse.ArgumentParser:
+    from sdm_jax.cli._common import add_solver_weights
+
+    p = subparsers.add_parser(
+        "finetune", help="fine-tune an SDM dictionary through the solver on a protocol's "
+                         "training subjects (Adam on PA-MPJPE, implicit gradients)",
+        description="Fine-tune an SDM dictionary through the solver: Adam on the PA-MPJPE of "
+                    "the lifted training frames, differentiated implicitly. The 2D of the "
+                    "training subjects is the protocol's (h36m: their 3D projected into the four "
+                    "cameras of cameras.h5; humaneva: the file's 2D of camera C1; cmu: an "
+                    "orthographic camera circling each sequence), each frame started from its "
+                    "true camera; a validation split of whole sequences picks the checkpoint. "
+                    "The output records its alpha/beta (sdm eval --dictionary OUT needs no "
+                    "solver flags). Training settings default to the protocol's recipe "
+                    "(sdm_jax.recipes.FINETUNE_RECIPES; for h36m the paper reproduction's).")
+    add_data_flags(p, subjects_help=f"training subjects, cmu: splits (default: "
+                                    f"{_per_protocol('train_subjects')})")
+    p.add_argument("--dictionary", required=True, type=Path, help="SDM dictionary to start from")
+    p.add_argument("--out", required=True, type=Path, help="fine-tuned dictionary (.npz)")
+    p.add_argument("--report", type=Path, default=None,
+                   help="JSON report (default: --out with the suffix .json)")
+    p.add_argument("--validation", nargs="+", default=None, metavar="SPEC",
+                   help="checkpoint-selection frames: a fraction of the training sequences held "
+                        "out (whole sequences), or subject names held out of the training "
+                        "subjects, or 'none' (keep the last step) "
+                        f"(default: {VALIDATION_DEFAULT:g})")
+    p.add_argument("--val-frames", type=int, default=100,
+                   help="at most this many validation frames, evenly spaced (default: 100)")
+    p.add_argument("--eval-every", type=int, default=100,
+                   help="steps between checkpoint evaluations (default: 100)")
+    p.add_argument("--train-frames", type=int, default=None,
+                   help="training frames, evenly spaced (default: "
+                        f"{_per_protocol('train_frames')})")
+    p.add_argument("--steps", type=int, default=None,
+                   help=f"Adam steps (default: {_per_protocol('steps')})")
+    p.add_argument("--batch-size", type=int, default=None,
+                   help=f"frames per step (default: {_per_protocol('batch_size')})")
+    p.add_argument("--lr", type=float, default=None,
+                   help=f"(peak) Adam step (default: {_per_protocol('learning_rate')})")
+    p.add_argument("--schedule", choices=("constant", "cosine"), default=None,
+                   help="constant step, or cosine decay to 0 over the run (default: "
+                        f"{_per_protocol('schedule')})")
+    p.add_argument("--seed", type=int, default=None,
+                   help="seed of the minibatch order and the validation draw (default: "
+                        f"{_per_protocol('seed')})")
+    add_solver_weights(p)
+    p.add_argument("--train-hyper", action="store_true",
+                   help="also learn alpha and beta (default: kept fixed)")
+    p.add_argument("--start", choices=STARTS, default="true",
+                   help="training starts: each frame's true camera (needs the dictionary's "
+                        "recorded mean shape) or the identity (default: true)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args) -> int:
+    from sdm_jax.dictionary import Dictionary
+    from sdm_jax.finetune import finetune
+
+    for flag in ("val_frames", "eval_every", "train_frames", "steps", "batch_size"):
+        v = getattr(args, flag)
+        if v is not None and v < 1:
+            raise ValueError(f"--{flag.replace('_', '-')} must be >= 1, got {v}")
+    if not args.data.exists():
+        raise FileNotFoundError(f"--data not found: {args.data}")
+    dic = Dictionary.load(args.dictionary)
+    kw = {key: getattr(args, flag) for flag, key in _FLAGS.items()}
+    validation = parse_validation(args.validation)
+    print(f"sdm finetune: {args.protocol}, start {dic!r} ({args.dictionary})")
+    tuned, report = finetune(
+        dic, args.data, protocol=args.protocol, cameras=args.cameras, subjects=args.subjects,
+        validation=validation, val_frames=args.val_frames, eval_every=args.eval_every,
+        alpha=args.alpha, beta=args.beta, train_hyper=args.train_hyper, start=args.start,
+        allow_test_subjects=args.allow_test_subjects, build_options=build_options(args),
+        progress=not args.quiet, **kw)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    tuned.save(args.out)
+    rpath = args.report or args.out.with_suffix(".json")
+    out = {"command": "sdm finetune", "dictionary": str(args.dictionary), "out": str(args.out),
+           "data": str(args.data), **report.to_dict()}
+    rpath.write_text(json.dumps(out, indent=1))
+    k = min(10, len(report.losses))
+    first, last = (sum(report.losses[:k]) / k, sum(report.losses[-k:]) / k)
+    print(f"trained on {report.train_frames} frames of {' '.join(report.train_subjects)}; "
+          f"{report.settings['steps']} steps, training PA-MPJPE {first:.1f} -> {last:.1f} mm "
+          f"(mean of the first / last {k})")
+    print(f"validation: {report.validation}")
+    if report.checkpoints:
+        how = "true-camera" if report.settings["start"] == "true" else "identity"
+        print(f"validation PA-MPJPE ({how} start) {report.validation_start:.2f} mm at the "
+              f"start, {report.validation_best:.2f} mm kept (step {report.best_step})")
+    print(f"wrote {args.out}: alpha={report.alpha:g} beta={report.beta:g} recorded; "
+          f"report {rpath} ({report.wall_s:.0f} s)")
+    return 0

@@ -1,0 +1,101 @@
+"""``sdm finetune`` through the installed console script: its defaults are the recipe, the test
+subjects are refused, and (slow: the implicit layer's training step compiles for 1-2 min on 2
+cores) a 2-step run on a tiny CMU-layout file writes a dictionary that records alpha/beta."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from sdm_jax import Dictionary
+from sdm_jax.cli import main
+from sdm_jax.cli.finetune import parse_validation
+from sdm_jax.data.cmu import CMU15_INDICES, NUM_JOINTS
+from sdm_jax.recipes import FINETUNE_RECIPES
+
+
+@pytest.fixture(scope="module")
+def tiny_cmu(tmp_path_factory, example):
+    """A CMU-layout ``positions_3d.npz`` (38 joints, metres, z up): three short train sequences
+    made from the shipped example, and a test sequence of NaN that must never be read."""
+    _, gt = example
+    world = np.swapaxes(gt / 1000.0, 1, 2)[:, :, [0, 2, 1]] * [1, 1, -1]     # (F, 15, 3)
+    full = np.repeat(world[:, :1], NUM_JOINTS, axis=1)
+    full[:, list(CMU15_INDICES)] = world
+    rng = np.random.default_rng(0)
+    seqs = {f"train/walking/{k}": full[::s] + rng.normal(0, 0.01, full[::s].shape)
+            for k, s in (("a", 1), ("b", -1), ("c", 1))}
+    seqs["test/walking/d"] = full * np.nan
+    path = tmp_path_factory.mktemp("cmu") / "positions_3d.npz"
+    np.savez(path, **{k: v.astype(np.float32) for k, v in seqs.items()})
+    return path
+
+
+@pytest.fixture(scope="module")
+def tiny_dictionary(tmp_path_factory):
+    """The shipped CMU dictionary cut to 6 + 6 atoms (its metadata, mean shape included)."""
+    d = Dictionary.default("sdm")
+    d = Dictionary.from_arrays(d.Bu[:6], d.Bv[:6], skeleton=d.skeleton, metadata=d.metadata)
+    return d.save(tmp_path_factory.mktemp("dic") / "d.npz")
+
+
+def test_help_prints_the_recipe_defaults(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["finetune", "--help"])
+    assert exc.value.code == 0
+    text = " ".join(capsys.readouterr().out.split())
+    r = FINETUNE_RECIPES["h36m"]
+    assert f"Adam steps (default: {r['steps']} for every protocol)" in text
+    assert f"frames per step (default: {r['batch_size']} for every protocol)" in text
+    assert f"(default: {r['learning_rate']:g} for every protocol)" in text
+    assert "(default: cosine for every protocol)" in text
+    assert "h36m S1 S5 S6 S7 S8; humaneva Train/S1 Train/S2 Train/S3; cmu train" in text
+    assert "(default: 0.1)" in text
+
+
+def test_test_subjects_are_refused(sdm, tiny_cmu, tiny_dictionary, tmp_path, capsys):
+    out = tmp_path / "ft.npz"
+    # the console script (one start of Python and JAX), then the same entry point in-process
+    err = sdm("finetune", "--protocol", "h36m", "--data", tiny_cmu, "--subjects", "S1", "S9",
+              "--dictionary", tiny_dictionary, "--out", out, expect=2).stderr
+    assert "S9 and S11 are the Human3.6M test subjects" in err and "--allow-test-subjects" in err
+    assert main(["finetune", "--protocol", "cmu", "--data", str(tiny_cmu), "--subjects", "test",
+                 "--dictionary", str(tiny_dictionary), "--out", str(out)]) == 2
+    assert "CMU test split" in capsys.readouterr().err
+    assert main(["finetune", "--protocol", "h36m", "--data", str(tiny_cmu), "--validation",
+                 "S11", "--dictionary", str(tiny_dictionary), "--out", str(out)]) == 2
+    assert "not for validation" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_validation_words():
+    assert parse_validation(None) == 0.1 and parse_validation(["0.2"]) == 0.2
+    assert parse_validation(["none"]) is None and parse_validation(["S8"]) == ["S8"]
+    assert parse_validation(["S7", "S8"]) == ["S7", "S8"]
+
+
+@pytest.mark.slow
+def test_a_short_run_writes_a_dictionary_recording_alpha_beta(sdm, tiny_cmu, tiny_dictionary,
+                                                              tmp_path):
+    out = tmp_path / "ft.npz"
+    text = sdm("finetune", "--protocol", "cmu", "--data", tiny_cmu, "--dictionary",
+               tiny_dictionary, "--out", out, "--steps", 2, "--batch-size", 4,
+               "--train-frames", 24, "--val-frames", 8, "--eval-every", 1, "--alpha", 0.05,
+               "--quiet").stdout
+    assert "trained on 24 frames of train; 2 steps" in text
+    d = Dictionary.load(out)
+    start = Dictionary.load(tiny_dictionary)
+    assert (d.K, d.Kv, d.skeleton) == (6, 6, "cmu15") and not np.allclose(d.Bu, start.Bu)
+    solver = d.metadata["solver"]
+    assert isinstance(solver["alpha"], float) and isinstance(solver["beta"], float)
+    assert solver["alpha"] == 0.05 and solver["beta"] == start.hyperparameters["beta"]
+    assert solver["source"].startswith("sdm finetune: cmu, 2 steps on 24 frames of train")
+    assert d.metadata["fine_tuned"]["steps"] == 2
+    rep = json.loads(out.with_suffix(".json").read_text())
+    # one of the three sequences held out (0.1 of 3 rounds up to 1), 8 of its 16 frames
+    assert len(rep["validation_sequences"]) == 1 and rep["val_frames"] == 8
+    steps, losses = zip(*rep["checkpoints"])
+    assert steps == (0, 1, 2) and rep["best_step"] == steps[int(np.argmin(losses))]
+    assert all(np.isfinite(losses)) and len(rep["losses"]) == 2
