@@ -28,8 +28,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from sdm_jax._cli_learn import load_training_poses
 from sdm_jax.learn import align_to_reference, encode, learn_dictionary, prepare_training_poses
+from sdm_jax.recipes import load_training_poses
 
 
 def _maxrss_mb() -> float:

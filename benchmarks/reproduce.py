@@ -51,12 +51,15 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
+from sdm_jax.recipes import LEARN_DEFAULTS, LEARN_RECIPES, learn_overrides
+
 PROTOCOL_NAMES = ("h36m", "humaneva", "cmu")
 
 # The paper's hyperparameters (alpha, beta, K; gamma = 0.01, eta = 1 for learning), its Fig. 3
 # ranges, and default subsampling that keeps the whole run well under an hour on 2 cores.
 SETTINGS = {
-    "h36m": {"alpha": 0.4, "beta": 20.0, "K": 258, "train_file": "h36m/positions_3d_10hz.npz",
+    "h36m": {"alpha": 0.4, "beta": 20.0, "K": LEARN_RECIPES["h36m"]["K"],
+             "train_file": "h36m/positions_3d_10hz.npz",
              "train_every": 1, "sens_beta": 18.0, "sens_alpha": 0.15,
              # 2,000 frames: the standard error of a 500-frame mean (~0.9 mm) was as large as
              # the gaps to the paper being judged; HumanEva and CMU keep 500
@@ -66,21 +69,21 @@ SETTINGS = {
              # unit-norm atoms, gamma 0.01 gives ~32-100 active atoms per pose and a 2 mm 3D fit,
              # a model so expressive that the 2D lifting is ambiguous; gamma 0.1 gives ~4 (SDM)
              # and lifts better on S8 validation and S9 (benchmarks/results/h36m_gap.md).
-             "learn": {"gamma": 0.1, "learning_rate": 3e-3},
+             "learn": learn_overrides("h36m"),
              "tune_grid": {"alpha": (0.03, 0.1), "beta": (1.0, 3.0, 10.0),
                            "sr_alpha": (0.03, 0.1, 0.3), "convex_lam": (0.03, 0.1, 0.3)}},
-    "humaneva": {"alpha": 0.1, "beta": 10.0, "K": 168,
+    "humaneva": {"alpha": 0.1, "beta": 10.0, "K": LEARN_RECIPES["humaneva"]["K"],
                  "train_file": "humaneva/data_3d_humaneva15.npz", "train_every": 1,
                  "sens_beta": 10.0, "sens_alpha": 0.1,
                  "test": {"stride": 1, "max_frames": 500, "views": None},
                  "val_subjects": ["Train/S1", "Train/S2", "Train/S3"]},
-    "cmu": {"alpha": 1.5, "beta": 20.0, "K": 158, "train_file": "cmu/positions_3d.npz",
+    "cmu": {"alpha": 1.5, "beta": 20.0, "K": LEARN_RECIPES["cmu"]["K"],
+            "train_file": "cmu/positions_3d.npz",
             "train_every": 4, "sens_beta": 8.0, "sens_alpha": 1.0,
             "test": {"stride": 1, "max_frames": 500, "views": None},
             "val_subjects": ["train"]},
 }
-LEARN = {"gamma": 0.01, "eta": 1.0, "steps": 300, "batch_size": 512, "seed": 0,
-         "learning_rate": 1e-2}
+LEARN = dict(LEARN_DEFAULTS)   # the learning recipes live in sdm_jax.recipes (sdm learn's defaults)
 # Sized for a 2-core CPU (the solver runs ~10 frames/s for H36M's 516 atoms there).
 TUNE_GRID = {"alpha": (0.03, 0.1), "beta": (1.0, 3.0), "sr_alpha": (0.03, 0.1),
              "convex_lam": (0.1, 0.3)}
@@ -138,8 +141,8 @@ def _cache_key(D, settings: dict) -> str:
 
 def training_set(protocol: str, data_root: Path, every: int, allow_pickle: bool):
     """Prepared training poses ``(N, 3, P)``, their info, skeleton name and description."""
-    from sdm_jax._cli_learn import load_training_poses
     from sdm_jax.learn import prepare_training_poses
+    from sdm_jax.recipes import load_training_poses
 
     s = SETTINGS[protocol]
     poses, skeleton, desc = load_training_poses(protocol, data_root / s["train_file"],

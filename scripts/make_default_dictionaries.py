@@ -20,9 +20,13 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from sdm_jax._cli_learn import load_training_poses  # noqa: E402
-from sdm_jax.learn import align_to_reference, learn_dictionary, prepare_training_poses  # noqa: E402
-from sdm_jax.learn import reconstruction_error  # noqa: E402
+from sdm_jax.learn import (
+    align_to_reference,
+    learn_dictionary,
+    prepare_training_poses,
+    reconstruction_error,
+)
+from sdm_jax.recipes import load_training_poses
 
 
 def _default_data() -> Path:

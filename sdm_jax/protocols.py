@@ -1,4 +1,4 @@
-"""The paper's three evaluation protocols and ``sdm eval``.
+"""The paper's three evaluation protocols (the ``sdm eval`` command is in ``sdm_jax.cli.eval``).
 
 * **Human3.6M** (:func:`build_h36m`): test subject S9 (and S11 when the file has it, or any
   ``subjects`` given), all 15 actions with sub-takes merged by name, 10 Hz, ``h36m17``. Input =
@@ -21,8 +21,6 @@ length (``Z_root / f``), the usual oracle for pixel input (1 for CMU's orthograp
 
 from __future__ import annotations
 
-import argparse
-import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,6 +32,7 @@ from sdm_jax.data import cmu as cmu_data
 from sdm_jax.data import h36m as h36m_data
 from sdm_jax.data import humaneva as he_data
 from sdm_jax.data.projection import add_noise_2d, fit_camera_dlt, orbit_orthographic
+from sdm_jax.dictionary import DEFAULT_INIT, resolve_hyperparameters
 from sdm_jax.skeletons import convert, get_skeleton
 
 PROTOCOLS = ("h36m", "humaneva", "cmu")
@@ -274,9 +273,10 @@ def _to_dictionary_skeleton(ps: ProtocolSet, dictionary):
                          f"({ps.skeleton}): {exc}") from None
 
 
-def evaluate(protocol, dictionary, method: str = "sdm", alpha: float = 0.1, beta: float = 1.0,
-             init: str = "identity", *, progress: bool = False, lift_options: dict | None = None,
-             return_per_frame: bool = False, **build_options) -> dict:
+def evaluate(protocol, dictionary, method: str = "sdm", alpha: float | None = None,
+             beta: float | None = None, init=DEFAULT_INIT, *, progress: bool = False,
+             lift_options: dict | None = None, return_per_frame: bool = False,
+             **build_options) -> dict:
     """Lift a protocol's 2D and score it against the ground truth.
 
     Args:
@@ -284,7 +284,10 @@ def evaluate(protocol, dictionary, method: str = "sdm", alpha: float = 0.1, beta
         ``stride=...``, ``max_frames=...``, ...) passed to :func:`build_protocol`.
       dictionary: :class:`sdm_jax.dictionary.Dictionary`; a different skeleton is converted to
         when the joints correspond (for example the cmu15 default on Human3.6M).
-      method, alpha, beta, init: passed to :func:`sdm_jax.lift.lift`.
+      method, alpha, beta, init: passed to :func:`sdm_jax.lift.lift`; ``alpha`` / ``beta``
+        ``None`` are the dictionary's recorded values, else the package defaults
+        (:func:`sdm_jax.dictionary.resolve_hyperparameters`); ``init`` defaults to
+        :data:`~sdm_jax.dictionary.DEFAULT_INIT`.
       lift_options: further keyword arguments of ``lift`` (``max_iter``, ``tol``, ...).
       return_per_frame: add ``"per_frame"`` NumPy arrays (not JSON-serialisable).
     Returns:
@@ -306,6 +309,10 @@ def evaluate(protocol, dictionary, method: str = "sdm", alpha: float = 0.1, beta
     else:
         raise ValueError(f"protocol must be a ProtocolSet or one of {PROTOCOLS}")  # noqa: TRY004
     x2d, gt, sk = _to_dictionary_skeleton(ps, dictionary)
+    recorded = dictionary.hyperparameters["source"]
+    source = {0: recorded, 1: f"one given, the other: {recorded}", 2: "given"}[
+        (alpha is not None) + (beta is not None)]
+    alpha, beta = resolve_hyperparameters(dictionary, alpha, beta)
     t_lift = time.perf_counter()
     res = lift(x2d, dictionary, alpha=alpha, beta=beta, method=method, init=init,
                progress=progress, **(lift_options or {}))
@@ -338,7 +345,9 @@ def evaluate(protocol, dictionary, method: str = "sdm", alpha: float = 0.1, beta
         "converged_fraction": float(np.mean(res.converged)),
         "mean_iterations": float(np.mean(res.iterations)),
         "settings": {**ps.settings, "method": method, "alpha": float(alpha), "beta": float(beta),
-                     "init": init, "dictionary": repr(dictionary),
+                     "hyperparameters_source": source,
+                     "init": init if isinstance(init, str) else "given cameras",
+                     "dictionary": repr(dictionary),
                      "dictionary_skeleton": dictionary.skeleton, "eval_skeleton": sk.name,
                      "lift_options": dict(lift_options or {}),
                      "mpjpe_scale": "prediction * Z_root / f (true root depth); 1 for cmu"},
@@ -365,89 +374,13 @@ def format_table(result: dict) -> str:
     return "\n".join(rows)
 
 
-# -- CLI ----------------------------------------------------------------------------------------
-def add_eval_parser(subparsers) -> argparse.ArgumentParser:
-    """Add the ``eval`` subcommand to an ``argparse`` subparsers object."""
-    p = subparsers.add_parser(
-        "eval", help="evaluate a dictionary on a paper protocol (H3.6M, HumanEva-I, CMU)",
-        description="Lift a protocol's test 2D and report PA-MPJPE / N-MPJPE / MPJPE in mm.")
-    p.add_argument("--protocol", required=True, choices=PROTOCOLS)
-    p.add_argument("--data", required=True, type=Path,
-                   help="3D file: positions_3d_10hz.npz (or VideoPose3D / h5 layout), "
-                        "data_3d_humaneva15.npz, or cmu positions_3d.npz")
-    p.add_argument("--cameras", type=Path, default=None,
-                   help="h36m: cameras.h5 (default: next to --data)")
-    p.add_argument("--views", nargs="+", default=None,
-                   help="h36m: cameras to use, 1..4 or ids (default all four)")
-    p.add_argument("--data2d", type=Path, default=None,
-                   help="humaneva: 2D file (default data_2d_humaneva15_gt.npz next to --data)")
-    p.add_argument("--camera", type=int, default=0, help="humaneva: 0/1/2 = C1/C2/C3")
-    p.add_argument("--subjects", nargs="+", default=None,
-                   help="h36m: default S9 (+S11 if present); humaneva: default Validate/S1-S3")
-    p.add_argument("--actions", nargs="+", default=None, help="restrict to these actions")
-    p.add_argument("--split", default="test", help="cmu: split (default test)")
-    p.add_argument("--noise-std", type=float, default=0.0, help="cmu: 2D noise std in mm")
-    p.add_argument("--seed", type=int, default=0, help="cmu: noise seed")
-    p.add_argument("--dictionary", type=Path, default=None,
-                   help="dictionary npz (default: the shipped cmu15 dictionary of --method)")
-    p.add_argument("--method", default="sdm", choices=("sdm", "sr"))
-    p.add_argument("--alpha", type=float, default=0.1)
-    p.add_argument("--beta", type=float, default=1.0)
-    p.add_argument("--init", default="identity")
-    p.add_argument("--max-iter", type=int, default=None)
-    p.add_argument("--tol", type=float, default=None)
-    p.add_argument("--stride", type=int, default=1, help="keep every n-th frame per sequence")
-    p.add_argument("--max-frames", type=int, default=None,
-                   help="then at most this many frames, evenly spaced")
-    p.add_argument("--allow-pickle", action="store_true",
-                   help="allow reading pickled files (VideoPose3D / HumanEva); trusted files only")
-    p.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.set_defaults(func=run_eval)
-    return p
-
-
-def run_eval(args) -> int:
-    """Run ``sdm eval`` from parsed arguments; prints the table, writes ``--out``."""
-    from sdm_jax.dictionary import Dictionary
-
-    dictionary = (Dictionary.load(args.dictionary) if args.dictionary is not None
-                  else Dictionary.default(args.method))
-    if args.protocol == "h36m":
-        build = {"cameras": args.cameras, "subjects": args.subjects, "actions": args.actions,
-                 "views": args.views, "allow_pickle": args.allow_pickle}
-    elif args.protocol == "humaneva":
-        build = {"data2d": args.data2d, "camera": args.camera, "allow_pickle": args.allow_pickle}
-        if args.subjects is not None:
-            build["subjects"] = args.subjects
-        if args.actions is not None:
-            build["actions"] = args.actions
-    else:
-        build = {"split": args.split, "actions": args.actions, "noise_std": args.noise_std,
-                 "seed": args.seed}
-    lift_options = {k: v for k, v in (("max_iter", args.max_iter), ("tol", args.tol))
-                    if v is not None}
-    result = evaluate(args.protocol, dictionary, args.method, args.alpha, args.beta, args.init,
-                      progress=not args.no_progress, lift_options=lift_options, data=args.data,
-                      stride=args.stride, max_frames=args.max_frames, **build)
-    print(format_table(result))
-    print(f"{result['frames']} frames, {result['wall_time_s']:.1f} s")
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(result, indent=1))
-        print(f"wrote {args.out}")
-    return 0
-
-
 __all__ = [
     "PROTOCOLS",
     "ProtocolSet",
-    "add_eval_parser",
     "build_cmu",
     "build_h36m",
     "build_humaneva",
     "build_protocol",
     "evaluate",
     "format_table",
-    "run_eval",
 ]

@@ -53,15 +53,23 @@ def view_rotation(azimuth_deg, elevation_deg=10.0):
 
 
 def draw_3d_view(ax, pose_cam, skeleton, azimuth_deg, *, elevation_deg=10.0, gt=None, title=None,
-                 half_width=None):
+                 half_width=None, fit_gt_scale=False):
     """Draw a camera-frame 3D pose ``(3, P)`` seen from a novel view (orthographic), optionally
-    over a ground-truth pose ``(3, P)`` in grey (same unit; centred independently).
+    over a ground-truth pose ``(3, P)`` in grey (centred independently, never rotated).
 
     half_width: optional fixed half extent of the axes around the pose centre.
+    fit_gt_scale: scale the ground truth to the estimate's size (ratio of their centred norms)
+      instead of assuming one unit: a weak-perspective lift is in the 2D input's units.
     """
     Rv = view_rotation(azimuth_deg, elevation_deg)
+    pose_cam = np.asarray(pose_cam, np.float64)
     if gt is not None:
-        g = Rv @ (gt - gt.mean(axis=1, keepdims=True))
+        g = np.asarray(gt, np.float64)
+        g = g - g.mean(axis=1, keepdims=True)
+        if fit_gt_scale:
+            p0 = pose_cam - pose_cam.mean(axis=1, keepdims=True)
+            g = g * (np.linalg.norm(p0) / max(np.linalg.norm(g), 1e-12))
+        g = Rv @ g
         skel = get_skeleton(skeleton)
         for i, j in skel.limbs:
             ax.plot(g[0, [i, j]], g[1, [i, j]], color="0.75", lw=3, zorder=1)
@@ -71,12 +79,14 @@ def draw_3d_view(ax, pose_cam, skeleton, azimuth_deg, *, elevation_deg=10.0, gt=
 
 
 def figure_lifts(x2d, pose3d_camera, skeleton, *, frames=None, gt=None, views=(60.0, -90.0),
-                 max_frames=6, titles=None, weights=None):
+                 max_frames=6, titles=None, weights=None, fit_gt_scale=False):
     """A page of frames: the 2D input and the 3D estimate in two novel views (Fig. 5 analog).
 
     Args:
       x2d: ``(F, 2, P)``; pose3d_camera: ``(F, 3, P)``; gt: optional ``(F, 3, P)`` ground truth
-        (camera frame), drawn in grey behind the estimate.
+        (camera frame), drawn in grey behind the estimate (the 3D panels' titles say so).
+      fit_gt_scale: scale each ground-truth pose to its estimate's size (for a lift in pixels
+        against a truth in mm); otherwise both must share one unit.
       frames: frame indices to show (default: ``max_frames`` spread evenly).
       views: azimuths (degrees) of the novel views about the camera's vertical axis.
       titles: one label per shown frame (default ``"frame i"``).
@@ -98,15 +108,23 @@ def figure_lifts(x2d, pose3d_camera, skeleton, *, frames=None, gt=None, views=(6
                 weights=None if weights is None else weights[f])
         for c, az in enumerate(views):
             draw_3d_view(axes[r, 1 + c], pose3d_camera[f], skeleton, az,
-                         gt=None if gt is None else gt[f], title=f"3D, view {az:+.0f} deg")
+                         gt=None if gt is None else gt[f], fit_gt_scale=fit_gt_scale,
+                         title=f"3D, view {az:+.0f} deg" + ("" if gt is None else
+                                                            "\n(grey: ground truth)"))
     fig.tight_layout()
     return fig
 
 
 def _pyplot():
+    import os
+    import sys
+
     import matplotlib
 
-    matplotlib.use("Agg", force=False)
+    # Agg only when nobody chose a backend: a notebook's inline backend (MPLBACKEND, or pyplot
+    # already imported) must keep its figures
+    if not os.environ.get("MPLBACKEND") and "matplotlib.pyplot" not in sys.modules:
+        matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
     return plt

@@ -1,4 +1,3 @@
-import argparse
 import json
 
 import numpy as np
@@ -137,20 +136,28 @@ def test_cmu15_dictionary_on_h36m_through_the_correspondence(data, monkeypatch):
     assert r["settings"]["eval_skeleton"] == "cmu15"
 
 
-def test_cli(data, tmp_path):
+def test_evaluate_defaults_come_from_the_dictionary(data, monkeypatch):
+    """alpha / beta None: the dictionary's recorded values (else the package defaults), init
+    DEFAULT_INIT; all three reach lift and the result's settings."""
+    from sdm_jax.dictionary import DEFAULT_ALPHA, DEFAULT_BETA, DEFAULT_INIT
+
+    ps = P.build_cmu(data / "cmu/positions_3d.npz", max_frames=5)
+    seen = []
+
+    def fake(x2d, dictionary, **kw):
+        seen.append(kw)
+        return lift_module.LiftResult(None, ps.gt3d + 1.0, None, None, None, None,
+                                      np.ones(5), np.ones(5, bool), None, None)
+
+    monkeypatch.setattr(lift_module, "lift", fake)
     d = crude_dictionary(P.build_cmu(data / "cmu/positions_3d.npz", stride=50).gt3d, "cmu15")
-    d.save(tmp_path / "d.npz")
-    parser = argparse.ArgumentParser()
-    P.add_eval_parser(parser.add_subparsers(dest="cmd"))
-    out = tmp_path / "res.json"
-    args = parser.parse_args(["eval", "--protocol", "cmu", "--data",
-                              str(data / "cmu/positions_3d.npz"), "--dictionary",
-                              str(tmp_path / "d.npz"), "--max-frames", "8", "--max-iter", "30",
-                              "--noise-std", "2", "--out", str(out), "--no-progress"])
-    assert args.func(args) == 0
-    res = json.loads(out.read_text())
-    for k in ("pa_mpjpe_mm", "n_mpjpe_mm", "mpjpe_mm", "per_action", "per_joint", "frames",
-              "settings", "wall_time_s"):
-        assert k in res
-    assert res["frames"] == 8 and res["settings"]["noise_std_mm"] == 2.0
-    assert res["settings"]["lift_options"] == {"max_iter": 30}
+    r = P.evaluate(ps, d)
+    assert (seen[-1]["alpha"], seen[-1]["beta"], seen[-1]["init"]) == \
+        (DEFAULT_ALPHA, DEFAULT_BETA, DEFAULT_INIT)
+    assert r["settings"]["hyperparameters_source"] == "package default"
+    tuned = d.with_hyperparameters(0.03, 3.0, "test grid")
+    r = P.evaluate(ps, tuned, beta=5.0)
+    assert (seen[-1]["alpha"], seen[-1]["beta"]) == (0.03, 5.0)
+    assert (r["settings"]["alpha"], r["settings"]["beta"]) == (0.03, 5.0)
+    assert r["settings"]["hyperparameters_source"] == "one given, the other: test grid"
+    assert r["pa_mpjpe_mm"] < 1e-3          # a translated truth is a perfect lift

@@ -111,3 +111,34 @@ def test_bad_suffix(tmp_path, example):
         viz.save_poses_figure(tmp_path / "a.bmpx", poses_file(x2d, gt))
     with pytest.raises(ValueError, match="animations are written as"):
         viz.animation_writer(".avi", 10)
+
+
+def test_ground_truth_drawn_under_the_estimate_in_its_scale(example):
+    """fit_gt_scale: a truth in another unit (here 1/400) is drawn at the estimate's size; the
+    grey limbs then lie exactly on the coloured ones when the estimate is the truth."""
+    _, gt = example
+    est = gt[0] * 400.0 + 7.0
+    fig, ax = plt.subplots()
+    viz.draw_3d_view(ax, est, "cmu15", 60.0, gt=gt[0], fit_gt_scale=True)
+    lines = ax.get_lines()
+    grey = [ln for ln in lines if matplotlib.colors.to_hex(ln.get_color()) == "#bfbfbf"]
+    rest = [ln for ln in lines if ln not in grey]
+    assert len(grey) == len(rest) == 14
+    for g, e in zip(grey, rest, strict=True):
+        np.testing.assert_allclose(g.get_xydata(), e.get_xydata(), atol=1e-6 * 400)
+    plt.close(fig)
+    fig, ax = plt.subplots()
+    viz.draw_3d_view(ax, est, "cmu15", 60.0, gt=gt[0])      # same unit assumed: 400x smaller
+    g = ax.get_lines()[0].get_xydata()
+    assert np.ptp(g) < np.ptp(ax.get_lines()[-1].get_xydata()) / 10
+    plt.close(fig)
+
+
+def test_figure_lifts_titles_mention_the_ground_truth(example):
+    x2d, gt = example
+    fig = viz.figure_lifts(x2d, gt, "cmu15", gt=gt, max_frames=1)
+    assert "grey: ground truth" in fig.axes[1].get_title()
+    plt.close(fig)
+    fig = viz.figure_lifts(x2d, gt, "cmu15", max_frames=1)
+    assert "grey" not in fig.axes[1].get_title()
+    plt.close(fig)

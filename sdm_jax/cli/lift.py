@@ -1,9 +1,4 @@
-"""``sdm lift`` (2D keypoint file -> 3D poses file) and ``sdm show`` (poses file -> picture).
-
-The CLI owner wires :func:`add_lift_parser` and :func:`add_show_parser` into ``sdm_jax.cli``;
-each sets ``func`` to :func:`run_lift` / :func:`run_show`, which return an exit status and raise
-``ValueError`` / ``FileNotFoundError`` for bad input (``sdm_jax.cli.main`` prints those).
-"""
+"""``sdm lift``: a 2D keypoint file (COCO JSON, npz, npy, csv) -> a 3D poses file."""
 
 from __future__ import annotations
 
@@ -14,6 +9,8 @@ import warnings
 from pathlib import Path
 
 import numpy as np
+
+from sdm_jax.cli._common import add_init, add_solver_weights, hyperparameter_source
 
 LIFT_EPILOG = """\
 input formats (--format, default from the suffix):
@@ -36,7 +33,7 @@ weights: a keypoint with confidence < --min-score is missing (weight 0); the oth
 """
 
 
-def add_lift_parser(subparsers) -> argparse.ArgumentParser:
+def register(subparsers) -> argparse.ArgumentParser:
     """Add ``lift`` to an ``argparse`` subparsers object; returns the sub-parser."""
     p = subparsers.add_parser(
         "lift", help="lift 2D keypoints from a detector file (COCO JSON, npz, npy, csv) to 3D",
@@ -49,14 +46,8 @@ def add_lift_parser(subparsers) -> argparse.ArgumentParser:
                    help="dictionary .npz (default: the shipped cmu15 dictionary of --method)")
     p.add_argument("--method", choices=("sdm", "sr"), default=None,
                    help="solver (default: sdm if the dictionary has a deformation part, else sr)")
-    p.add_argument("--alpha", type=float, default=0.1, help="l1 weight (default 0.1)")
-    p.add_argument("--beta", type=float, default=10.0, help="ridge weight, beta/2 (default 10)")
-    p.add_argument("--init", choices=("multistart", "mean", "auto", "identity", "convex"),
-                   default="multistart",
-                   help="starting cameras (default: multistart, several yaw starts, the lowest "
-                        "objective kept; mean = the camera fitted to the dictionary's mean "
-                        "shape, one solve, within about 2 mm of multistart; identity = the "
-                        "paper's 'Ours')")
+    add_solver_weights(p)
+    add_init(p)
     p.add_argument("--min-score", type=float, default=0.3,
                    help="keypoints with a lower confidence are missing (default 0.3)")
     p.add_argument("--people", choices=("best", "all"), default="best",
@@ -72,7 +63,7 @@ def add_lift_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--allow-pickle", action="store_true",
                    help="allow pickled npz/npy input (only for files you trust)")
     p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
-    p.set_defaults(func=run_lift)
+    p.set_defaults(func=run)
     return p
 
 
@@ -113,10 +104,11 @@ def _joint_order(kp, order: str, d):
     return dataclasses.replace(kp, layout=None)
 
 
-def run_lift(args) -> int:
+def run(args) -> int:
     """Read ``args.input``, lift, write ``args.out`` (and ``args.plot``). Returns 0."""
     from sdm_jax import io
     from sdm_jax.data.keypoints import read_keypoints, to_skeleton
+    from sdm_jax.dictionary import resolve_hyperparameters
     from sdm_jax.lift import lift
 
     out = Path(args.out)
@@ -144,20 +136,22 @@ def run_lift(args) -> int:
             frames = to_skeleton(kp, d.skeleton, min_score=args.min_score)
         finally:
             _report(caught)
+    alpha, beta = resolve_hyperparameters(d, args.alpha, args.beta)
     t0 = time.perf_counter()
-    res = lift(frames.x2d, d, alpha=args.alpha, beta=args.beta, method=method, init=args.init,
+    res = lift(frames.x2d, d, alpha=alpha, beta=beta, method=method, init=args.init,
                weights=frames.weights, max_iter=args.max_iter, progress=not args.quiet)
     wall = time.perf_counter() - t0
     meta = {"input": str(args.input), "input_layout": kp.layout or d.skeleton,
             "dictionary": dname, "init": args.init, "min_score": args.min_score,
             "people": args.people,
+            "hyperparameters_source": hyperparameter_source(d, args.alpha, args.beta),
             "skipped": [list(s) for s in frames.skipped]}
-    poses = io.from_lift(frames, res, method=method, alpha=args.alpha, beta=args.beta,
-                         metadata=meta)
+    poses = io.from_lift(frames, res, method=method, alpha=alpha, beta=beta, metadata=meta)
     io.save(out, poses)
     if not args.quiet:
         print(f"sdm lift: {poses.num_frames} frame(s) from {args.input} "
-              f"({len(frames.skipped)} skipped), {d!r}, method={method}: "
+              f"({len(frames.skipped)} skipped), {d!r}, method={method} init={args.init} "
+              f"alpha={alpha:g} beta={beta:g}: "
               f"median residual {np.median(poses.residual):.2f} px, converged "
               f"{poses.converged.mean():.0%}, {wall:.1f} s")
         print(f"wrote {out}")
@@ -167,50 +161,4 @@ def run_lift(args) -> int:
         save_poses_figure(args.plot, poses)
         if not args.quiet:
             print(f"wrote {args.plot}")
-    return 0
-
-
-def add_show_parser(subparsers) -> argparse.ArgumentParser:
-    """Add ``show`` to an ``argparse`` subparsers object; returns the sub-parser."""
-    p = subparsers.add_parser(
-        "show", help="draw a lifted-poses file: 2D input beside two novel 3D views",
-        description="Draw the 2D input beside the 3D estimate in two novel views (left limbs "
-                    "blue, right red, missing joints hollow). A .gif (Pillow) or .mp4 (ffmpeg) "
-                    "animates every frame; a still picture shows up to --max-frames frames.")
-    p.add_argument("result", metavar="RESULT", help="poses file written by 'sdm lift'")
-    p.add_argument("--out", required=True, help=".png/.pdf/.svg/.jpg, or .gif/.mp4")
-    p.add_argument("--frames", default=None,
-                   help="frame indices (rows of the file) to draw, e.g. '0,5,9' or '0:40'")
-    p.add_argument("--max-frames", type=int, default=6, help="still picture: frames shown")
-    p.add_argument("--fps", type=float, default=10.0, help="animation frame rate")
-    p.set_defaults(func=run_show)
-    return p
-
-
-def _parse_frames(text, F: int):
-    if text is None:
-        return None
-    try:
-        if ":" in text:
-            parts = [int(v) if v else None for v in text.split(":")]
-            idx = np.arange(F)[slice(*parts)]
-        else:
-            idx = np.array([int(v) for v in text.split(",") if v.strip()])
-    except ValueError:
-        raise ValueError(f"--frames: expected 'i,j,k' or 'start:stop[:step]', "
-                         f"got {text!r}") from None
-    if idx.size == 0 or idx.min() < -F or idx.max() >= F:
-        raise ValueError(f"--frames {text!r}: the file has {F} frames (0..{F - 1})")
-    return idx % F
-
-
-def run_show(args) -> int:
-    """Draw ``args.result`` to ``args.out``. Returns 0."""
-    from sdm_jax import io
-    from sdm_jax.viz import save_poses_figure
-
-    poses = io.load(args.result)
-    frames = _parse_frames(args.frames, poses.num_frames)
-    save_poses_figure(args.out, poses, frames=frames, max_frames=args.max_frames, fps=args.fps)
-    print(f"wrote {args.out}")
     return 0

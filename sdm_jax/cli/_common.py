@@ -1,0 +1,68 @@
+"""Helpers shared by the ``sdm`` subcommands: solver-weight flags and their help text."""
+
+from __future__ import annotations
+
+import json
+from functools import cache
+from importlib import resources
+
+import numpy as np
+
+from sdm_jax.dictionary import DEFAULT_ALPHA, DEFAULT_BETA, DEFAULT_INIT
+from sdm_jax.lift import INITS
+
+INIT_HELP = (f"starting cameras (default: {DEFAULT_INIT}, i.e. mean when the dictionary records "
+             "its mean training shape, as every learned and shipped one does, else identity; "
+             "mean = each frame's camera fitted to that shape, one solve; multistart = several "
+             "yaw starts, the lowest objective kept; identity = the paper's 'Ours'; convex = "
+             "the convex relaxation's camera and codes, the paper's 'Ours+refined')")
+
+
+@cache
+def shipped_hyperparameters(method: str) -> tuple[float, float]:
+    """``(alpha, beta)`` the shipped ``cmu15_<method>.npz`` records, else the package defaults.
+
+    Reads the file's metadata only (no arrays), so building the parser stays cheap.
+    """
+    ref = resources.files("sdm_jax") / "assets" / f"cmu15_{method}.npz"
+    with resources.as_file(ref) as p, np.load(p, allow_pickle=False) as f:
+        rec = json.loads(str(f["metadata"])).get("solver") or {}
+    return float(rec.get("alpha", DEFAULT_ALPHA)), float(rec.get("beta", DEFAULT_BETA))
+
+
+def _num(v: float) -> str:
+    return f"{v:g}"
+
+
+def add_solver_weights(p, *, shipped_only: bool = False) -> None:
+    """Add ``--alpha`` / ``--beta`` (default ``None``: the dictionary's recorded values).
+
+    ``shipped_only``: the command always uses a shipped dictionary (``sdm demo``), so the help
+    prints its values; otherwise it prints the rule and the shipped dictionaries' values.
+    """
+    (sa, sb), (ra, _) = shipped_hyperparameters("sdm"), shipped_hyperparameters("sr")
+    if shipped_only:
+        a_def = f"the shipped dictionary's recorded alpha: {_num(sa)} (sdm), {_num(ra)} (sr)"
+        b_def = f"the shipped dictionary's recorded beta: {_num(sb)}"
+    else:
+        a_def = (f"the dictionary's recorded alpha, else {_num(DEFAULT_ALPHA)}; the shipped "
+                 f"default dictionaries record {_num(sa)} (sdm) and {_num(ra)} (sr)")
+        b_def = (f"the dictionary's recorded beta, else {_num(DEFAULT_BETA)}; the shipped sdm "
+                 f"dictionary records {_num(sb)}")
+    p.add_argument("--alpha", type=float, default=None,
+                   help=f"l1 weight on the sparse codes (default: {a_def})")
+    p.add_argument("--beta", type=float, default=None,
+                   help=f"ridge weight on the dense codes, beta/2 ||cv||^2 (default: {b_def})")
+
+
+def add_init(p) -> None:
+    p.add_argument("--init", choices=INITS, default=DEFAULT_INIT, help=INIT_HELP)
+
+
+def hyperparameter_source(dictionary, alpha, beta) -> str:
+    """Where the (alpha, beta) a command used came from, for its summary and output file."""
+    given = [n for n, v in (("alpha", alpha), ("beta", beta)) if v is not None]
+    if len(given) == 2:
+        return "command line"
+    rec = dictionary.hyperparameters["source"]
+    return rec if not given else f"{given[0]} from the command line, the other: {rec}"

@@ -1,0 +1,76 @@
+"""``sdm learn``: the handler runs, its defaults are the protocol's recipe, and the output
+records the recipe's tuned solver weights."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sdm_jax import Dictionary
+from sdm_jax.cli import build_parser, main
+from sdm_jax.cli.learn import settings
+from sdm_jax.data.cmu import CMU15_INDICES, NUM_JOINTS
+from sdm_jax.dictionary import resolve_hyperparameters
+from sdm_jax.recipes import LEARN_RECIPES, TUNED
+
+
+@pytest.fixture(scope="module")
+def tiny_cmu(tmp_path_factory, example):
+    """A CMU-layout ``positions_3d.npz`` (38 joints, metres, z up) of two short train
+    sequences made from the shipped example, and one test sequence that must not be read."""
+    _, gt = example
+    world = np.swapaxes(gt / 1000.0, 1, 2)[:, :, [0, 2, 1]] * [1, 1, -1]     # (F, 15, 3)
+    full = np.repeat(world[:, :1], NUM_JOINTS, axis=1)
+    full[:, list(CMU15_INDICES)] = world
+    rng = np.random.default_rng(0)
+    seqs = {"train/walking/a": full, "train/walking/b": full[::-1] + rng.normal(0, 0.01,
+                                                                                 full.shape),
+            "test/walking/c": full * np.nan}
+    path = tmp_path_factory.mktemp("cmu") / "positions_3d.npz"
+    np.savez(path, **{k: v.astype(np.float32) for k, v in seqs.items()})
+    return path
+
+
+def test_learn(sdm, tiny_cmu, tmp_path, example):
+    out = tmp_path / "d.npz"
+    text = sdm("learn", "--protocol", "cmu", "--data", tiny_cmu, "--every", 1, "--K", 8,
+               "--steps", 5, "--batch-size", 16, "--out", out, "--quiet").stdout
+    F = example[0].shape[0]
+    assert f"cmu positions_3d.npz: train; 2 sequences, every 1th frame, {2 * F} poses" in text
+    d = Dictionary.load(out)
+    assert (d.K, d.Kv, d.skeleton) == (8, 8, "cmu15")
+    meta = d.metadata
+    rec = LEARN_RECIPES["cmu"]
+    assert meta["gamma"] == rec["gamma"] and meta["eta"] == rec["eta"] and meta["steps"] == 5
+    assert meta["recipe"]["learning_rate"] == rec["learning_rate"]
+    assert meta["normalisation"]["frame_skeleton"] == "cmu15"
+    assert np.shape(meta["normalisation"]["mean_shape"]) == (3, 15)
+    assert 0 < meta["final_objective"] < 1.0 and np.isfinite(meta["final_rms"])
+    assert d.hyperparameters == {"alpha": TUNED["cmu"][0], "beta": TUNED["cmu"][1],
+                                 "source": "recipe: reproduction's tuned values for cmu"}
+    assert resolve_hyperparameters(d) == TUNED["cmu"]
+
+
+def test_learn_defaults_are_the_recipe(capsys):
+    args = build_parser().parse_args(["learn", "--protocol", "h36m", "--data", "x.npz",
+                                      "--out", "d.npz"])
+    r = settings(args)
+    assert (r["K"], r["gamma"], r["learning_rate"], r["steps"], r["batch_size"]) == \
+        (258, 0.1, 3e-3, 300, 512)
+    assert r["subjects"] == ["S1", "S5", "S6", "S7", "S8"]
+    args = build_parser().parse_args(["learn", "--protocol", "cmu", "--data", "x.npz",
+                                      "--out", "d.npz", "--gamma", "0.2", "--K", "20"])
+    r = settings(args)
+    assert (r["K"], r["gamma"], r["every"]) == (20, 0.2, 4)
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["learn", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "--gamma GAMMA l1 weight on the sparse codes (default: h36m 0.1, humaneva 0.01, " \
+           "cmu 0.01)" in text
+    assert "h36m 258, humaneva 168, cmu 158" in text
+
+
+def test_learn_bad_data(tmp_path, capsys):
+    assert main(["learn", "--protocol", "cmu", "--data", str(tmp_path / "none.npz"), "--out",
+                 str(tmp_path / "d.npz")]) == 2
+    assert "sdm learn: error: cmu data file not found" in capsys.readouterr().err
