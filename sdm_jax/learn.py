@@ -31,7 +31,6 @@ Without the ball the problem is degenerate (atoms grow, codes and penalties shri
 
 from __future__ import annotations
 
-import functools
 import hashlib
 from typing import NamedTuple
 
@@ -330,6 +329,7 @@ def _per_pose_objective(r, cu, cv, gamma, eta):
             + 0.5 * eta * jnp.sum(cv * cv, axis=1))
 
 
+@jax.jit
 def project_atoms(B):
     """Each atom ``(3, P)`` of ``B (K, 3, P)`` onto {zero mean over joints} ∩ {||.||_F <= 1}.
 
@@ -390,7 +390,8 @@ def _options(options, overrides) -> LearnOptions:
 
 
 def _checked_options(o: LearnOptions, N: int) -> LearnOptions:
-    """Validate for ``N`` training poses; resolves ``Kv``, ``method``, ``batch_size``, ``eval_every``."""
+    """Validated options for ``N`` training poses (``Kv``, ``method``, ``batch_size`` and
+    ``eval_every`` resolved)."""
     if o.method not in ("sdm", "sr"):
         raise ValueError(f"method must be 'sdm' or 'sr', got {o.method!r}")
     K = positive_int(o.K, "K")
@@ -411,7 +412,8 @@ def _checked_options(o: LearnOptions, N: int) -> LearnOptions:
     return o._replace(K=K, Kv=Kv, method=method, gamma=gamma, eta=eta, steps=steps,
                       batch_size=min(positive_int(o.batch_size, "batch_size"), N),
                       eval_every=positive_int(eval_every, "eval_every"),
-                      eval_size=positive_int(o.eval_size, "eval_size"))
+                      eval_size=positive_int(o.eval_size, "eval_size"),
+                      code_iter=positive_int(o.code_iter, "code_iter"))
 
 
 def _init_atoms(D, n, rng):
@@ -472,7 +474,7 @@ class _Solve(NamedTuple):
 
 
 def _batch_loss(params, batch, codes):
-    """Training loss: ``(params, (D (N, 3P), idx (B,), _Solve), codes (N, K)) -> (loss, objective, codes)``.
+    """``(params, (D (N, 3P), idx (B,), _Solve), codes (N, K)) -> (loss, objective, codes)``.
 
     The minibatch's codes are solved first (warm-started from the persistent ``codes``) and held
     fixed: by the envelope theorem the reconstruction loss at those codes has the objective's

@@ -8,8 +8,9 @@ layer drops into ``jax.grad`` / ``optax`` loops like any other Equinox module::
     pose = layer(x2d)                                  # (F, 3, P), camera frame
     loss, grads = eqx.filter_value_and_grad(loss_fn)(layer, x2d, gt)
 
-:func:`fit` is a small supervised training loop (3D supervision, PA-MPJPE loss, atoms
-projected back to the dictionary constraint after every step).
+:func:`fit` is supervised fine-tuning on the shared training loop (:mod:`sdm_jax.train`): 3D
+supervision, PA-MPJPE loss, Adam, atoms projected back to the dictionary constraint after
+every step (:func:`sdm_jax.learn.project_atoms`, as in dictionary learning).
 """
 
 from __future__ import annotations

@@ -156,8 +156,9 @@ def make_step(loss_fn: Callable, optimizer: optax.GradientTransformation,
 
     Returns ``step(params, opt_state, carry, batch, lr=None) -> (params, opt_state, carry, loss,
     record, finite)``: one ``optax`` update of ``params`` on ``loss_fn(params, batch, carry)``
-    (multiplied by ``-lr``, a ``()`` traced step size, when given), then ``projection``; ``loss`` ``()`` is at the incoming ``params``; ``finite`` ``()`` bool says
-    whether every gradient entry was finite. ``nonfinite="skip"`` then keeps the incoming
+    (multiplied by ``-lr``, a ``()`` traced step size, when given), then ``projection``.
+    ``loss`` ``()`` is at the incoming ``params``; ``finite`` ``()`` bool says whether every
+    gradient entry was finite. ``nonfinite="skip"`` then keeps the incoming
     parameters and optimiser state; ``"apply"`` and ``"stop"`` return the update as computed
     (:func:`optimize` discards it for ``"stop"``). ``record(params, grads, aux)`` (default: the
     ``aux``) is what the step reports besides the loss. ``carry``'s buffers are donated.

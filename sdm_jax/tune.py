@@ -2,7 +2,8 @@
 
 The validation loss is the mean PA-MPJPE of the lifted poses, differentiated through the
 solver by implicit differentiation (:mod:`sdm_jax.implicit`): one solver call (all validation
-frames, primal + implicit gradient) per optimiser step. The grid search evaluates the same
+frames, primal + implicit gradient) per optimiser step of the shared training loop
+(:mod:`sdm_jax.train`). The grid search evaluates the same
 loss with the production front door :func:`sdm_jax.lift` at every grid point. Both report the
 number of solver calls they needed, a call being one solve of the whole validation set.
 

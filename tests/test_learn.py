@@ -1,4 +1,10 @@
-"""Dual-dictionary learning: preparation, learning, codes and files (small, fast problems)."""
+"""Dual-dictionary learning: preparation, learning, codes and files (small, fast problems).
+
+Compiling dominates: the SDM tests share one learned dictionary and one set of shapes (3000
+training poses, batches of 256, a 400-pose monitor subset = the 400 test poses), so one training
+step and one code solve are compiled for SDM, and likewise for SR; the preparation tests use 30
+poses of 8 joints.
+"""
 
 from __future__ import annotations
 
@@ -11,12 +17,13 @@ from scipy.spatial.transform import Rotation
 
 from sdm_jax.dictionary import Dictionary
 from sdm_jax.learn import (
-    project_atoms,
+    LearnOptions,
     align_to_reference,
     encode,
     learn_dictionary,
     objective,
     prepare_training_poses,
+    project_atoms,
     reconstruction_error,
 )
 from sdm_jax.solvers.sparse import lasso_kkt_violation
@@ -50,12 +57,15 @@ def planted():
     return Bu, Bv, _planted(rng, 3000, Bu, Bv), _planted(rng, 400, Bu, Bv)
 
 
+SDM = {"K": 6, "Kv": 2, "gamma": 0.01, "eta": 1.0, "batch_size": 256, "eval_size": 400,
+       "progress": False}
+
+
 @pytest.fixture(scope="module")
 def learned(planted):
     _, _, train, _ = planted
-    return learn_dictionary(train, K=6, Kv=2, gamma=0.01, eta=1.0, steps=300, batch_size=256,
-                            seed=0, progress=False, skeleton="planted",
-                            metadata={"training_set": "planted test poses"})
+    return learn_dictionary(train, steps=300, seed=0, skeleton="planted",
+                            metadata={"training_set": "planted test poses"}, **SDM)
 
 
 # -- prepare_training_poses ---------------------------------------------------------------------
@@ -68,7 +78,7 @@ def _body_like(rng, n):
 
 def test_prepare_centres_and_normalises():
     rng = np.random.default_rng(0)
-    Y = _body_like(rng, 40)
+    Y = _body_like(rng, 30)
     D, info = prepare_training_poses(Y)
     D = np.asarray(D, np.float64)
     np.testing.assert_allclose(D.mean(axis=2), 0.0, atol=1e-6)
@@ -94,7 +104,7 @@ def test_prepare_removes_global_and_per_pose_rotations():
 
 def test_alignment_is_the_best_rotation_and_never_a_reflection():
     rng = np.random.default_rng(5)
-    Y = _body_like(rng, 12)
+    Y = _body_like(rng, 30)
     _, info = prepare_training_poses(Y)
     ref = np.asarray(info["mean_shape"], np.float64)
     # Independent float64 reference: scipy's optimal proper rotation of the normalised pose.
@@ -143,8 +153,10 @@ def test_prepare_rejects_bad_input(bad, msg):
 
 
 # -- atom projection ------------------------------------------------------------------------------
+# a few shapes (each is one small compilation), many values
 @settings(max_examples=25, deadline=None)
-@given(arrays(np.float32, st.tuples(st.integers(1, 5), st.just(3), st.integers(3, 6)),
+@given(arrays(np.float32, st.tuples(st.sampled_from([1, 4]), st.just(3),
+                                    st.sampled_from([3, 6])),
               elements=st.floats(-10, 10, width=32)))
 def test_projection_matches_numpy(B):
     ref = B.astype(np.float64) - B.astype(np.float64).mean(axis=2, keepdims=True)
@@ -175,8 +187,9 @@ def test_final_codes_satisfy_kkt(learned, planted):
     dic, hist = learned
     gamma, eta = 0.01, 1.0
     assert hist["final_kkt"] < 0.05 * gamma
-    D = planted[3][:50]
+    D = planted[3]
     cu, cv, r = encode(dic, D, gamma, eta)
+    D, cu, cv, r = D[:50], cu[:50], cv[:50], r[:50]
     # Independent float64 reference for the metric and the closed-form dense codes.
     U = np.asarray(dic.Bu, np.float64).reshape(dic.K, -1).T
     V = np.asarray(dic.Bv, np.float64).reshape(dic.Kv, -1).T
@@ -208,8 +221,9 @@ def test_sr_learns_a_single_dictionary():
     rng = np.random.default_rng(3)
     Bu = _unit_atoms(rng, 5)
     train, test = _planted(rng, 2000, Bu, None), _planted(rng, 300, Bu, None)
+    # a 300-pose monitor subset: the same shape as the test set, one compiled code solve
     dic, hist = learn_dictionary(train, K=5, method="sr", steps=300, batch_size=256, seed=1,
-                                 progress=False)
+                                 eval_size=300, progress=False)
     assert dic.Bv is None and dic.method == "sr" and dic.metadata["Kv"] == 0
     rand = Dictionary.from_arrays(_unit_atoms(rng, 5))
     assert (reconstruction_error(dic, test).mean()
@@ -218,14 +232,28 @@ def test_sr_learns_a_single_dictionary():
 
 
 def test_seeded_runs_are_reproducible(planted):
-    train = planted[2][:600]
-    a, _ = learn_dictionary(train, K=4, Kv=2, steps=20, batch_size=64, seed=7, progress=False)
-    b, _ = learn_dictionary(train, K=4, Kv=2, steps=20, batch_size=64, seed=7, progress=False)
-    c, _ = learn_dictionary(train, K=4, Kv=2, steps=20, batch_size=64, seed=8, progress=False)
+    train = planted[2]
+    # the learned fixture's shapes: the step size is traced, so these reuse its compiled step
+    a, ha = learn_dictionary(train, steps=20, seed=7, eval_every=20, **SDM)
+    b, hb = learn_dictionary(train, steps=20, seed=7, eval_every=20, **SDM)
+    c, _ = learn_dictionary(train, steps=20, seed=8, eval_every=20, **SDM)
     np.testing.assert_array_equal(np.asarray(a.Bu), np.asarray(b.Bu))
     np.testing.assert_array_equal(np.asarray(a.Bv), np.asarray(b.Bv))
+    assert ha["batch_objective"] == hb["batch_objective"]
     assert not np.allclose(np.asarray(a.Bu), np.asarray(c.Bu))
     assert a.metadata["training_hash"] == b.metadata["training_hash"]
+
+
+def test_options_object_and_keywords_agree(planted):
+    train = planted[2]
+    opts = LearnOptions(steps=20, seed=7, eval_every=20, **SDM)
+    a, _ = learn_dictionary(train, opts)
+    b, _ = learn_dictionary(train, opts._replace(seed=0), seed=7)    # keywords override
+    np.testing.assert_array_equal(np.asarray(a.Bu), np.asarray(b.Bu))
+    assert LearnOptions().K == 158 and LearnOptions().learning_rate == 3e-3
+    with pytest.raises(TypeError, match="unknown option"):
+        learn_dictionary(train, stepz=3)
+
 
 
 def test_saved_file_round_trips(learned, tmp_path):

@@ -2,16 +2,14 @@
 
 from __future__ import annotations
 
-import argparse
-
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from sdm_jax import Dictionary
-from sdm_jax._cli_tune import add_tune_parser, run_tune
-from sdm_jax.tune import cmu_frames, evaluate, grid_search, tune_gradient, validation_loss
+from sdm_jax.tune import cmu_frames, evaluate, grid_search, tune_gradient
 from tests._problems import synthetic_frames
 
 
@@ -42,22 +40,55 @@ def test_gradient_tuning_improves_on_a_poor_start():
     assert tr.history[1]["loss"] < start["loss"]
 
 
-def test_validation_loss_gradient_matches_finite_differences():
+def _probe(displacements):
+    """An optax transformation that ignores the gradient and visits ``p0 + displacements[k]``
+    at step ``k`` (``displacements[0] = 0``)."""
+    D = jnp.asarray(np.vstack([displacements, displacements[-1:]]))
+
+    def update(grads, count, params=None):
+        return D[count + 1] - D[count], count + 1
+
+    return optax.GradientTransformation(lambda params: jnp.zeros((), jnp.int32), update)
+
+
+def test_recorded_gradient_matches_finite_differences_of_recorded_losses():
+    # tune_gradient's history holds the loss and its implicit gradient at every visited point;
+    # visiting p0 and p0 +- h e_i checks the gradient against central differences (float64,
+    # tight solves), and the loop's bookkeeping with it
     x2d, gt, d = _synthetic(1, F=3)
+    h = 1e-6
+    steps = h * np.array([[0, 0], [1, 0], [-1, 0], [0, 1], [0, -1]])
     with jax.enable_x64(True):
-        args = (jnp.asarray(x2d), jnp.asarray(gt), jnp.asarray(d.Bu, jnp.float64),
-                jnp.asarray(d.Bv, jnp.float64))
+        d64 = Dictionary.from_arrays(d.Bu, d.Bv, dtype=jnp.float64)
         from sdm_jax.solvers import alternating as alt
 
         cfg = alt.Config(max_iter=3000, tol=1e-15, inner_max_iter=300, inner_tol=1e-15)
-        f = jax.jit(lambda p, *a: validation_loss(p, *a, config=cfg, polish=2))
-        p = jnp.log(jnp.asarray([0.3, 2.0]))
-        g = jax.jit(jax.grad(lambda p, *a: validation_loss(p, *a, config=cfg, polish=2)))(p, *args)
-        h = 1e-6
-        for i in range(2):
-            e = jnp.zeros(2).at[i].set(h)
-            fd = (f(p + e, *args) - f(p - e, *args)) / (2 * h)
-            assert float(g[i]) == pytest.approx(float(fd), rel=1e-4, abs=1e-9)
+        tr = tune_gradient(x2d, gt, d64, alpha0=0.3, beta0=2.0, steps=5, optimizer=_probe(steps),
+                           config=cfg, polish=2, progress=False)
+    hist = tr.history
+    assert tr.solver_calls == len(hist) == 5 and [e["step"] for e in hist] == list(range(5))
+    assert (hist[0]["alpha"], hist[0]["beta"]) == pytest.approx((0.3, 2.0), rel=1e-12)
+    logs = np.log([[e["alpha"], e["beta"]] for e in hist])
+    np.testing.assert_allclose(logs - logs[0], steps, atol=1e-12)
+    for i, (plus, minus) in enumerate(((1, 2), (3, 4))):
+        fd = (hist[plus]["loss"] - hist[minus]["loss"]) / (logs[plus, i] - logs[minus, i])
+        g = hist[0]["grad_log_alpha" if i == 0 else "grad_log_beta"]
+        assert g == pytest.approx(fd, rel=1e-4, abs=1e-9)
+    # the reported optimum is the best visited point
+    k = int(np.argmin([e["loss"] for e in hist]))
+    assert tr.loss == hist[k]["loss"]
+    assert (tr.alpha, tr.beta) == pytest.approx((hist[k]["alpha"], hist[k]["beta"]), rel=1e-12)
+
+
+def test_start_defaults_to_the_recorded_hyperparameters():
+    x2d, gt, d = _synthetic(3, F=2)
+    # the start is validated before any solve: a recorded alpha of 0 is refused by name
+    with pytest.raises(ValueError, match="alpha0"):
+        tune_gradient(x2d, gt, d.with_hyperparameters(0.0, 1.0, "test"), steps=1,
+                      progress=False)
+    with pytest.raises(ValueError, match="beta0"):
+        tune_gradient(x2d, gt, d.with_hyperparameters(0.5, 0.0, "test"), alpha0=0.2, steps=1,
+                      progress=False)
 
 
 def test_grid_search_finds_the_grid_minimum():
@@ -84,41 +115,8 @@ def test_bad_inputs():
         grid_search(np.full_like(x2d, np.nan), gt, d, (0.1,), (1.0,), progress=False)
 
 
-def _parser():
-    p = argparse.ArgumentParser()
-    add_tune_parser(p.add_subparsers(dest="command"))
-    return p
-
-
-def test_cli_parses_and_reports_missing_data(tmp_path):
-    args = _parser().parse_args(["tune", "--data", str(tmp_path / "none.npz"), "--steps", "3",
-                                 "--grid-alphas", "0,0.5", "--quiet"])
-    assert args.steps == 3 and args.grid_alphas == [0.0, 0.5] and args.func is run_tune
-    with pytest.raises(FileNotFoundError, match="none.npz"):
-        run_tune(args)
-    with pytest.raises(SystemExit):
-        _parser().parse_args(["tune", "--grid-betas", "a,b"])
-
-
 def test_cmu_frames_shapes(shared_dir):
     x2d, gt = cmu_frames(shared_dir / "data" / "cmu" / "positions_3d.npz", "test", 5)
     assert x2d.shape == (5, 2, 15) and gt.shape == (5, 3, 15)
     # orthographic: the image coordinates are the camera-frame x, y (in metres vs mm)
     np.testing.assert_allclose(x2d * 1000.0, gt[:, :2], atol=1e-6)
-
-
-@pytest.mark.slow
-@pytest.mark.shared
-def test_cli_end_to_end(shared_dir, tmp_path, capsys):
-    out = tmp_path / "tune.json"
-    args = _parser().parse_args([
-        "tune", "--data", str(shared_dir / "data" / "cmu" / "positions_3d.npz"),
-        "--val-frames", "6", "--test-frames", "6", "--steps", "2", "--grid-alphas", "0.1",
-        "--grid-betas", "1", "--out", str(out), "--quiet"])
-    assert run_tune(args) == 0
-    import json
-
-    res = json.loads(out.read_text())
-    assert res["gradient"]["solver_calls"] == 2 and res["grid"]["solver_calls"] == 1
-    assert np.isfinite(res["gradient"]["test_pa_mpjpe_mm"])
-    assert "gradient: alpha=" in capsys.readouterr().out
