@@ -43,8 +43,9 @@ def prox_obj(Z, M, tau):
 
 
 def prox_brute(M, tau, rng):
+    # the objective is 1-strongly convex: two starts guard against Powell stalling at a kink
     best = None
-    starts = [M, np.zeros_like(M), rng.normal(size=M.shape), 0.5 * M]
+    starts = [M, rng.normal(size=M.shape)]
     for z0 in starts:
         r = minimize(lambda z: prox_obj(z.reshape(2, 3), M, tau), z0.ravel(), method="Powell",
                      options={"xtol": 1e-10, "ftol": 1e-13, "maxiter": 40000})
@@ -150,7 +151,7 @@ def test_admm_residuals_vanish_and_kkt_holds(seed, weighted):
 
 def test_zero_weight_equals_dropping_the_joint():
     rng = np.random.default_rng(5)
-    K, P = 8, 12
+    K, P = 12, 14  # the shape and settings of the weighted ADMM test: the same compiled program
     B = rng.normal(size=(K, 3, P))
     X = rng.normal(size=(2, P))
     w = np.ones(P)
@@ -159,8 +160,8 @@ def test_zero_weight_equals_dropping_the_joint():
     Xbad = X.copy()
     Xbad[:, 4] = 1e3  # a garbage value at the missing joint must not matter
     with jax.enable_x64(True):
-        a = _solve(Xbad, B, 0.2, weights=w, tol=1e-9, max_iter=20000, rho=1.0)
-        b = _solve(X[:, keep], B[:, :, keep], 0.2, tol=1e-9, max_iter=20000, rho=1.0)
+        a = _solve(Xbad, B, 0.2, weights=w, tol=1e-8, max_iter=20000)
+        b = _solve(X[:, keep], B[:, :, keep], 0.2, tol=1e-8, max_iter=20000)
         np.testing.assert_allclose(np.asarray(a.M), np.asarray(b.M), atol=1e-6)
 
 

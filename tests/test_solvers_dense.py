@@ -6,17 +6,26 @@ from hypothesis import strategies as st
 
 from sdm_jax.solvers.dense import RidgeFactor, ridge
 
+# Drawn problems are embedded in one (M_PAD, K_PAD) shape, so one compiled program serves every
+# size: zero rows of A (and of r) add nothing to A^T A or A^T r, and with beta > 0 the code of a
+# zero column is exactly 0, so the padded solution is the original's plus zeros.
+M_PAD, K_PAD = 12, 40
+_ridge = jax.jit(ridge)
+
 
 @settings(max_examples=20, deadline=None)
-@given(st.integers(2, 12), st.integers(1, 40), st.floats(1e-3, 50.0), st.integers(0, 9999))
+@given(st.integers(2, M_PAD), st.integers(1, K_PAD), st.floats(1e-3, 50.0), st.integers(0, 9999))
 def test_ridge_equals_normal_equations(m, K, beta, seed):
     rng = np.random.default_rng(seed)
+    A = rng.normal(size=(m, K))
+    r = rng.normal(size=m)
+    ref = np.linalg.solve(A.T @ A + beta * np.eye(K), A.T @ r)   # the K x K form
+    Ap, rp = np.zeros((M_PAD, K_PAD)), np.zeros(M_PAD)
+    Ap[:m, :K], rp[:m] = A, r
     with jax.enable_x64(True):
-        A = rng.normal(size=(m, K))
-        r = rng.normal(size=m)
-        ref = np.linalg.solve(A.T @ A + beta * np.eye(K), A.T @ r)   # the K x K form
-        got = np.asarray(ridge(jnp.asarray(A), jnp.asarray(r), beta))
-        np.testing.assert_allclose(got, ref, rtol=1e-8, atol=1e-10)
+        got = np.asarray(_ridge(jnp.asarray(Ap), jnp.asarray(rp), beta))
+    np.testing.assert_allclose(got[:K], ref, rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(got[K:], 0.0, atol=1e-12)
 
 
 def test_metric_and_beta_zero_limit():

@@ -8,7 +8,23 @@ from scipy.optimize import minimize
 from scipy.spatial.transform import Rotation
 
 from sdm_jax.camera import residual_operator
-from sdm_jax.solvers.rotation import moments, riemannian_gradient, rotation_cost, rotation_step
+from sdm_jax.lift import yaw_starts
+from sdm_jax.solvers.rotation import (
+    moments,
+    riemannian_gradient,
+    rotation_cost,
+    rotation_step,
+    shape_camera,
+)
+
+# One compiled program per (function, dtype, static argument), shared by the tests below: an
+# eager call of a function with a loop inside compiles that loop again on every call.
+_step = jax.jit(rotation_step, static_argnames=("method", "n_newton"))
+_cost = jax.jit(rotation_cost)
+_gradient = jax.jit(riemannian_gradient)
+_camera = jax.jit(shape_camera, static_argnames=("n_newton", "n_scale"))
+_camera_w = jax.jit(lambda X, Y, w, s: shape_camera(X, Y, residual_operator(w), s, n_scale=30))
+_moments = jax.jit(lambda X, Y: moments(X, Y, residual_operator(jnp.ones(X.shape[-1], X.dtype))))
 
 
 def _problem(rng, P=15, noise=0.5):
@@ -18,36 +34,40 @@ def _problem(rng, P=15, noise=0.5):
     return X, Y
 
 
-def _brute_force(C, N, rng, starts=40):
-    C, N = np.asarray(C), np.asarray(N)
+def _brute_force(C, N, rng, starts=40, samples=4000, refine=6):
+    """Global minimum of the rotation cost in plain NumPy/SciPy, independent of the code under
+    test: BFGS from the best few of dense random samples of SO(3) and from ``starts`` random
+    rotations drawn from ``rng``."""
+    C, N = np.asarray(C, np.float64), np.asarray(N, np.float64)
 
-    def f(q):  # the cost in plain NumPy, independent of the code under test
+    def f(q):
         R = Rotation.from_rotvec(q).as_matrix()[:2]
         return -np.trace(R @ N) + 0.5 * np.sum((R @ C) * R)
 
-    best = min((minimize(f, Rotation.random(random_state=rng).as_rotvec(), method="BFGS")
-                for _ in range(starts)), key=lambda r: r.fun)
-    return best.fun
+    rand = [Rotation.random(random_state=rng).as_rotvec() for _ in range(starts)]
+    Rs = Rotation.random(samples, random_state=7)
+    M = Rs.as_matrix()[:, :2]
+    costs = -np.einsum("fij,ji->f", M, N) + 0.5 * np.einsum("fij,jk,fik->f", M, C, M)
+    # BFGS from the best samples, and from the random starts only where they begin lower
+    best_samples = Rs[np.argsort(costs)[:refine]].as_rotvec()
+    bar = np.sort(costs)[refine - 1]
+    x0 = list(best_samples) + [q for q in rand if f(q) < bar]
+    return min(minimize(f, q, method="BFGS", options={"gtol": 1e-10}).fun for q in x0)
 
 
-@pytest.fixture(scope="module")
-def step():
-    return jax.jit(lambda C, N, R0, m: rotation_step(C, N, R0, method="exact"),
-                   static_argnums=3)
-
-
-def test_exact_step_matches_brute_force_and_is_stationary(step):
+def test_exact_step_matches_brute_force_and_is_stationary():
     rng = np.random.default_rng(0)
     gaps = []
     with jax.enable_x64(True):
-        for trial in range(12):
+        for _ in range(12):
             X, Y = _problem(rng, noise=rng.uniform(0, 1.5))
-            C, N = moments(jnp.asarray(X), jnp.asarray(Y), residual_operator(jnp.ones(15)))
-            R = step(C, N, jnp.eye(2, 3), 0)
-            np.testing.assert_allclose(np.asarray(R @ R.T), np.eye(2), atol=1e-10)
-            scale = float(jnp.trace(C))
-            assert np.abs(np.asarray(riemannian_gradient(R, C, N))).max() < 1e-8 * scale
-            gaps.append(float(rotation_cost(R, C, N)) - _brute_force(C, N, rng))
+            C, N = _moments(jnp.asarray(X), jnp.asarray(Y))
+            R = _step(C, N, jnp.eye(2, 3))
+            Rn = np.asarray(R)
+            np.testing.assert_allclose(Rn @ Rn.T, np.eye(2), atol=1e-10)
+            scale = float(np.trace(np.asarray(C)))
+            assert np.abs(np.asarray(_gradient(R, C, N))).max() < 1e-8 * scale
+            gaps.append(float(_cost(R, C, N)) - _brute_force(C, N, rng))
     gaps = np.array(gaps)
     # never better than the global minimum (sanity), and equal to it on all but at most one
     # problem from a cold start (the alternating solver also warm-starts from the last camera)
@@ -60,18 +80,18 @@ def test_exact_step_beats_svd_and_ls_and_never_increases():
     with jax.enable_x64(True):
         for _ in range(10):
             X, Y = _problem(rng)
-            C, N = moments(jnp.asarray(X), jnp.asarray(Y), residual_operator(jnp.ones(15)))
+            C, N = _moments(jnp.asarray(X), jnp.asarray(Y))
             R_prev = jnp.asarray(Rotation.random(random_state=rng).as_matrix()[:2])
-            costs = {m: float(rotation_cost(rotation_step(C, N, R_prev, method=m), C, N))
+            costs = {m: float(_cost(_step(C, N, R_prev, method=m), C, N))
                      for m in ("exact", "svd", "ls")}
             assert costs["exact"] <= min(costs["svd"], costs["ls"]) + 1e-10
-            assert costs["exact"] <= float(rotation_cost(R_prev, C, N)) + 1e-12
+            assert costs["exact"] <= float(_cost(R_prev, C, N)) + 1e-12
 
 
 def test_degenerate_shape_keeps_previous_camera():
     with jax.enable_x64(True):
         R_prev = jnp.asarray(Rotation.from_rotvec([0.1, 0.2, 0.3]).as_matrix()[:2])
-        R = rotation_step(jnp.zeros((3, 3)), jnp.zeros((3, 2)), R_prev)
+        R = _step(jnp.zeros((3, 3)), jnp.zeros((3, 2)), R_prev)
         np.testing.assert_array_equal(np.asarray(R), np.asarray(R_prev))
         assert np.all(np.isfinite(np.asarray(R)))
 
@@ -83,16 +103,13 @@ def test_unknown_method():
 
 def test_shape_camera_recovers_the_camera_of_a_template():
     # known solution: X is an exact view of Y, so the cost's global minimum is the true camera
-    from sdm_jax.lift import yaw_starts
-    from sdm_jax.solvers.rotation import shape_camera
-
     rng = np.random.default_rng(3)
-    f = jax.jit(lambda X, Y, w, s: shape_camera(X, Y, residual_operator(w), s, n_scale=30))
     for _ in range(5):
         X, Y = _problem(rng, noise=0.0)
         Q = Rotation.random(random_state=rng).as_matrix()
         X = (Q @ Y)[:2] + rng.normal(size=(2, 1))     # a 2D offset: S removes translation
-        R = np.asarray(f(jnp.asarray(X), jnp.asarray(Y), jnp.ones(15), jnp.asarray(yaw_starts(8))))
+        R = np.asarray(_camera_w(jnp.asarray(X), jnp.asarray(Y), jnp.ones(15),
+                                 jnp.asarray(yaw_starts(8))))
         np.testing.assert_allclose(R @ R.T, np.eye(2), atol=1e-5)
         np.testing.assert_allclose(R, Q[:2], atol=1e-4)
 
@@ -104,18 +121,14 @@ def _scale_free_cost(R, C, N):
 
 
 def test_shape_camera_is_the_scale_free_optimum_and_honours_weights():
-    from sdm_jax.lift import yaw_starts
-    from sdm_jax.solvers.rotation import shape_camera
-
     rng = np.random.default_rng(4)
     X, Y = _problem(rng, noise=0.5)
     X = 2.5 * X                                   # not at the template's scale
-    starts = jnp.asarray(yaw_starts(6))
-    w = jnp.asarray(rng.uniform(0.2, 1.0, 15))
-    S = residual_operator(w)
-    R = np.asarray(shape_camera(jnp.asarray(X), jnp.asarray(Y), S, starts, n_scale=30),
-                   np.float64)
-    C, N = (np.asarray(a, np.float64) for a in moments(jnp.asarray(X), jnp.asarray(Y), S))
+    starts = jnp.asarray(yaw_starts(8))
+    w = rng.uniform(0.2, 1.0, 15)
+    R = np.asarray(_camera_w(jnp.asarray(X), jnp.asarray(Y), jnp.asarray(w), starts), np.float64)
+    C, N = (np.asarray(a, np.float64)
+            for a in moments(jnp.asarray(X), jnp.asarray(Y), residual_operator(jnp.asarray(w))))
 
     def f(q):  # independent float64 brute force of the scale-free cost (SciPy, random starts)
         return _scale_free_cost(Rotation.from_rotvec(q).as_matrix()[:2], C, N)
@@ -126,7 +139,7 @@ def test_shape_camera_is_the_scale_free_optimum_and_honours_weights():
     # unit weights through S = None (the centring) equal the explicit operator. In float64: this
     # noisy optimum is flat enough that float32 rounding of the two routes moved R by 6e-5 once.
     with jax.enable_x64(True):
-        X64, Y64, s64 = (jnp.asarray(a, jnp.float64) for a in (X, Y, yaw_starts(6)))
-        R1 = shape_camera(X64, Y64, None, s64)
-        R2 = shape_camera(X64, Y64, residual_operator(jnp.ones(15, jnp.float64)), s64)
+        X64, Y64, s64 = (jnp.asarray(a, jnp.float64) for a in (X, Y, yaw_starts(8)))
+        R1 = _camera(X64, Y64, None, s64, n_scale=30)
+        R2 = _camera_w(X64, Y64, jnp.ones(15, jnp.float64), s64)
         np.testing.assert_allclose(R1, R2, atol=1e-7)
