@@ -6,16 +6,19 @@ from hypothesis import strategies as st
 
 from sdm_jax.camera import complete_rotation, normalise_2d, normalise_3d, residual_operator
 
+_residual_operator = jax.jit(residual_operator)
 
+
+# a few joint counts (each new one compiles the operator again), the shipped skeletons' among them
 @settings(max_examples=25, deadline=None)
-@given(st.integers(3, 20), st.integers(0, 10_000))
+@given(st.sampled_from([3, 4, 15, 17, 20]), st.integers(0, 10_000))
 def test_residual_operator_profiles_out_translation(P, seed):
     rng = np.random.default_rng(seed)
     with jax.enable_x64(True):
         w = rng.uniform(0, 2, P)
         w[rng.integers(P)] = 0.0            # a missing joint
         Z = rng.normal(size=(2, P))
-        S = np.asarray(residual_operator(jnp.asarray(w)))
+        S = np.asarray(_residual_operator(jnp.asarray(w)))
         # ||Z S||^2 equals the weighted residual minimised over a 2D translation (closed form)
         t = Z @ w / w.sum()
         ref = np.sum(w * np.sum((Z - t[:, None]) ** 2, axis=0))

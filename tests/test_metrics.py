@@ -113,8 +113,9 @@ def test_single_pose_and_jit_and_grad():
         assert np.all(np.isfinite(np.asarray(gr)))
 
 
+# every new (F, P) compiles each metric again: a few sizes, edge cases (one frame, 3 joints) in
 @settings(max_examples=12, deadline=None)
-@given(F=st.integers(1, 4), P=st.sampled_from([3, 4, 15, 17]), seed=st.integers(0, 2 ** 16))
+@given(F=st.sampled_from([1, 4]), P=st.sampled_from([3, 4, 15, 17]), seed=st.integers(0, 2 ** 16))
 def test_shapes_and_similarity_invariance(F, P, seed):
     rng = np.random.default_rng(seed)
     pred, gt = rng.normal(size=(F, 3, P)), rng.normal(size=(F, 3, P))

@@ -87,7 +87,7 @@ def test_convert_errors():
         correspondence("cmu15", "nope")
 
 
-@settings(max_examples=25, deadline=None)
+@settings(max_examples=15, deadline=None)
 @given(lead=st.lists(st.integers(1, 3), min_size=0, max_size=2), C=st.sampled_from([2, 3]),
        pair=st.sampled_from([("h36m17", "cmu15"), ("humaneva15", "cmu15"),
                              ("cmu15", "humaneva15"), ("h36m17", "humaneva15")]))

@@ -14,6 +14,10 @@ from sdm_jax.solvers.pmp import constrained_lsq, limb_pairs, pmp
 PARENTS = (-1, 0, 1, 2, 0, 4, 5, 0, 7, 8, 9, 8, 11, 12, 8, 14, 15)  # h36m17 tree
 LIMBS = [(p, j) for j, p in enumerate(PARENTS) if p >= 0]
 
+# arrays as arguments, not closed-over constants: tests with the same shapes and options share
+# one compiled program (each takes seconds to compile)
+_pmp = jax.jit(pmp, static_argnames=("parents", "n_bases"))
+
 
 def limb_sq(Y):
     return sum(float(np.sum((Y[:, j] - Y[:, p]) ** 2)) for p, j in LIMBS)
@@ -62,9 +66,10 @@ def test_constrained_lsq_matches_scipy_slsqp(positive):
 def test_planted_pose_recovered(with_mean):
     with jax.enable_x64(True):
         X, B, mu, c, Y, Q, s = planted(3, with_mean=with_mean)
-        run = jax.jit(lambda x: pmp(x, B, PARENTS, mean=mu, n_bases=4,
-                                    limb_sq_target=limb_sq(Y)))
-        r = jax.tree.map(np.asarray, run(X))
+        # unit weights given explicitly with a mean: the program of the missing-joint test
+        w = np.ones(X.shape[1]) if with_mean else None
+        r = jax.tree.map(np.asarray, _pmp(X, B, PARENTS, mean=mu, n_bases=4, weights=w,
+                                          limb_sq_target=limb_sq(Y)))
     chosen = {int(i) for i in r.selected[: r.n_selected]}
     assert set(np.nonzero(c)[0]) <= chosen
     np.testing.assert_allclose(r.coef, c, atol=1e-6)
@@ -95,8 +100,7 @@ def test_missing_joint_weight_zero_ignores_its_value():
         w[13] = 0.0
         Xbad = X.copy()
         Xbad[:, 13] = 1e4
-        r = jax.jit(lambda x: pmp(x, B, PARENTS, mean=mu, n_bases=4, weights=w,
-                                  limb_sq_target=limb_sq(Y)))(Xbad)
+        r = _pmp(Xbad, B, PARENTS, mean=mu, n_bases=4, weights=w, limb_sq_target=limb_sq(Y))
         np.testing.assert_allclose(np.asarray(r.coef), c, atol=1e-5)
 
 
