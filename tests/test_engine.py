@@ -7,6 +7,8 @@ NumPy/SciPy computation, and the engine against plain per-frame solves.
 
 from __future__ import annotations
 
+import importlib
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -16,7 +18,6 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from sdm_jax import engine
-from sdm_jax import lift as lift_mod
 from sdm_jax.lift import concat_results, lift_stream, solve_frames
 from sdm_jax.camera import residual_operator
 from sdm_jax.solvers import alternating as alt
@@ -298,7 +299,8 @@ def test_a_failing_thread_raises_in_the_caller(monkeypatch):
         calls.append(1)
         raise RuntimeError("block failed")
 
-    monkeypatch.setattr(lift_mod, "_sdm_block", broken)
+    # the module, not the function sdm_jax.lift that the package re-exports under its name
+    monkeypatch.setattr(importlib.import_module("sdm_jax.lift"), "_sdm_block", broken)
     with pytest.raises(RuntimeError, match="block failed"):
         lift(X, d, threads=2, batch_size=16, max_iter=5)
     assert calls  # the failure came from the worker's block, not from validation

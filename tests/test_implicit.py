@@ -300,14 +300,27 @@ def test_start_camera_reaches_the_primal():
                                                                   ident.iterations)
 
 
+def _primitives(jaxpr) -> set[str]:
+    """Names of every primitive in ``jaxpr`` and its sub-jaxprs (loops, conds, custom rules)."""
+    out = set()
+    for eqn in jaxpr.eqns:
+        out.add(eqn.primitive.name)
+        for p in eqn.params.values():
+            for sub in p if isinstance(p, tuple | list) else (p,):
+                inner = getattr(sub, "jaxpr", sub)
+                if hasattr(inner, "eqns"):
+                    out |= _primitives(inner)
+    return out
+
+
 def test_forward_builds_no_implicit_system():
     """The IFT Hessian and its LU exist only when a derivative is asked for: a plain forward
     call (``polish=0``) has no linear solve, its gradient has one."""
     x2d, Bu, Bv = _problem(0)
     f = lambda a: solve_differentiable(jnp.asarray(x2d, jnp.float32), Bu, Bv, a, 0.5,
                                        adjoint=Implicit(polish=0)).cu
-    assert " lu" not in str(jax.make_jaxpr(f)(0.3))
-    assert " lu" in str(jax.make_jaxpr(jax.jacrev(f))(0.3))
+    assert "lu" not in _primitives(jax.make_jaxpr(f)(0.3).jaxpr)
+    assert "lu" in _primitives(jax.make_jaxpr(jax.jacrev(f))(0.3).jaxpr)
 
 
 def test_unrolled_forward_is_the_production_solver():
