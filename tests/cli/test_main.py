@@ -87,7 +87,7 @@ def test_errors_are_reported_not_raised(tmp_path, capsys):
     assert not (tmp_path / "o.npz").exists()
 
 
-def test_compilation_cache_goes_where_asked(tmp_path, monkeypatch):
+def test_compilation_cache_goes_where_asked(tmp_path, monkeypatch, no_xla_cache):
     import jax
 
     from sdm_jax.cli import _compilation_cache
