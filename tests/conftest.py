@@ -6,12 +6,12 @@ passes on a machine without the (licence-restricted) mocap data.
 
 Compiled programs: most of the suite's time is XLA compiling (seconds per program; every new
 shape, dtype or static argument is a new program). The session therefore uses JAX's persistent
-compilation cache, in ``.pytest_cache/d/xla`` (``$SDM_TEST_XLA_CACHE`` to put it elsewhere,
-``SDM_TEST_XLA_CACHE=off`` to run without it). Within one run it lets the pytest-xdist workers,
-and separate ``jax.jit`` objects that build the same program, load a program compiled once;
-across runs (``python -m pytest`` then ``python -m pytest -m slow``, or the next local run) it
-skips compiling altogether. Entries are keyed by the program, the compile options and the JAX
-version, so a stale entry is never used.
+compilation cache, in pytest's cache folder (``.pytest_cache/d/xla``; ``$SDM_TEST_XLA_CACHE``
+to put it elsewhere, ``SDM_TEST_XLA_CACHE=off`` to run without it). Within one run it lets the
+pytest-xdist workers, and separate ``jax.jit`` objects that build the same program, load a
+program compiled once; across runs (``python -m pytest`` then ``python -m pytest -m slow``, or
+the next local run) it skips compiling altogether. Entries are keyed by the program, the compile
+options and the JAX version, so a stale entry is never used.
 """
 
 from __future__ import annotations
@@ -37,9 +37,8 @@ def _xla_cache_dir(config) -> Path | None:
     if where:
         return Path(where)
     # the same folder for every xdist worker of a run; it survives between runs
-    root = Path(str(config.rootpath))
-    if config.pluginmanager.has_plugin("cacheprovider"):
-        return root / ".pytest_cache" / "d" / "xla"
+    if getattr(config, "cache", None) is not None:
+        return Path(config.cache.mkdir("xla"))
     return Path(tempfile.gettempdir()) / f"sdm_jax-pytest-xla-{os.getuid()}"
 
 
