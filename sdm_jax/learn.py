@@ -61,19 +61,12 @@ _TINY = 1e-12
 
 
 def code_version() -> str:
-    """Installed version of sdm_jax, or the package attribute, or ``"unknown"``."""
+    """Installed version of sdm_jax, or ``"unknown"`` in a source tree that was not installed
+    (read from the package metadata, not from ``sdm_jax``, which imports this module)."""
+    from importlib.metadata import PackageNotFoundError, version
     try:
-        from importlib.metadata import PackageNotFoundError, version
-        try:
-            return version("sdm_jax")
-        except PackageNotFoundError:
-            pass
-    except ImportError:  # pragma: no cover
-        pass
-    try:
-        import sdm_jax
-        return str(getattr(sdm_jax, "__version__", "unknown"))
-    except Exception:  # noqa: BLE001  # pragma: no cover - a version is only a label
+        return version("sdm_jax")
+    except PackageNotFoundError:
         return "unknown"
 
 
