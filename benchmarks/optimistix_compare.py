@@ -2,6 +2,8 @@
 
     python benchmarks/optimistix_compare.py --out benchmarks/results/optimistix_compare.json
 
+Results and the conclusions drawn from them: docs/optimistix.md.
+
 Two problems, each solved per frame under ``jit(vmap(.))``:
 
 * **rotation step** (``sdm_jax.solvers.rotation.rotation_step``, ``method="exact"``): minimise
@@ -12,7 +14,8 @@ Two problems, each solved per frame under ``jit(vmap(.))``:
   with ``BFGS`` / ``NonlinearCG`` on the cost, ``optx.least_squares`` with ``GaussNewton`` /
   ``LevenbergMarquardt`` on the residual ``R L - N^T L^-T`` (``C = L L^T``; equal to the cost up
   to a constant because ``R R^T = I``), and ``optx.root_find`` with ``Newton`` on the gradient
-  (exact Hessian, like the hand-written step, but without its safeguards).
+  (optimistix 0.1.0 has no Newton minimiser; this one has the exact Hessian, like the
+  hand-written step, but none of its safeguards).
 * **start camera** (``sdm_jax.solvers.rotation.shape_camera``): the weak-perspective camera and
   scale ``k`` fitting the dictionary's mean shape to each frame. The optimistix versions run
   ``optx.least_squares`` on ``(omega, log k)`` with the residual ``k R L - N^T L^-T`` from the
@@ -30,11 +33,17 @@ camera the true one turned 20 deg about a random axis (a step in the middle of a
 the identity (the first step of a solve, where local minima matter). The start camera fits
 the mean shape of ``Dictionary.default("sdm")`` to every frame from the identity camera.
 
-Measured per method, dtype (float64, float32) and batch size (256, 4096 frames): compile time
-(``jit(...).lower(...).compile()``), time per frame with the compiled program warm (wall and
-process CPU time, the median of 3 repeats), and the objective reached. The objective gap is
+Measured (``PLAN``: every method in float32 at 256 frames, the main ones also in float64 and
+at 4096 frames; ``--all`` for the full matrix): compile time (``jit(...).lower(...).compile()``),
+time per frame with the compiled program warm (wall and process CPU time, the median of 3
+repeats), steps, and the objective reached. The objective gap is
 ``(cost - best) / (1/2 ||X S||^2)`` in float64 (the cost as a fraction of the frame's 2D
-energy), ``best`` the lowest cost any method or a 24-start float64 reference reached.
+energy), ``best`` the lowest cost any method or a multi-start float64 reference reached.
+float32 runs in its own process without ``jax_enable_x64``.
+
+Third, the implicit derivative (``sdm_jax.adjoint.implicit_point``) against
+``optx.root_find(..., adjoint=optx.ImplicitAdjoint())`` on the SDM's support-restricted
+objective at a stationary point (8 frames, float64): gradient agreement and cost.
 """
 
 from __future__ import annotations
@@ -58,6 +67,7 @@ import jax
 jax.config.update("jax_enable_x64", os.environ.get("SDM_BENCH_DTYPE", "float64") == "float64")
 
 import jax.numpy as jnp
+import lineax as lx
 import numpy as np
 import optimistix as optx
 from tqdm import tqdm
@@ -66,6 +76,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from sdm_jax import Dictionary
+from sdm_jax.adjoint import implicit_point, restricted_objective
 from sdm_jax.camera import body_frame, complete_rotation, residual_operator
 from sdm_jax.lift import mean_shape, yaw_starts
 from sdm_jax.skeletons import get_skeleton
@@ -239,7 +250,10 @@ def rot_optx(kind, solver_fn):
                     sol.result == optx.RESULTS.successful)
 
         Q, c, n, ok = jax.vmap(one)(_starts(C, N, R))
-        return Q[jnp.argmin(c)][:2], jnp.max(n), jnp.all(ok)
+        # an iterate that overflowed (seen with the undamped Gauss-Newton in float32) must not
+        # win the selection through a NaN cost
+        c = jnp.where(jnp.isfinite(c), c, jnp.inf)
+        return Q[jnp.argmin(c)][:2], jnp.max(n), jnp.all(ok & jnp.isfinite(c))
 
     return f
 
@@ -258,15 +272,16 @@ ROTATION_METHODS = {
 }
 
 
-def rotation_reference(C, N, R_prev, n_extra=11, seed=1):
-    """float64 best cost per frame ``(F,)``: the hand-written Newton (20 steps), 12 starts."""
+def rotation_reference(C, N, R_prev, n_extra=7, seed=1):
+    """float64 best cost per frame ``(F,)``: the hand-written Newton (12 steps) from the
+    previous camera and 7 random ones (each adds its Procrustes and least-squares starts)."""
     rng = np.random.default_rng(seed)
     extra = jnp.asarray(np.stack([_random_axis_rotation(rng, rng.uniform(0, np.pi))[:2]
                                   for _ in range(n_extra)]))
 
     def one(C, N, R):
         Rs = jnp.concatenate([R[None], extra])
-        out = jax.vmap(lambda r: rot.rotation_step(C, N, r, n_newton=20))(Rs)
+        out = jax.vmap(lambda r: rot.rotation_step(C, N, r, n_newton=12))(Rs)
         return jnp.min(jax.vmap(lambda r: rot.rotation_cost(r, C, N))(out))
 
     return np.array(jax.jit(jax.vmap(one))(jnp.asarray(C), jnp.asarray(N), jnp.asarray(R_prev)))
@@ -287,8 +302,11 @@ def rotation_costs(R, C, N):
 
 
 # -- start camera: methods ------------------------------------------------------------------------
-def cam_hand(X, Y, S, starts):
-    return rot.shape_camera(X, Y, S, starts), jnp.int32(4 * 4), jnp.bool_(True)
+def cam_hand(n_scale):
+    def f(X, Y, S, starts):
+        return (rot.shape_camera(X, Y, S, starts, n_newton=4, n_scale=n_scale),
+                jnp.int32(4 * (n_scale + 1)), jnp.bool_(True))
+    return f
 
 
 def cam_optx(solver_fn):
@@ -320,13 +338,15 @@ def cam_optx(solver_fn):
                     sol.result == optx.RESULTS.successful)
 
         R, c, n, ok = jax.vmap(one)(Qs)
-        return R[jnp.argmin(c)], jnp.max(n), jnp.all(ok)
+        c = jnp.where(jnp.isfinite(c), c, jnp.inf)            # see rot_optx
+        return R[jnp.argmin(c)], jnp.max(n), jnp.all(ok & jnp.isfinite(c))
 
     return f
 
 
 CAMERA_METHODS = {
-    "hand-written shape_camera, n_newton=4, n_scale=3": cam_hand,
+    "hand-written shape_camera, n_newton=4, n_scale=3": cam_hand(3),
+    "hand-written shape_camera, n_newton=4, n_scale=10": cam_hand(10),
     "optx.least_squares GaussNewton": cam_optx(lambda t: optx.GaussNewton(rtol=t, atol=t)),
     "optx.least_squares LevenbergMarquardt": cam_optx(
         lambda t: optx.LevenbergMarquardt(rtol=t, atol=t)),
@@ -351,6 +371,8 @@ PLAN = {
     ("rotation_step", "optx.root_find Newton on the gradient"): {"float32": (SMALL,)},
     ("shape_camera", "hand-written shape_camera, n_newton=4, n_scale=3"):
         {"float32": (SMALL, LARGE), "float64": (SMALL, LARGE)},
+    ("shape_camera", "hand-written shape_camera, n_newton=4, n_scale=10"):
+        {"float32": (SMALL, LARGE), "float64": (SMALL,)},
     ("shape_camera", "optx.least_squares GaussNewton"):
         {"float32": (SMALL, LARGE), "float64": (SMALL,)},
     ("shape_camera", "optx.least_squares LevenbergMarquardt"): {"float32": (SMALL,)},
@@ -365,10 +387,10 @@ def camera_costs(R, C, N):
 
 
 def camera_reference(X, Y):
-    """float64 best scale-optimal cost ``(F,)``: the hand-written fit from 8 yaws, 20 rounds."""
-    starts = jnp.asarray(yaw_starts(8))
+    """float64 best scale-optimal cost ``(F,)``: the hand-written fit from 4 yaws, 20 rounds."""
+    starts = jnp.asarray(yaw_starts(4))
     S = residual_operator(jnp.ones(X.shape[2]))
-    f = jax.jit(jax.vmap(lambda x: rot.shape_camera(x, jnp.asarray(Y), S, starts, n_newton=8,
+    f = jax.jit(jax.vmap(lambda x: rot.shape_camera(x, jnp.asarray(Y), S, starts, n_newton=4,
                                                     n_scale=20)))
     C, N = _centred_moments(X, Y[None])
     return camera_costs(f(jnp.asarray(X)), C, N)
@@ -394,6 +416,93 @@ def bench(fn, args):
     return {"compile_wall_s": compile_wall, "compile_cpu_s": compile_cpu,
             "call_wall_s": float(np.median(walls)), "call_cpu_s": float(np.median(cpus)),
             "calls_per_repeat": n_calls}, out
+
+
+# -- implicit adjoint: hand-written IFT vs optx.ImplicitAdjoint -----------------------------------
+def adjoint_compare(n_frames=8, support=12, seed=0):
+    """Derivative of a stationary point of the restricted objective two ways (float64).
+
+    The point: the example's first frames, the true camera as chart centre, a support of the
+    ``support`` atoms most correlated with the frame's pose (their signs), then Newton on the
+    restricted objective to a stationary point. Both ways give ``d(w . z*)/d(X, Bu)``; timed
+    under ``jit(vmap(value_and_grad))``.
+    """
+
+    d = Dictionary.default("sdm")
+    Bu = np.asarray(d.Bu, np.float64)
+    Bv = np.asarray(d.Bv, np.float64)
+    K, _, P = Bu.shape
+    with resources.as_file(resources.files("sdm_jax") / "assets" / "example_cmu_walking.npz") as p:
+        poses = np.load(p, allow_pickle=False)["pose3d_camera_m"][:n_frames].astype(np.float64)
+    keys = get_skeleton("cmu15").keys
+    poses = poses - poses.mean(axis=2, keepdims=True)
+    Fb = np.stack([body_frame(Yc, keys) for Yc in poses])
+    X = poses[:, :2] / poses[:, :2].std(axis=2).mean(axis=1)[:, None, None]
+    corr = np.einsum("kc,fc->fk", Bu.reshape(K, -1),
+                     np.einsum("fij,fjp->fip", Fb, poses).reshape(n_frames, -1))
+    mask = np.zeros((n_frames, K))
+    for i in range(n_frames):
+        mask[i, np.argsort(-np.abs(corr[i]))[:support]] = 1.0
+    sign = np.sign(corr) * mask
+    Bu_f, Bv_f = jnp.asarray(Bu.reshape(K, -1)), jnp.asarray(Bv.reshape(Bv.shape[0], -1))
+    alpha, beta = jnp.asarray(0.1), jnp.asarray(1.0)
+    S = residual_operator(jnp.ones(P))
+    grad, hess = jax.grad(restricted_objective), jax.hessian(restricted_objective)
+
+    def stationary(x, Q0, m, s):
+        theta = (x, Bu_f, Bv_f, alpha, beta)
+
+        def body(_, c):
+            z, Q0 = c
+            z = z - jnp.linalg.solve(hess(z, Q0, theta, S, m, s), grad(z, Q0, theta, S, m, s))
+            return z.at[:3].set(0.0), rot.expm_so3(z[:3]) @ Q0
+
+        z, Q0 = jax.lax.fori_loop(0, 12, body, (jnp.zeros(3 + K + Bv.shape[0]), Q0))
+        return z, Q0, jnp.linalg.norm(grad(z, Q0, theta, S, m, s))
+
+    args0 = tuple(jnp.asarray(a) for a in (X, np.transpose(Fb, (0, 2, 1)), mask, sign))
+    z, Q0, stat = jax.jit(jax.vmap(stationary))(*args0)
+    w = jnp.asarray(np.random.default_rng(seed).normal(size=z.shape[1]))
+
+    def hand(x, Bu_f, z0, Q0, m, s):
+        theta = (x, Bu_f, Bv_f, alpha, beta)
+        obj = lambda z, th: restricted_objective(z, Q0, th, S, m, s)
+        return jnp.sum(w * implicit_point(z0, obj, theta))
+
+    def rewrite(z, a):
+        theta, Q0, m, s = a
+        return grad(z, Q0, theta, S, m, s)
+
+    def with_optx(x, Bu_f, z0, Q0, m, s):
+        theta = (x, Bu_f, Bv_f, alpha, beta)
+        sol = optx.root_find(rewrite, optx.Newton(rtol=1e-12, atol=1e-12, linear_solver=lx.LU()),
+                             jax.lax.stop_gradient(z0), args=(theta, Q0, m, s),
+                             adjoint=optx.ImplicitAdjoint(linear_solver=lx.LU()),
+                             tags=frozenset({lx.symmetric_tag}), max_steps=4, throw=False)
+        return jnp.sum(w * sol.value), (sol.stats["num_steps"],
+                                        jnp.max(jnp.abs(sol.value - z0)))
+
+    args = (args0[0], jnp.broadcast_to(Bu_f, (n_frames,) + Bu_f.shape), z, Q0,
+            args0[2], args0[3])
+    out = {"frames": n_frames, "support": support, "unknowns": int(z.shape[1]),
+           "stationarity_max": float(jnp.max(stat))}
+    grads = {}
+    for name, fn, has_aux in (("hand-written sdm_jax.adjoint.implicit_point", hand, False),
+                              ("optx.root_find Newton + optx.ImplicitAdjoint", with_optx, True)):
+        vg = jax.vmap(jax.value_and_grad(fn, argnums=(0, 1), has_aux=has_aux))
+        timing, res = bench(vg, args)
+        grads[name] = res[1]
+        entry = dict(timing, us_per_frame_wall=1e6 * timing["call_wall_s"] / n_frames,
+                     us_per_frame_cpu=1e6 * timing["call_cpu_s"] / n_frames)
+        if has_aux:
+            steps, moved = res[0][1]
+            entry["newton_steps_max"] = int(jnp.max(steps))
+            entry["value_moved_max"] = float(jnp.max(moved))
+        out[name] = entry
+    (gx_h, gb_h), (gx_o, gb_o) = grads.values()
+    out["grad_X_max_rel_diff"] = float(jnp.max(jnp.abs(gx_o - gx_h)) / jnp.max(jnp.abs(gx_h)))
+    out["grad_Bu_max_rel_diff"] = float(jnp.max(jnp.abs(gb_o - gb_h)) / jnp.max(jnp.abs(gb_h)))
+    return out
 
 
 def planned(dtype, sizes, methods_filter, everything):
@@ -425,6 +534,7 @@ def child(dtype, sizes, methods_filter, everything, tmp, progress):
         arrays["reference|rotation_step"] = rotation_reference(C, N, R_prev)
         arrays["reference|shape_camera"] = camera_reference(X, mean)
         timings["reference_wall_s"] = time.perf_counter() - t0
+    t_start, c_start = time.perf_counter(), time.process_time()
     jobs = planned(dtype, sizes, methods_filter, everything)
     dt = jnp.dtype(dtype)
     S = residual_operator(jnp.ones(X.shape[2], dt))
@@ -452,6 +562,13 @@ def child(dtype, sizes, methods_filter, everything, tmp, progress):
         done.write_text(json.dumps(timings))
         bar.update()
     bar.close()
+    if dtype == "float64" and "adjoint" not in timings and (
+            methods_filter is None or any("adjoint" in f for f in methods_filter)):
+        timings["adjoint"] = adjoint_compare()
+    # accumulated over resumed runs
+    timings["process_wall_s"] = timings.get("process_wall_s", 0.0) + time.perf_counter() - t_start
+    timings["process_cpu_s"] = timings.get("process_cpu_s", 0.0) + time.process_time() - c_start
+    done.write_text(json.dumps(timings))
     (Path(tmp) / f"{dtype}.done").write_text("")
 
 
@@ -506,7 +623,10 @@ def analyse(tmp, sizes):
         else:
             e["gap"] = {"all": gap_stats(c, b, en)}
         results[problem].setdefault(name, {}).setdefault(dt, {})[str(F)] = e
-    return results, timings["float64"].get("reference_wall_s")
+    totals = {dt: {"wall_s": timings[dt].get("process_wall_s"),
+                   "cpu_s": timings[dt].get("process_cpu_s")} for dt in DTYPES}
+    return results, timings["float64"].get("adjoint"), timings["float64"].get(
+        "reference_wall_s"), totals
 
 
 def main(argv=None):
@@ -540,7 +660,7 @@ def main(argv=None):
             cmd += ["--no-progress"] if a.no_progress else []
             cmd += ["--all"] if a.all else []
             subprocess.run(cmd, check=True, env=dict(os.environ, SDM_BENCH_DTYPE=dt))
-        results, ref_s = analyse(tmp, sizes)
+        results, adjoint, ref_s, totals = analyse(tmp, sizes)
     out = {
         "command": "python benchmarks/optimistix_compare.py --out "
                    "benchmarks/results/optimistix_compare.json",
@@ -558,7 +678,9 @@ def main(argv=None):
                           "cost -tr(R N) + 1/2 tr(R C R^T), start-camera cost the scale-optimal "
                           "-tr(R N)^2 / (2 tr(R C R^T))",
         "results": results,
+        "implicit_adjoint": adjoint,
         "reference_wall_s": ref_s,
+        "per_dtype_process": totals,
         "total_wall_s": time.perf_counter() - t0,
     }
     a.out.parent.mkdir(parents=True, exist_ok=True)
