@@ -50,9 +50,11 @@ def grid(ps, d, method, alphas, betas):
             r = evaluate(ps, d, method, a, b, "auto")
             out.append({"alpha": a, "beta": b, "pa_mpjpe_mm": round(r["pa_mpjpe_mm"], 3),
                         "converged": r["converged_fraction"],
+                        "mean_iterations": round(r["mean_iterations"], 1),
                         "wall_s": round(r["lift_time_s"], 2)})
-            print(f"  {method} alpha={a:g} beta={b:g}: PA-MPJPE {r['pa_mpjpe_mm']:.2f} mm "
-                  f"({r['lift_time_s']:.1f} s)", flush=True)
+            print(f"  {method} alpha={a:g} beta={b:g}: PA-MPJPE {r['pa_mpjpe_mm']:.2f} mm, "
+                  f"{r['mean_iterations']:.0f} outer iterations per frame, converged "
+                  f"{r['converged_fraction']:.1%} ({r['lift_time_s']:.1f} s)", flush=True)
     return out
 
 
@@ -105,12 +107,14 @@ def main(argv=None) -> int:
             assert check.hyperparameters["alpha"] == best["alpha"]
             np.testing.assert_array_equal(np.asarray(check.Bu), np.asarray(d.Bu))
             print(f"wrote {path}")
-    print("\n| dictionary | alpha | beta | PA-MPJPE (mm) |\n|---|---|---|---|")
+    print("\n| dictionary | alpha | beta | PA-MPJPE (mm) | outer iterations | converged |\n"
+          "|---|---|---|---|---|---|")
     for method, g in report["grids"].items():
         for p in g["points"]:
             star = " (chosen)" if p is g["best"] else ""
             print(f"| cmu15_{method} | {p['alpha']:g} | {p['beta']:g} | "
-                  f"{p['pa_mpjpe_mm']:.2f}{star} |")
+                  f"{p['pa_mpjpe_mm']:.2f}{star} | {p['mean_iterations']:.0f} | "
+                  f"{p['converged']:.1%} |")
     report["wall_s"] = round(time.perf_counter() - t0, 1)
     print(json.dumps(report))
     return 0
