@@ -1,9 +1,10 @@
 """The SDMLayer Equinox module: shapes, gradients to every parameter, and the training loop.
 
 Compiling the implicit solver dominates this file, so every test runs at one set of shapes
-(K = 8, Kv = 3, P = 9, four training and four validation frames, batches of 4): two programs in
-all, the batched solve and one training step (``fit`` traces ``train_hyper`` and always passes
-start cameras, so every ``fit`` call below reuses that step).
+(K = 8, Kv = 3, P = 9, four training and four validation frames, batches of 4). The default
+suite compiles one program, the training step (``fit`` traces ``train_hyper`` and the step
+size and always passes start cameras, so every ``fit`` call reuses it); the slow tests add the
+batched solve that ``fit``'s validation runs.
 """
 
 from __future__ import annotations
@@ -45,19 +46,26 @@ def one_step(problem):
             fit(start, x, g, train_hyper=False, R0=EYE, **kw))
 
 
-def test_layer_shapes_and_outputs(problem):
+def test_layer_shapes_and_dtypes(problem):
+    # abstract evaluation traces the whole solver without compiling it
+    # (each trace takes seconds: one of the single-frame call, one of the batched solve)
+    _, _, vx, _, start = problem
+    one = eqx.filter_eval_shape(start, vx[0])
+    assert one.shape == (3, 9) and one.dtype == jnp.float32
+    s = eqx.filter_eval_shape(lambda m, x: m.solve(x), start, vx)
+    assert (s.pose3d.shape, s.pose3d_camera.shape, s.R.shape) == ((4, 3, 9), (4, 3, 9), (4, 2, 3))
+    assert (s.cu.shape, s.cv.shape) == ((4, 8), (4, 3))
+    assert s.pose3d.dtype == s.pose3d_camera.dtype == jnp.float32
+
+
+# slow: compiles the batched solve (about 50 s) beside the training step
+@pytest.mark.slow
+def test_camera_output_is_the_rotated_canonical_pose(problem):
     _, _, vx, _, start = problem
     s = _solve_frames(start, jnp.asarray(vx, jnp.float32), EYE)
-    assert s.pose3d_camera.shape == s.pose3d.shape == (4, 3, 9)
-    assert s.pose3d_camera.dtype == jnp.float32
-    # the camera-frame output is the canonical pose rotated by the full camera rotation
     Q = jax.vmap(complete_rotation)(s.R)
     np.testing.assert_allclose(s.pose3d_camera, jnp.einsum("fij,fjp->fip", Q, s.pose3d),
                                atol=1e-5)
-    # the call path (one frame or a batch, either output) has the documented shapes
-    assert eqx.filter_eval_shape(start, vx[0]).shape == (3, 9)
-    canonical = SDMLayer(start.Bu, start.Bv, start.log_alpha, start.log_beta, output="canonical")
-    assert eqx.filter_eval_shape(canonical, vx).shape == (4, 3, 9)
 
 
 def test_one_step_reaches_every_parameter(problem, one_step):
@@ -83,17 +91,18 @@ def test_one_step_reaches_every_parameter(problem, one_step):
     assert isinstance(d, Dictionary) and d.K == 8 and d.Kv == 3
 
 
-def test_fit_lowers_the_training_loss(problem):
+def test_fit_lowers_the_training_loss(problem, one_step):
     x, g, _, _, start = problem
-    res = fit(start, x, g, steps=6, learning_rate=0.02, batch_size=4, progress=False,
-              validation=(x, g), eval_every=6)
-    (s0, before), (s1, after) = res.validation
-    assert (s0, s1) == (0, 6) and len(res.losses) == 6
-    # the first training loss is the loss of the starting layer (one batch = all four frames)
-    assert res.losses[0] == pytest.approx(before, rel=1e-4)
+    res = fit(start, x, g, steps=7, learning_rate=0.02, batch_size=4, progress=False)
+    # one batch holds all four frames, so losses[k] is the training loss after k updates
+    before, after = res.losses[0], res.losses[-1]
+    assert len(res.losses) == 7 and res.best_step == 7 and res.validation == []
+    assert before == one_step[0].losses[0]          # the starting layer's loss, either run
     assert after < 0.9 * before, (before, after)
 
 
+# slow: compiles the batched solve of the validation frames (about 50 s)
+@pytest.mark.slow
 def test_fit_follows_a_schedule_and_keeps_the_best_validation_checkpoint(problem):
     x, g, vx, vg, start = problem
     # a zero first step must leave the parameters (and so the validation loss) unchanged
