@@ -286,9 +286,10 @@ def finetune(dictionary: Dictionary, data, *, protocol: str | None = None, camer
       protocol: ``"h36m"``, ``"humaneva"`` or ``"cmu"`` (required with a file).
       cameras: Human3.6M ``cameras.h5`` (default: next to ``data``); the 2D of every training
         frame is its 3D projected into each of the subject's cameras.
-      subjects: training subjects (CMU: splits); default the recipe's (H3.6M S1 S5 S6 S7 S8,
-        HumanEva Train/S1-S3, CMU train). The test subjects (:data:`TEST_SUBJECTS`: S9, S11;
-        Validate/S1-S3; test) are refused unless ``allow_test_subjects``.
+      subjects: training subjects (CMU: splits); default those of a ProtocolSet, else the
+        recipe's (H3.6M S1 S5 S6 S7 S8, HumanEva Train/S1-S3, CMU train). The test subjects
+        (:data:`TEST_SUBJECTS`: S9, S11; Validate/S1-S3; test) are refused unless
+        ``allow_test_subjects``.
       validation: the frames that pick the checkpoint: a fraction in (0, 1) of the training
         sequences (whole sequences, every view, drawn with ``seed``; default 0.1), held out of
         training; subject names (held out of the default training subjects; an explicit
@@ -347,14 +348,18 @@ def finetune(dictionary: Dictionary, data, *, protocol: str | None = None, camer
                          f"gradient is singular at 0), got alpha={alpha0}, beta={beta0}")
 
     val_subjects = None
-    if validation is None or isinstance(validation, ProtocolSet):
-        pass
-    elif isinstance(validation, int | float | np.floating) and not isinstance(validation, bool):
+    if isinstance(validation, bool):
+        raise ValueError("validation must be a fraction, subject names, a ProtocolSet or None, "
+                         f"not {validation!r}")
+    if validation is None or isinstance(validation, ProtocolSet | int | float | np.floating):
         pass
     else:
         val_subjects = check_subjects(protocol, validation, "validation", allow_test_subjects)
     if subjects is None:
-        train_subjects = [s for s in rec["train_subjects"] if s not in (val_subjects or [])]
+        # a ProtocolSet's own subjects, else the recipe's; validation subjects held out of them
+        pool = (sorted({subject_of(protocol, k) for k in data.keys})
+                if isinstance(data, ProtocolSet) else rec["train_subjects"])
+        train_subjects = [s for s in pool if s not in (val_subjects or [])]
     else:
         train_subjects = list(subjects) if not isinstance(subjects, str) else [subjects]
         clash = sorted(set(train_subjects) & set(val_subjects or []))
@@ -375,6 +380,10 @@ def finetune(dictionary: Dictionary, data, *, protocol: str | None = None, camer
         train, val, desc = training_frames(protocol, data, train_subjects, **kw), None, "none"
     elif isinstance(validation, ProtocolSet):
         train, val = training_frames(protocol, data, train_subjects, **kw), validation
+        shared = sorted(set(val.keys) & set(train.keys))
+        if shared:
+            raise ValueError(f"the validation frames share {len(shared)} sequence(s) with the "
+                             f"training frames (first {shared[0]!r})")
         desc = f"{validation.num_frames} given frames of {' '.join(vs)}"
     elif val_subjects is not None:
         train = training_frames(protocol, data, train_subjects, **kw)

@@ -123,21 +123,38 @@ def test_the_fraction_split_holds_out_whole_sequences(recorder):
     assert again.validation_sequences == held
 
 
-def test_validation_subjects_are_held_out_of_the_recipe_subjects(recorder):
+def test_validation_subjects_are_held_out_of_the_training_subjects(recorder):
     ps = _frames(H36M)
     _, rep = finetune(_tiny_dictionary(), ps, validation=["S8"], subjects=None, steps=2,
                       progress=False)
-    # the recipe's S1 S5 S6 S7 S8, less S8
+    # the frames' S1 S5 S6 S7 S8, less S8
     assert rep.train_subjects == ["S1", "S5", "S6", "S7"] and rep.train_frames == 80
     assert "held-out subjects S8, 20 evenly spaced frames" in rep.validation
     vg = recorder.calls[0]["validation"][1]
     np.testing.assert_allclose(vg, ps.gt3d[80:], rtol=1e-6)
 
 
+def test_given_validation_frames_must_come_from_other_sequences(recorder):
+    ps = _frames(H36M)
+    val = ps.take(np.flatnonzero(ps.keys == "S8/act0"))
+    _, rep = finetune(_tiny_dictionary(), ps, subjects=["S1", "S5"], validation=val, steps=2,
+                      progress=False)
+    assert rep.val_frames == 5 and rep.validation == "5 given frames of S8"
+    np.testing.assert_allclose(recorder.calls[0]["validation"][1], val.gt3d, rtol=1e-6)
+    with pytest.raises(ValueError, match="share 1 sequence"):
+        finetune(_tiny_dictionary(), ps, subjects=["S1", "S8"], validation=val, steps=2,
+                 progress=False)
+
+
 def test_missing_subjects_are_named(recorder):
+    ps = _frames([("S1/a", 2), ("S5/b", 2), ("S9/c", 2)])
     with pytest.raises(ValueError, match=r"no \['S6', 'S7'\]"):
-        finetune(_tiny_dictionary(), _frames([("S1/a", 2), ("S5/b", 2), ("S8/c", 2)]),
-                 validation=None, steps=1, progress=False)
+        finetune(_tiny_dictionary(), ps, subjects=["S1", "S6", "S7"], validation=None, steps=1,
+                 progress=False)
+    with pytest.raises(ValueError, match="test subjects"):     # S9 is among the frames' own
+        finetune(_tiny_dictionary(), ps, validation=None, steps=1, progress=False)
+    with pytest.raises(ValueError, match="a fraction"):
+        finetune(_tiny_dictionary(), ps, validation=True, steps=1, progress=False)
 
 
 def test_output_records_settings_and_the_solver_weights(recorder):

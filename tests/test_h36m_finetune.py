@@ -5,6 +5,7 @@ dictionary and compiles the implicit layer)."""
 
 from __future__ import annotations
 
+import importlib
 import json
 from pathlib import Path
 from types import SimpleNamespace
@@ -12,7 +13,6 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-import sdm_jax.finetune
 from benchmarks import h36m_finetune as ft
 from benchmarks import reproduce as rp
 from sdm_jax import Dictionary
@@ -76,7 +76,8 @@ def test_the_reproduction_calls_the_package(monkeypatch):
         calls.append((data, kw))
         return dictionary, SimpleNamespace(train_frames=7, losses=[1.0], wall_s=0.5)
 
-    monkeypatch.setattr(sdm_jax.finetune, "finetune", fake)
+    # the module (a package-level re-export of the function would shadow the attribute)
+    monkeypatch.setattr(importlib.import_module("sdm_jax.finetune"), "finetune", fake)
     d = Dictionary.default("sdm")
     out, rep, n = rp.finetune("h36m", d, Path("/data"), alpha=0.2, beta=3.0,
                               **rp.FINETUNE["h36m"])

@@ -8,6 +8,11 @@ HumanEva Train/S1-S3, the CMU train split by default; never the test subjects), 
 (:meth:`~sdm_jax.dictionary.Dictionary.with_hyperparameters`), so ``sdm lift`` / ``sdm eval``
 with it need no solver flags. ``--grid`` adds the grid-search comparison
 (:func:`sdm_jax.tune.grid_search`); a JSON report is written beside the output.
+
+The gradient's solves start from the identity camera (:func:`sdm_jax.tune.tune_gradient` has no
+start option), while :func:`sdm_jax.lift` starts from the mean-shape camera; on Human3.6M's four
+views the two can disagree, so by default (``--keep best``) the values written are those of the
+start, the gradient and the grid with the lowest validation PA-MPJPE *by lift*.
 """
 
 from __future__ import annotations
@@ -67,8 +72,12 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--beta0", type=float, default=None,
                    help="starting beta > 0 (default: the dictionary's recorded beta)")
     p.add_argument("--grid", action="store_true",
-                   help="also run the grid search on the same frames and report both (the "
-                        "output records the gradient's values)")
+                   help="also run the grid search (sdm_jax.lift at every point) on the same "
+                        "frames")
+    p.add_argument("--keep", choices=("best", "gradient"), default="best",
+                   help="values to write: best = those of the start, the gradient and the grid "
+                        "with the lowest validation PA-MPJPE by sdm_jax.lift; gradient = the "
+                        "gradient's, always (default: best)")
     p.add_argument("--grid-alphas", type=_floats, default=None,
                    help="comma-separated alphas of --grid (default: "
                         f"{','.join(f'{a:g}' for a in GRID_ALPHAS)}, the paper's [0, 5])")
@@ -158,10 +167,27 @@ def run(args) -> int:
                               if args.grid else {})}.items()}}
         print(f"test ({test.num_frames} frames, report only): " + ", ".join(
             f"{k} {v:.2f} mm" for k, v in out["test"].items() if isinstance(v, float)))
-    tuned = d.with_hyperparameters(tr.alpha, tr.beta, source=f"sdm tune: {args.protocol}, {where}")
+    cands = {"start": (alpha0, beta0, lift_val["start"]),
+             "gradient": (tr.alpha, tr.beta, lift_val["gradient"])}
+    if args.grid:
+        gr_out = out["grid"]
+        cands["grid"] = (gr_out["alpha"], gr_out["beta"], gr_out["val_pa_mpjpe_mm_lift"])
+    which = ("gradient" if args.keep == "gradient" else
+             min(cands, key=lambda k: (cands[k][2], k != "gradient")))
+    alpha, beta, err = cands[which]
+    rule = ("--keep gradient" if args.keep == "gradient" else
+            "lowest validation PA-MPJPE by lift of " + ", ".join(cands))
+    out["chosen"] = {"which": which, "alpha": alpha, "beta": beta,
+                     "val_pa_mpjpe_mm_lift": err, "rule": rule}
+    tuned = d.with_hyperparameters(alpha, beta,
+                                   source=f"sdm tune: {args.protocol}, {where} ({which})")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     tuned.save(args.out)
     rpath = args.report or args.out.with_suffix(".json")
     rpath.write_text(json.dumps(out, indent=1))
-    print(f"wrote {args.out}: alpha={tr.alpha:.4g} beta={tr.beta:.4g} recorded; report {rpath}")
+    if which == "start":
+        print("the gradient's values lift worse than the start's on these frames: the start's "
+              "are kept (--keep gradient writes the gradient's)")
+    print(f"wrote {args.out}: alpha={alpha:.4g} beta={beta:.4g} recorded ({which}, validation "
+          f"PA-MPJPE {err:.2f} mm by lift); report {rpath}")
     return 0

@@ -87,7 +87,7 @@ def test_a_short_run_writes_a_dictionary_recording_alpha_beta(sdm, tiny_cmu, tin
     assert "trained on 24 frames of train; 2 steps" in text
     d = Dictionary.load(out)
     start = Dictionary.load(tiny_dictionary)
-    assert (d.K, d.Kv, d.skeleton) == (6, 6, "cmu15") and not np.allclose(d.Bu, start.Bu)
+    assert (d.K, d.Kv, d.skeleton) == (6, 6, "cmu15")
     solver = d.metadata["solver"]
     assert isinstance(solver["alpha"], float) and isinstance(solver["beta"], float)
     assert solver["alpha"] == 0.05 and solver["beta"] == start.hyperparameters["beta"]
@@ -99,3 +99,5 @@ def test_a_short_run_writes_a_dictionary_recording_alpha_beta(sdm, tiny_cmu, tin
     steps, losses = zip(*rep["checkpoints"])
     assert steps == (0, 1, 2) and rep["best_step"] == steps[int(np.argmin(losses))]
     assert all(np.isfinite(losses)) and len(rep["losses"]) == 2
+    # the kept checkpoint: the start's atoms only when no step lowered the validation loss
+    assert np.allclose(d.Bu, start.Bu) == (rep["best_step"] == 0)

@@ -64,10 +64,13 @@ def test_a_short_run_records_the_tuned_alpha_beta(sdm, tiny_cmu, tiny_dictionary
     d, start = Dictionary.load(out), Dictionary.load(tiny_dictionary)
     np.testing.assert_array_equal(d.Bu, start.Bu)          # only the metadata changes
     hp = d.hyperparameters
-    assert hp["source"] == "sdm tune: cmu, 8 validation frames of train"
     rep = json.loads(out.with_suffix(".json").read_text())
-    g = rep["gradient"]
-    assert (hp["alpha"], hp["beta"]) == (g["alpha"], g["beta"])
+    g, ch = rep["gradient"], rep["chosen"]
+    # --keep best: whichever of the start and the gradient lifts the validation frames better
+    lifted = {"start": rep["start"]["val_pa_mpjpe_mm_lift"], "gradient": g["val_pa_mpjpe_mm_lift"]}
+    assert ch["val_pa_mpjpe_mm_lift"] == min(lifted.values()) == lifted[ch["which"]]
+    assert hp["source"] == f"sdm tune: cmu, 8 validation frames of train ({ch['which']})"
+    assert (hp["alpha"], hp["beta"]) == (ch["alpha"], ch["beta"])
     assert isinstance(hp["alpha"], float) and hp["alpha"] > 0 and hp["beta"] > 0
     assert len(g["history"]) == 2 == g["solver_calls"]
     # the best visited iterate is written; Adam's first step moves both by about --lr in log
@@ -104,7 +107,7 @@ def test_real_cmu_with_the_grid_and_a_test_report(sdm, shared_dir, tiny_dictiona
     sdm("tune", "--protocol", "cmu", "--data", shared_dir / "data" / "cmu" / "positions_3d.npz",
         "--dictionary", tiny_dictionary, "--out", out, "--report", tmp_path / "r.json",
         "--val-frames", 6, "--test-frames", 6, "--steps", 2, "--grid", "--grid-alphas", "0.1",
-        "--grid-betas", 1, "--quiet")
+        "--grid-betas", 1, "--keep", "gradient", "--quiet")
     rep = json.loads((tmp_path / "r.json").read_text())
     assert rep["gradient"]["solver_calls"] == 2 and rep["grid"]["solver_calls"] == 1
     assert rep["grid"]["errors"] == [[rep["grid"]["val_pa_mpjpe_mm_lift"]]]
