@@ -132,8 +132,9 @@ def load_training_poses(protocol: str, data, *, subjects=None, every: int | None
     if not parts:
         raise ValueError(f"{path}: no {protocol} sequences for {subjects}")
     poses = np.ascontiguousarray(np.concatenate(parts), np.float32)
-    desc = (f"{protocol} {path.name}: {', '.join(subjects)}; {len(parts)} sequences, every "
-            f"{every}th frame, {poses.shape[0]} poses, skeleton {ts['skeleton']}")
+    frames = "every frame" if every == 1 else f"every {every}th frame"
+    desc = (f"{protocol} {path.name}: {', '.join(subjects)}; {len(parts)} sequences, {frames}, "
+            f"{poses.shape[0]} poses, skeleton {ts['skeleton']}")
     return poses, ts["skeleton"], desc
 
 

@@ -39,7 +39,8 @@ def load_example():
 
 
 def run(args) -> int:
-    from sdm_jax import Dictionary, lift
+    from sdm_jax.dictionary import Dictionary
+    from sdm_jax.lift import lift
     from sdm_jax.dictionary import resolve_hyperparameters
     from sdm_jax.metrics import pa_mpjpe
     from sdm_jax.viz import _pyplot, figure_lifts
@@ -54,14 +55,15 @@ def run(args) -> int:
     src = hyperparameter_source(d, args.alpha, args.beta)
     print(f"sdm demo: {x2d.shape[0]} frames of {source} (2D from a camera circling the subject)")
     print(f"dictionary: shipped default {d!r}")
+    print(f"solver: method={args.method} init={args.init} alpha={alpha:g} beta={beta:g} "
+          f"(alpha, beta from: {src})", flush=True)
     t0 = time.perf_counter()
     res = lift(x2d, d, alpha=alpha, beta=beta, method=args.method, init=args.init, progress=True)
     wall = time.perf_counter() - t0
     err = np.asarray(pa_mpjpe(res.pose3d_camera, gt))
-    print(f"method={args.method} init={args.init} alpha={alpha:g} beta={beta:g} ({src}): "
-          f"PA-MPJPE {err.mean():.1f} mm (median {np.median(err):.1f}), "
+    print(f"PA-MPJPE {err.mean():.1f} mm (median {np.median(err):.1f}), "
           f"converged {np.mean(res.converged):.0%}, median {np.median(res.iterations):.0f} "
-          f"iterations, {wall:.1f} s ({x2d.shape[0] / wall:.0f} frames/s incl. compilation)")
+          f"outer iterations, lift {wall:.1f} s (compilation included unless cached)")
     frames = np.linspace(0, x2d.shape[0] - 1, min(x2d.shape[0], 6)).round().astype(int)
     fig = figure_lifts(x2d, res.pose3d_camera, d.skeleton, frames=frames, gt=gt,
                        fit_gt_scale=True,

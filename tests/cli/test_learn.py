@@ -36,7 +36,7 @@ def test_learn(sdm, tiny_cmu, tmp_path, example):
     text = sdm("learn", "--protocol", "cmu", "--data", tiny_cmu, "--every", 1, "--K", 8,
                "--steps", 5, "--batch-size", 16, "--out", out, "--quiet").stdout
     F = example[0].shape[0]
-    assert f"cmu positions_3d.npz: train; 2 sequences, every 1th frame, {2 * F} poses" in text
+    assert f"cmu positions_3d.npz: train; 2 sequences, every frame, {2 * F} poses" in text
     d = Dictionary.load(out)
     assert (d.K, d.Kv, d.skeleton) == (8, 8, "cmu15")
     meta = d.metadata

@@ -73,7 +73,7 @@ def array_inputs(tmp_path_factory, example):
     conf[2, CMU.index("LWrist")] = 0.1
     np.save(d / "x.npy", np.concatenate([np.swapaxes(x2d, 1, 2), conf[..., None]], axis=2))
     rows = ["frame," + ",".join(f"x{j},y{j}" for j in range(15))]
-    rows += [f"{1000 + f}," + ",".join(f"{v:.9g}" for v in np.swapaxes(x2d[f], 0, 1).ravel())
+    rows += [f"{1000 + f}," + ",".join(repr(float(v)) for v in np.swapaxes(x2d[f], 0, 1).ravel())
              for f in range(FRAMES)]
     (d / "x.csv").write_text("\n".join(rows) + "\n")
     return d
@@ -95,9 +95,16 @@ def test_lift_coco_json(sdm, coco_file, tmp_path, example):
     assert fig.stat().st_size > 10_000
 
 
-def test_lift_npz_to_json(sdm, array_inputs, tmp_path, example):
-    out = tmp_path / "poses.json"
+@pytest.fixture(scope="module")
+def npz_lifted(sdm, array_inputs):
+    """``sdm lift x.npz --out poses.json`` (default settings)."""
+    out = array_inputs / "poses.json"
     sdm("lift", array_inputs / "x.npz", "--out", out)
+    return out
+
+
+def test_lift_npz_to_json(npz_lifted, example):
+    out = npz_lifted
     doc = json.loads(out.read_text())
     assert np.shape(doc["pose3d"]) == (FRAMES, 15, 3) and doc["frame_ids"] == list(range(FRAMES))
     poses = io.load(out)
@@ -116,15 +123,16 @@ def test_lift_npy_with_confidences(sdm, array_inputs, tmp_path, example):
     assert pa_mm(poses, example[1]) < 45.0
 
 
-def test_lift_csv_equals_npz(sdm, array_inputs, tmp_path, example):
-    a, b = tmp_path / "csv.npz", tmp_path / "npz.npz"
-    sdm("lift", array_inputs / "x.csv", "--out", a, "--quiet", "--alpha", "0.1")
-    sdm("lift", array_inputs / "x.npz", "--out", b, "--quiet", "--alpha", "0.1")
-    pc, pn = io.load(a), io.load(b)
+def test_lift_csv_equals_npz(sdm, array_inputs, npz_lifted, tmp_path, example):
+    out = tmp_path / "csv.npz"
+    sdm("lift", array_inputs / "x.csv", "--out", out, "--quiet",
+        "--alpha", SHIPPED["alpha"])          # given, so the source names the command line
+    pc, pn = io.load(out), io.load(npz_lifted)
     np.testing.assert_array_equal(pc.frame_ids, 1000 + np.arange(FRAMES))
-    assert pc.alpha == 0.1 and pc.beta == SHIPPED["beta"]
+    assert (pc.alpha, pc.beta) == (SHIPPED["alpha"], SHIPPED["beta"])
     assert pc.metadata["hyperparameters_source"].startswith("alpha from the command line")
-    np.testing.assert_allclose(pc.pose3d, pn.pose3d, rtol=1e-4, atol=1e-2)
+    # the same numbers in another file format: the same lift
+    np.testing.assert_allclose(pc.pose3d, pn.pose3d, rtol=1e-5, atol=1e-3)
     assert pa_mm(pc, example[1]) < 45.0
 
 

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from sdm_jax import io
+from sdm_jax.cli import main
 from sdm_jax.cli.show import _parse_frames
 from sdm_jax.data.keypoints import Frames
 
@@ -51,9 +52,12 @@ def test_show_gif(sdm, poses_file, tmp_path):
         assert im.n_frames == 4 and im.size[0] > 100
 
 
-def test_show_bad_frames(sdm, poses_file, tmp_path):
-    proc = sdm("show", poses_file, "--out", tmp_path / "x.png", "--frames", "99", expect=2)
-    assert "sdm show: error: --frames '99': the file has 16 frames (0..15)" in proc.stderr
+def test_show_bad_frames(poses_file, tmp_path, capsys):
+    assert main(["show", str(poses_file), "--out", str(tmp_path / "x.png"), "--frames",
+                 "99"]) == 2
+    assert ("sdm show: error: --frames '99': the file has 16 frames (0..15)"
+            in capsys.readouterr().err)
+    assert not (tmp_path / "x.png").exists()
 
 
 def test_parse_frames():
