@@ -33,10 +33,15 @@ PROTOCOL_ARGS = {
 
 
 @pytest.mark.parametrize("protocol", sorted(PROTOCOL_ARGS))
-def test_eval(sdm, data, tmp_path, protocol):
+def test_eval(sdm, data, tmp_path, protocol, capsys):
     out = tmp_path / "r.json"
-    text = sdm("eval", "--protocol", protocol, *PROTOCOL_ARGS[protocol](data), "--max-frames",
-               FRAMES, "--max-iter", 100, "--out", out, "--no-progress").stdout
+    argv = ["eval", "--protocol", protocol, *PROTOCOL_ARGS[protocol](data), "--max-frames",
+            FRAMES, "--max-iter", 100, "--out", out, "--no-progress"]
+    if protocol == "cmu":       # through the console script
+        text = sdm(*argv).stdout
+    else:                       # its entry point in this process, which shares the programs
+        assert main([str(a) for a in argv]) == 0
+        text = capsys.readouterr().out
     assert "Average" in text and f"wrote {out}" in text
     r = json.loads(out.read_text())
     assert r["frames"] == FRAMES == sum(a["frames"] for a in r["per_action"].values())

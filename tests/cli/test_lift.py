@@ -11,6 +11,7 @@ import pytest
 
 from sdm_jax import Dictionary, io
 from sdm_jax.cli import lift as cli_lift
+from sdm_jax.cli import main
 from sdm_jax.metrics import pa_mpjpe
 from sdm_jax.skeletons import get_skeleton
 
@@ -114,19 +115,22 @@ def test_lift_npz_to_json(npz_lifted, example):
     assert pa_mm(poses, example[1]) < 45.0
 
 
-def test_lift_npy_with_confidences(sdm, array_inputs, tmp_path, example):
+# npy and csv through the console script's own entry point in this process: the lifts above
+# already cost a process start and a trace each, and these share this process's programs
+def test_lift_npy_with_confidences(array_inputs, tmp_path, example):
     out = tmp_path / "poses.npz"
-    sdm("lift", array_inputs / "x.npy", "--out", out, "--quiet")
+    assert main(["lift", str(array_inputs / "x.npy"), "--out", str(out), "--quiet"]) == 0
     poses = io.load(out)
     check_poses(poses, FRAMES)
     assert poses.weights[2, CMU.index("LWrist")] == 0 and poses.weights.sum() == 15 * FRAMES - 1
     assert pa_mm(poses, example[1]) < 45.0
 
 
-def test_lift_csv_equals_npz(sdm, array_inputs, npz_lifted, tmp_path, example):
+def test_lift_csv_equals_npz(array_inputs, npz_lifted, tmp_path, example):
     out = tmp_path / "csv.npz"
-    sdm("lift", array_inputs / "x.csv", "--out", out, "--quiet",
-        "--alpha", SHIPPED["alpha"])          # given, so the source names the command line
+    # alpha given (its recorded value), so the source names the command line
+    assert main(["lift", str(array_inputs / "x.csv"), "--out", str(out), "--quiet",
+                 "--alpha", str(SHIPPED["alpha"])]) == 0
     pc, pn = io.load(out), io.load(npz_lifted)
     np.testing.assert_array_equal(pc.frame_ids, 1000 + np.arange(FRAMES))
     assert (pc.alpha, pc.beta) == (SHIPPED["alpha"], SHIPPED["beta"])
