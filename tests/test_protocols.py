@@ -21,6 +21,14 @@ def data(shared_dir):
     return d
 
 
+def fake_result(pose3d_camera, F):
+    """A :class:`LiftResult` holding ``pose3d_camera``, every frame converged, other fields
+    None (whatever fields the result has)."""
+    fields = dict.fromkeys(lift_module.LiftResult._fields)
+    fields.update(pose3d_camera=pose3d_camera, iterations=np.ones(F), converged=np.ones(F, bool))
+    return lift_module.LiftResult(**fields)
+
+
 def crude_dictionary(poses, skeleton, K=40, Kv=6, seed=0):
     """Normalised poses as sparse atoms plus their top principal components as dense atoms."""
     Y = poses - poses.mean(axis=2, keepdims=True)
@@ -90,11 +98,7 @@ def test_scoring_is_exact_for_a_perfect_lift(data, monkeypatch):
                           max_frames=30)
 
     def perfect(x2d, dictionary, **kw):   # returns the truth in the input's 2D units
-        return lift_module.LiftResult(
-            pose3d=None, pose3d_camera=ps.gt3d / ps.mm_per_unit[:, None, None] + 3.0,
-            rotation=None, coef_sparse=None, coef_dense=None, objective=None,
-            iterations=np.ones(ps.num_frames), converged=np.ones(ps.num_frames, bool),
-            scale=None, centre=None)
+        return fake_result(ps.gt3d / ps.mm_per_unit[:, None, None] + 3.0, ps.num_frames)
 
     monkeypatch.setattr(lift_module, "lift", perfect)
     d = crude_dictionary(ps.gt3d, "humaneva15")
@@ -125,8 +129,7 @@ def test_cmu15_dictionary_on_h36m_through_the_correspondence(data, monkeypatch):
 
     def fake(x2d, dictionary, **kw):
         seen["shape"] = x2d.shape
-        return lift_module.LiftResult(None, np.zeros((5, 3, 15)), None, None, None, None,
-                                      np.ones(5), np.ones(5, bool), None, None)
+        return fake_result(np.zeros((5, 3, 15)), 5)
 
     monkeypatch.setattr(lift_module, "lift", fake)
     c = crude_dictionary(P.build_cmu(data / "cmu/positions_3d.npz", stride=50).gt3d, "cmu15")
@@ -146,8 +149,7 @@ def test_evaluate_defaults_come_from_the_dictionary(data, monkeypatch):
 
     def fake(x2d, dictionary, **kw):
         seen.append(kw)
-        return lift_module.LiftResult(None, ps.gt3d + 1.0, None, None, None, None,
-                                      np.ones(5), np.ones(5, bool), None, None)
+        return fake_result(ps.gt3d + 1.0, 5)
 
     monkeypatch.setattr(lift_module, "lift", fake)
     d = crude_dictionary(P.build_cmu(data / "cmu/positions_3d.npz", stride=50).gt3d, "cmu15")
