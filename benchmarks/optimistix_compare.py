@@ -397,13 +397,14 @@ def camera_reference(X, Y):
 
 
 # -- timing ---------------------------------------------------------------------------------------
-def bench(fn, args):
-    """Compile time (s) and per-call wall / CPU time (s, median of REPEATS) of ``jit(fn)``."""
+def bench(fn, args, repeats=REPEATS):
+    """Compile time (s) and per-call wall / CPU time (s, median and min of ``repeats``) of
+    ``jit(fn)``."""
     t0, c0 = time.perf_counter(), time.process_time()
     compiled = jax.jit(fn).lower(*args).compile()
     compile_wall, compile_cpu = time.perf_counter() - t0, time.process_time() - c0
     walls, cpus, n_calls, out = [], [], 1, None
-    while len(walls) < REPEATS:
+    while len(walls) < repeats:
         t0, c0 = time.perf_counter(), time.process_time()
         for _ in range(n_calls):
             out = jax.block_until_ready(compiled(*args))
@@ -415,7 +416,8 @@ def bench(fn, args):
         cpus.append((time.process_time() - c0) / n_calls)
     return {"compile_wall_s": compile_wall, "compile_cpu_s": compile_cpu,
             "call_wall_s": float(np.median(walls)), "call_cpu_s": float(np.median(cpus)),
-            "calls_per_repeat": n_calls}, out
+            "call_wall_min_s": float(np.min(walls)), "call_cpu_min_s": float(np.min(cpus)),
+            "repeats": repeats, "calls_per_repeat": n_calls}, out
 
 
 # -- implicit adjoint: hand-written IFT vs optx.ImplicitAdjoint -----------------------------------
@@ -490,10 +492,12 @@ def adjoint_compare(n_frames=8, support=12, seed=0):
     for name, fn, has_aux in (("hand-written sdm_jax.adjoint.implicit_point", hand, False),
                               ("optx.root_find Newton + optx.ImplicitAdjoint", with_optx, True)):
         vg = jax.vmap(jax.value_and_grad(fn, argnums=(0, 1), has_aux=has_aux))
-        timing, res = bench(vg, args)
+        timing, res = bench(vg, args, repeats=7)    # about 1 s calls: more repeats, and the min
         grads[name] = res[1]
         entry = dict(timing, us_per_frame_wall=1e6 * timing["call_wall_s"] / n_frames,
-                     us_per_frame_cpu=1e6 * timing["call_cpu_s"] / n_frames)
+                     us_per_frame_cpu=1e6 * timing["call_cpu_s"] / n_frames,
+                     us_per_frame_wall_min=1e6 * timing["call_wall_min_s"] / n_frames,
+                     us_per_frame_cpu_min=1e6 * timing["call_cpu_min_s"] / n_frames)
         if has_aux:
             steps, moved = res[0][1]
             entry["newton_steps_max"] = int(jnp.max(steps))
@@ -629,6 +633,65 @@ def analyse(tmp, sizes):
         "reference_wall_s"), totals
 
 
+def _fmt_gap(x):
+    if x == float("inf"):
+        return "inf"
+    return "<1e-12" if abs(x) < 1e-12 else f"{x:.1e}"
+
+
+def _pct(x):
+    return f"{100 * x:.1f}%"
+
+
+def markdown(res):
+    """The Markdown tables of a results dict (``--report``; docs/optimistix.md shows them)."""
+    lines = []
+    titles = {"rotation_step": "Rotation step (`rotation_step`, three starts)",
+              "shape_camera": "Start camera (`shape_camera`, mean shape, identity start)"}
+    head = ("| method | dtype | frames | compile s (CPU / wall) | us per frame (CPU / wall) "
+            "| steps mean / max | converged | gap median | gap p99 | gap max "
+            "| frames gap > 1e-6 | frames gap > 1e-3 |")
+    for problem, title in titles.items():
+        lines += [f"### {title}", "", head, "|---|---|" + "---:|" * 10]
+        for name, by_dt in res["results"][problem].items():
+            for dt in DTYPES[::-1]:
+                for F, e in sorted(by_dt.get(dt, {}).items(), key=lambda kv: int(kv[0])):
+                    g = e["gap"]
+                    fr = {t: _pct(g["all"][f"frac_above_{t}"]) for t in ("1e-6", "1e-3")}
+                    if problem == "rotation_step":   # (pose / mean shape)
+                        fr = {t: f"{v} ({_pct(g['pose'][f'frac_above_{t}'])} / "
+                                 f"{_pct(g['mean_shape'][f'frac_above_{t}'])})"
+                              for t, v in fr.items()}
+                    lines.append(
+                        f"| {name} | {dt} | {F} "
+                        f"| {e['compile_cpu_s']:.1f} / {e['compile_wall_s']:.1f} "
+                        f"| {e['us_per_frame_cpu']:.0f} / {e['us_per_frame_wall']:.0f} "
+                        f"| {e['steps_mean']:.1f} / {e['steps_max']} "
+                        f"| {_pct(e['converged_fraction'])} | {_fmt_gap(g['all']['median'])} "
+                        f"| {_fmt_gap(g['all']['p99'])} | {_fmt_gap(g['all']['max'])} "
+                        f"| {fr['1e-6']} | {fr['1e-3']} |")
+        lines.append("")
+    a = res.get("implicit_adjoint")
+    if a:
+        lines += [(f"### Implicit derivative (restricted SDM objective, {a['unknowns']} "
+                   f"unknowns, {a['frames']} frames, float64)"), "",
+                  ("| method | compile s (CPU / wall) | ms per frame, value and gradient, "
+                   "median (CPU / wall) | min (CPU / wall) |"), "|---|---:|---:|---:|"]
+        for k, v in a.items():
+            if isinstance(v, dict):
+                lines.append(f"| {k} | {v['compile_cpu_s']:.1f} / {v['compile_wall_s']:.1f} "
+                             f"| {v['us_per_frame_cpu'] / 1e3:.0f} / "
+                             f"{v['us_per_frame_wall'] / 1e3:.0f} "
+                             f"| {v.get('us_per_frame_cpu_min', float('nan')) / 1e3:.0f} / "
+                             f"{v.get('us_per_frame_wall_min', float('nan')) / 1e3:.0f} |")
+        o = next(v for k, v in a.items() if k.startswith("optx"))
+        lines += ["", (f"Largest relative difference of the gradients: d/dX "
+                       f"{a['grad_X_max_rel_diff']:.1e}, d/dBu {a['grad_Bu_max_rel_diff']:.1e}. "
+                       f"The optimistix primal took {o['newton_steps_max']} Newton step(s) from "
+                       f"the stationary point and moved it by {o['value_moved_max']:.1e}."), ""]
+    return "\n".join(lines)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" /
@@ -639,16 +702,20 @@ def main(argv=None):
     ap.add_argument("--all", action="store_true",
                     help="every method in both dtypes at every size (much slower)")
     ap.add_argument("--no-progress", action="store_true")
+    ap.add_argument("--report", type=Path, metavar="JSON",
+                    help="print the Markdown tables of a results file and exit")
     ap.add_argument("--child", choices=DTYPES, help=argparse.SUPPRESS)
     ap.add_argument("--tmp", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if any(s < 2 for s in a.sizes):
         raise ValueError(f"--sizes must be >= 2 frames, got {a.sizes}")
     sizes = sorted(set(a.sizes))
+    if a.report:
+        print(markdown(json.loads(a.report.read_text())))
+        return
     if a.child:
         child(a.child, sizes, a.methods, a.all, a.tmp, not a.no_progress)
         return
-    t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         tmp = a.tmp or tmp   # --tmp DIR: keep the per-dtype outputs there, reuse finished ones
         for dt in DTYPES:
@@ -660,6 +727,7 @@ def main(argv=None):
             cmd += ["--no-progress"] if a.no_progress else []
             cmd += ["--all"] if a.all else []
             subprocess.run(cmd, check=True, env=dict(os.environ, SDM_BENCH_DTYPE=dt))
+        t1 = time.perf_counter()
         results, adjoint, ref_s, totals = analyse(tmp, sizes)
     out = {
         "command": "python benchmarks/optimistix_compare.py --out "
@@ -681,7 +749,8 @@ def main(argv=None):
         "implicit_adjoint": adjoint,
         "reference_wall_s": ref_s,
         "per_dtype_process": totals,
-        "total_wall_s": time.perf_counter() - t0,
+        # the two processes (summed over resumed runs with --tmp), plus this one's analysis
+        "total_wall_s": sum(t["wall_s"] or 0.0 for t in totals.values()) + time.perf_counter() - t1,
     }
     a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.write_text(json.dumps(out, indent=1))
