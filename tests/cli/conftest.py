@@ -17,7 +17,8 @@ from importlib import resources
 import numpy as np
 import pytest
 
-TIMEOUT_S = 600     # one command, cold compilation on a loaded machine included
+TIMEOUT_S = 1200    # one command, cold compilation on a loaded machine included (a real
+#                    finetune or tune run took 320-380 s at load 13 on 2 cores)
 FRAMES = 16         # frames lifted by every test (the demo's --frames too)
 
 
