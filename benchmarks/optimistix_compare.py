@@ -112,7 +112,8 @@ def _random_axis_rotation(rng, angle):
 
 
 def make_frames(F, seed=0):
-    """``(F, 2, P)`` normalised 2D, ``(F, 3, P)`` canonical poses in the same units, true cameras."""
+    """Normalised 2D ``(F, 2, P)``, canonical-frame poses in the same units ``(F, 3, P)``, true
+    cameras ``(F, 2, 3)`` and the generator (later draws continue from it); float64."""
     with resources.as_file(resources.files("sdm_jax") / "assets" / "example_cmu_walking.npz") as p:
         ex = dict(np.load(p, allow_pickle=False))
     poses = ex["pose3d_camera_m"].astype(np.float64)
@@ -732,7 +733,7 @@ def main(argv=None):
     out = {
         "command": "python benchmarks/optimistix_compare.py --out "
                    "benchmarks/results/optimistix_compare.json",
-        "date": DATE, "hardware": HARDWARE, "platform": platform.platform(),
+        "date": DATE, "hardware": HARDWARE, "machine": platform.machine(),
         "versions": {"jax": jax.__version__, "optimistix": optx.__version__,
                      "python": platform.python_version()},
         "settings": {"max_steps": MAX_STEPS, "rtol_atol": {"float64": tolerance(np.float64),
