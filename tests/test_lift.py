@@ -5,10 +5,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from tests.reference import numpy_sdm as ref
 from sdm_jax import Dictionary, lift, sdm_objective
 from sdm_jax.lift import mean_shape_cameras, yaw_starts
 from tests._problems import unit_atoms
+from tests.reference import numpy_sdm as ref
 
 K, KV, P = 16, 8, 10
 TIGHT = {"max_iter": 500, "tol": 1e-12, "inner_max_iter": 2000, "inner_tol": 1e-12}
