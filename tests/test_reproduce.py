@@ -1,7 +1,7 @@
 """benchmarks/reproduce.py: its helpers against known answers, and a smoke run of the entry point.
 
 The smoke run learns tiny dictionaries on the real CMU data (skips without ../shared) and is
-marked slow (minutes on the shared 2-core machine, mostly JIT compilation).
+marked slow (minutes on a 2-core CPU, mostly JIT compilation).
 """
 
 from __future__ import annotations
