@@ -24,11 +24,14 @@ import numpy as np
 import optax
 
 from sdm_jax._checks import as_array, positive_int
+from sdm_jax.camera import residual_operator
 from sdm_jax.dictionary import Dictionary, resolve_hyperparameters
 from sdm_jax.implicit import DiffSolution, solve_differentiable
 from sdm_jax.learn import project_atoms
+from sdm_jax.lift import mean_shape
 from sdm_jax.metrics import pa_mpjpe
 from sdm_jax.solvers import alternating as alt
+from sdm_jax.solvers.rotation import shape_camera
 from sdm_jax.train import ADAM, epoch_batches, optimize
 
 OUTPUTS = ("camera", "canonical")
@@ -42,6 +45,9 @@ class SDMLayer(eqx.Module):
       log_alpha, log_beta: ``()`` log hyperparameters (normalised problem, as in ``lift``).
       config: static primal solver settings; polish: Newton polish steps.
       output: ``"camera"`` (``pose3d_camera``) or ``"canonical"`` (``pose3d``).
+      mean_shape: ``(3, P)`` centred mean training shape or ``None``. With it, frames given no
+        start camera start from the camera fitted to this shape (``lift``'s ``init="auto"``);
+        without it, from the identity. It is a constant of the layer: no gradient reaches it.
     """
 
     Bu: jax.Array
@@ -51,6 +57,7 @@ class SDMLayer(eqx.Module):
     config: alt.Config = eqx.field(static=True, default=alt.Config())
     polish: int = eqx.field(static=True, default=1)
     output: str = eqx.field(static=True, default="camera")
+    mean_shape: jax.Array | None = None
 
     def __check_init__(self):
         if self.output not in OUTPUTS:
@@ -60,23 +67,32 @@ class SDMLayer(eqx.Module):
         if jnp.ndim(self.Bv) != 3 or jnp.shape(self.Bv)[1:] != jnp.shape(self.Bu)[1:]:
             raise ValueError(f"Bv must have shape (Kv, 3, {jnp.shape(self.Bu)[2]}), got "
                              f"{jnp.shape(self.Bv)}")
+        if self.mean_shape is not None and jnp.shape(self.mean_shape) != jnp.shape(self.Bu)[1:]:
+            raise ValueError(f"mean_shape must have shape {jnp.shape(self.Bu)[1:]}, got "
+                             f"{jnp.shape(self.mean_shape)}")
 
     @classmethod
     def from_dictionary(cls, dictionary: Dictionary, alpha: float | None = None,
-                        beta: float | None = None, **kwargs) -> SDMLayer:
+                        beta: float | None = None, init: str = "auto", **kwargs) -> SDMLayer:
         """Start from an SDM :class:`Dictionary` (its dtype is kept) and hyperparameters > 0.
 
         ``alpha``/``beta`` default to the values the dictionary records
         (:func:`sdm_jax.dictionary.resolve_hyperparameters`), else the package defaults.
+        ``init``: ``"auto"`` (as in ``lift``) keeps the dictionary's mean training shape, when it
+        records one, for the start cameras; ``"identity"`` starts every frame from ``[I | 0]``.
         """
+        if init not in ("auto", "identity"):
+            raise ValueError(f"init must be 'auto' or 'identity', got {init!r}")
         if not isinstance(dictionary, Dictionary) or dictionary.Bv is None:
             raise ValueError("SDMLayer needs an SDM Dictionary (with Bv)")
         alpha, beta = resolve_hyperparameters(dictionary, alpha, beta)
         if not (alpha > 0 and beta > 0):
             raise ValueError(f"alpha and beta must be > 0 (log-parametrised), got {alpha}, {beta}")
         dt = dictionary.Bu.dtype
+        m = mean_shape(dictionary) if init == "auto" else None
         return cls(Bu=dictionary.Bu, Bv=dictionary.Bv, log_alpha=jnp.log(jnp.asarray(alpha, dt)),
-                   log_beta=jnp.log(jnp.asarray(beta, dt)), **kwargs)
+                   log_beta=jnp.log(jnp.asarray(beta, dt)),
+                   mean_shape=None if m is None else jnp.asarray(m, dt), **kwargs)
 
     @property
     def alpha(self):
@@ -86,9 +102,23 @@ class SDMLayer(eqx.Module):
     def beta(self):
         return jnp.exp(self.log_beta)
 
+    def start_cameras(self, x2d, weights=None):
+        """``(F, 2, 3)`` start cameras for ``(F, 2, P)`` frames: the weak-perspective fit of
+        :attr:`mean_shape` (:func:`~sdm_jax.solvers.rotation.shape_camera` from the identity,
+        as ``lift``'s ``init="mean"``), or ``None`` (the identity) without a mean shape.
+        Gradients do not flow through them."""
+        if self.mean_shape is None:
+            return None
+        Y = jax.lax.stop_gradient(self.mean_shape)
+        start = jnp.eye(2, 3, dtype=Y.dtype)[None]
+        S = (lambda w: None) if weights is None else residual_operator
+        fit = lambda x, w: shape_camera(x, Y, S(w), start)
+        w = jnp.ones(x2d.shape[::2], x2d.dtype) if weights is None else jnp.asarray(weights)
+        return jax.lax.stop_gradient(jax.vmap(fit)(x2d, w))
+
     def solve(self, x2d, weights=None, R0=None) -> DiffSolution:
         """Full solutions for ``(F, 2, P)`` input (optional ``(F, P)`` weights and ``(F, 2, 3)``
-        start cameras, identity when ``None``), batched."""
+        start cameras; :meth:`start_cameras` when ``None``), batched."""
         x2d = jnp.asarray(x2d)
         if x2d.ndim != 3 or x2d.shape[1] != 2 or x2d.shape[2] != self.Bu.shape[2]:
             raise ValueError(f"x2d must have shape (F, 2, {self.Bu.shape[2]}), got {x2d.shape}")
@@ -101,7 +131,7 @@ class SDMLayer(eqx.Module):
                                         config=self.config, polish=self.polish, R0=r)
 
         w = None if weights is None else jnp.asarray(weights)
-        r = None if R0 is None else jnp.asarray(R0)
+        r = self.start_cameras(x2d, w) if R0 is None else jnp.asarray(R0)
         return jax.vmap(one, in_axes=(0, None if w is None else 0, None if r is None else 0))(
             x2d, w, r)
 
@@ -123,9 +153,17 @@ class SDMLayer(eqx.Module):
                            (project_atoms(self.Bu), project_atoms(self.Bv)))
 
     def to_dictionary(self, skeleton: str = "unknown", metadata: dict | None = None) -> Dictionary:
-        """The current atoms as a :class:`Dictionary` (for ``lift`` or ``save``)."""
-        return Dictionary.from_arrays(np.asarray(self.Bu), np.asarray(self.Bv), skeleton=skeleton,
-                                      metadata=metadata, dtype=self.Bu.dtype)
+        """The current atoms as a :class:`Dictionary` (for ``lift`` or ``save``), recording the
+        layer's alpha/beta (``metadata["solver"]``) and its mean shape, so that ``lift`` with
+        the dictionary's defaults solves what the layer solves."""
+        meta = dict(metadata or {})
+        if self.mean_shape is not None and "normalisation" not in meta:
+            meta["normalisation"] = {"mean_shape": np.asarray(self.mean_shape, float).tolist()}
+        d = Dictionary.from_arrays(np.asarray(self.Bu), np.asarray(self.Bv), skeleton=skeleton,
+                                   metadata=meta, dtype=self.Bu.dtype)
+        if "solver" in meta:
+            return d
+        return d.with_hyperparameters(float(self.alpha), float(self.beta), "SDMLayer")
 
 
 def pa_mpjpe_loss(layer: SDMLayer, x2d, gt3d, R0=None):
@@ -186,7 +224,8 @@ def fit(layer: SDMLayer, x2d, gt3d, *, steps: int = 30,
       train_hyper: also learn ``log_alpha``/``log_beta`` (else only the dictionaries).
       progress: tqdm bar.
       R0: optional ``(F, 2, 3)`` start cameras of the training frames (e.g. the true cameras:
-        the gradient is then that of the solution in the right basin); identity otherwise.
+        the gradient is then that of the solution in the right basin); the layer's
+        :meth:`SDMLayer.start_cameras` otherwise.
       validation: optional ``(x2d, gt3d)`` or ``(x2d, gt3d, R0)`` held-out frames, shapes as
         above. Their mean PA-MPJPE is measured before the first step, every ``eval_every``
         steps and after the last, and the parameters of the lowest one are returned (early
@@ -210,9 +249,10 @@ def fit(layer: SDMLayer, x2d, gt3d, *, steps: int = 30,
             raise ValueError(f"validation has {val[0].shape[2]} joints, training {X.shape[2]}")
     dt = layer.Bu.dtype
     F = X.shape[0]
-    # Missing start cameras are the identity (the solver's own default), and train_hyper is a
-    # traced flag: every fit call at given shapes then runs one compiled step.
-    R = np.broadcast_to(np.eye(2, 3), (F, 2, 3)) if R is None else R
+    # Missing start cameras are the layer's (SDMLayer.start_cameras, computed once: they do
+    # not change during training), and train_hyper is a traced flag: every fit call at given
+    # shapes then runs one compiled step.
+    R = _starts(layer, X, dt) if R is None else R
     hyper = jnp.asarray(bool(train_hyper))
     rng = np.random.default_rng(seed)
     batches = ((jnp.asarray(X[b], dt), jnp.asarray(G[b], dt), jnp.asarray(R[b], dt), hyper)
@@ -220,8 +260,7 @@ def fit(layer: SDMLayer, x2d, gt3d, *, steps: int = 30,
     validate = None
     if val is not None:
         vx, vg = jnp.asarray(val[0], dt), jnp.asarray(val[1], dt)
-        vr = jnp.asarray(np.broadcast_to(np.eye(2, 3), (len(vx), 2, 3)) if val[2] is None
-                         else val[2], dt)
+        vr = jnp.asarray(_starts(layer, val[0], dt) if val[2] is None else val[2], dt)
         validate = lambda m: _mean_pa_mpjpe(m, _solve_frames(m, vx, vr), vg)
     res = optimize(_fit_loss, layer, ADAM, int(steps), learning_rate=learning_rate,
                    batches=batches,
@@ -229,6 +268,12 @@ def fit(layer: SDMLayer, x2d, gt3d, *, steps: int = 30,
                    nonfinite="skip", progress=progress, desc="fit SDMLayer")
     return FitResult(layer=res.params, losses=res.history.tolist(), wall_s=res.wall_s,
                      validation=res.validation, best_step=res.best_step)
+
+
+def _starts(layer: SDMLayer, X, dt) -> np.ndarray:
+    """``(F, 2, 3)`` start cameras of ``(F, 2, P)`` frames: the layer's, else the identity."""
+    R = layer.start_cameras(jnp.asarray(X, dt))
+    return np.broadcast_to(np.eye(2, 3), (len(X), 2, 3)) if R is None else np.asarray(R)
 
 
 def _fit_loss(layer, batch, carry):

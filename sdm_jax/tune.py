@@ -23,8 +23,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from sdm_jax._checks import as_array, nonneg_scalar, positive_int
-from sdm_jax.dictionary import Dictionary, resolve_hyperparameters
+from sdm_jax.dictionary import DEFAULT_INIT, Dictionary, resolve_hyperparameters
 from sdm_jax.implicit import solve_differentiable
+from sdm_jax.lift import lift, mean_shape, mean_shape_cameras
 from sdm_jax.metrics import pa_mpjpe
 from sdm_jax.solvers import alternating as alt
 from sdm_jax.train import ADAM, optimize
@@ -82,7 +83,7 @@ def _check_data(x2d, gt3d, dictionary):
     return X, G
 
 
-def validation_loss(log_params, x2d, gt3d, Bu, Bv, *, config: alt.Config | None = None,
+def validation_loss(log_params, x2d, gt3d, Bu, Bv, R0=None, *, config: alt.Config | None = None,
                     polish: int = 1):
     """Mean PA-MPJPE of the lifted validation frames, differentiable in every argument.
 
@@ -90,16 +91,37 @@ def validation_loss(log_params, x2d, gt3d, Bu, Bv, *, config: alt.Config | None 
       log_params: ``(2,)`` ``(log alpha, log beta)``.
       x2d: ``(F, 2, P)``; gt3d: ``(F, 3, P)`` camera-frame ground truth (the loss is in its
         unit); Bu ``(K, 3, P)``, Bv ``(Kv, 3, P)``.
+      R0: optional ``(F, 2, 3)`` start cameras (for example :func:`start_cameras`); the
+        identity otherwise.
     Returns:
       ``()`` mean PA-MPJPE of ``pose3d_camera``.
     """
     alpha, beta = jnp.exp(log_params[0]), jnp.exp(log_params[1])
 
-    def one(x):
-        return solve_differentiable(x, Bu, Bv, alpha, beta, config=config,
-                                    polish=polish).pose3d_camera
+    def one(x, r):
+        return solve_differentiable(x, Bu, Bv, alpha, beta, config=config, polish=polish,
+                                    R0=r).pose3d_camera
 
-    return jnp.mean(pa_mpjpe(jax.vmap(one)(x2d), gt3d))
+    poses = jax.vmap(one, in_axes=(0, None if R0 is None else 0))(x2d, R0)
+    return jnp.mean(pa_mpjpe(poses, gt3d))
+
+
+def start_cameras(x2d, dictionary: Dictionary, init: str = DEFAULT_INIT):
+    """``(F, 2, 3)`` start cameras for the validation frames ``x2d`` ``(F, 2, P)``, as ``lift``
+    chooses them: ``"auto"`` is the mean-shape fit when the dictionary records a mean shape
+    (:func:`sdm_jax.lift.mean_shape_cameras`), else ``None`` (the identity), like
+    ``"identity"``. They do not depend on alpha and beta, so the tuning computes them once."""
+    if init not in ("auto", "mean", "identity"):
+        raise ValueError(f"init must be 'auto', 'mean' or 'identity', got {init!r}")
+    Ybar = None if init == "identity" else mean_shape(dictionary)
+    if Ybar is None:
+        if init == "mean":
+            raise ValueError("init='mean' needs the dictionary's mean training shape "
+                             "(metadata['normalisation']['mean_shape'])")
+        return None
+    X = np.asarray(x2d, np.float64)
+    return mean_shape_cameras(X, np.ones((X.shape[0], X.shape[2])), Ybar,
+                              dtype=dictionary.Bu.dtype)
 
 
 def evaluate(x2d, gt3d, dictionary: Dictionary, alpha: float | None = None,
@@ -108,14 +130,13 @@ def evaluate(x2d, gt3d, dictionary: Dictionary, alpha: float | None = None,
 
     ``alpha``/``beta``: ``None`` means the dictionary's recorded values (as in ``lift``).
     """
-    from sdm_jax.lift import lift
-
     res = lift(x2d, dictionary, alpha=alpha, beta=beta, **lift_kwargs)
     return float(np.mean(np.asarray(pa_mpjpe(res.pose3d_camera, gt3d))))
 
 
 def _tune_loss_fn(config, polish):
-    """``(log_params (2,), (x2d, gt3d, Bu, Bv), carry) -> (loss, None, carry)`` for the loop."""
+    """``(log_params (2,), (x2d, gt3d, Bu, Bv, R0), carry) -> (loss, None, carry)`` for the
+    loop."""
 
     def loss(log_params, batch, carry):
         return validation_loss(log_params, *batch, config=config, polish=polish), None, carry
@@ -140,7 +161,7 @@ def _params_and_grads(params, grads, aux):
 def tune_gradient(x2d, gt3d, dictionary: Dictionary, *, alpha0: float | None = None,
                   beta0: float | None = None, steps: int = 25, learning_rate: float = 0.15,
                   optimizer=None, config: alt.Config | None = None, polish: int = 1,
-                  progress: bool = True) -> TuneResult:
+                  init: str = DEFAULT_INIT, progress: bool = True) -> TuneResult:
     """Learn ``(log alpha, log beta)`` by an Optax optimiser on the validation PA-MPJPE.
 
     Args:
@@ -152,6 +173,9 @@ def tune_gradient(x2d, gt3d, dictionary: Dictionary, *, alpha0: float | None = N
       learning_rate: Adam step on the log parameters (ignored when ``optimizer`` is given).
       optimizer: any ``optax.GradientTransformation``.
       config: primal solver settings (default: those of :func:`sdm_jax.lift`).
+      init: the primal's start cameras, as in ``lift`` (:func:`start_cameras`): the default
+        ``"auto"`` fits them to the dictionary's mean shape, so the loss is that of the
+        solutions ``lift`` finds, not of the identity start's (often a wrong basin).
       progress: tqdm bar.
     Returns:
       :class:`TuneResult` with the best iterate seen. A non-finite gradient (a degenerate
@@ -167,7 +191,9 @@ def tune_gradient(x2d, gt3d, dictionary: Dictionary, *, alpha0: float | None = N
     config = alt.Config() if config is None else config
     # Adam's direction with a traced step: one compiled program for every learning_rate
     opt, lr = (ADAM, learning_rate) if optimizer is None else (optimizer, None)
-    batch = (jnp.asarray(X, dtype), jnp.asarray(G, dtype), dictionary.Bu, dictionary.Bv)
+    R0 = start_cameras(X, dictionary, init)
+    batch = (jnp.asarray(X, dtype), jnp.asarray(G, dtype), dictionary.Bu, dictionary.Bv,
+             None if R0 is None else jnp.asarray(R0, dtype))
     res = optimize(_tune_loss(config, int(polish)), jnp.log(jnp.asarray([alpha0, beta0], dtype)),
                    opt, int(steps), learning_rate=lr, batches=itertools.repeat(batch),
                    select="loss", nonfinite="stop", record=_params_and_grads, progress=progress,
@@ -238,4 +264,4 @@ def _progress(iterable, enabled, desc):
 
 
 __all__ = ["GRID_ALPHAS", "GRID_BETAS", "GridResult", "TuneResult", "cmu_frames", "evaluate",
-           "grid_search", "tune_gradient", "validation_loss"]
+           "grid_search", "start_cameras", "tune_gradient", "validation_loss"]

@@ -46,6 +46,34 @@ def one_step(problem):
             fit(start, x, g, train_hyper=False, R0=EYE, **kw))
 
 
+def test_mean_shape_start_is_lifts_and_travels_with_the_dictionary(problem):
+    """A dictionary that records a mean shape gives the layer lift's ``init="auto"`` start
+    cameras (no gradient reaches them), and ``to_dictionary`` records the shape and the layer's
+    alpha/beta, so that ``lift`` with that dictionary's defaults solves the layer's problem."""
+    from sdm_jax.lift import mean_shape, mean_shape_cameras
+
+    x, g, _, _, start = problem
+    assert start.mean_shape is None and start.start_cameras(jnp.asarray(x)) is None
+    d = start.to_dictionary(skeleton="test", metadata={"normalisation": {
+        "mean_shape": np.asarray(g[0]).tolist()}})
+    layer = SDMLayer.from_dictionary(d)
+    assert layer.mean_shape.shape == (3, 9)
+    R = np.asarray(layer.start_cameras(jnp.asarray(x, jnp.float32)))
+    ref = mean_shape_cameras(x, np.ones((4, 9)), mean_shape(d), dtype=jnp.float32)
+    # lift re-orthonormalises its cameras in float64; the layer keeps the float32 fit
+    np.testing.assert_allclose(R, ref, atol=1e-3)
+    assert SDMLayer.from_dictionary(d, init="identity").mean_shape is None
+    back = layer.to_dictionary(skeleton="test")
+    np.testing.assert_allclose(mean_shape(back), mean_shape(d), atol=1e-6)
+    assert back.hyperparameters["alpha"] == pytest.approx(float(layer.alpha))
+    assert back.hyperparameters["beta"] == pytest.approx(float(layer.beta))
+    grad = jax.grad(lambda m: jnp.sum(m.start_cameras(jnp.asarray(x, jnp.float32)) ** 2),
+                    allow_int=True)(layer)
+    assert float(jnp.abs(grad.mean_shape).max()) == 0.0
+    with pytest.raises(ValueError, match="init must be"):
+        SDMLayer.from_dictionary(d, init="psychic")
+
+
 def test_layer_shapes_and_dtypes(problem):
     # abstract evaluation traces the whole solver without compiling it
     # (each trace takes seconds: one of the single-frame call, one of the batched solve)

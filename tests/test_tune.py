@@ -9,7 +9,8 @@ import optax
 import pytest
 
 from sdm_jax import Dictionary
-from sdm_jax.tune import cmu_frames, evaluate, grid_search, tune_gradient
+from sdm_jax.lift import mean_shape_cameras
+from sdm_jax.tune import cmu_frames, evaluate, grid_search, start_cameras, tune_gradient
 from tests._problems import synthetic_frames
 
 
@@ -38,6 +39,28 @@ def test_gradient_tuning_improves_on_a_poor_start():
     assert evaluate(x2d, gt, d, tr.alpha, tr.beta) == pytest.approx(tr.loss, rel=2e-2)
     # descending the gradient from the start must lower the loss (sign of the derivative)
     assert tr.history[1]["loss"] < start["loss"]
+
+
+def test_start_cameras_are_lifts_start():
+    """The tuning solves from the cameras lift's ``init`` would use: the mean-shape fit when the
+    dictionary records a mean shape, else the identity (``None``)."""
+    x2d, gt, d = _synthetic(1, F=3)
+    assert start_cameras(x2d, d) is None                  # no mean shape: auto = identity
+    mean = gt.mean(axis=0)
+    dm = Dictionary.from_arrays(d.Bu, d.Bv, metadata={"normalisation": {"mean_shape":
+                                                                         mean.tolist()}})
+    R = start_cameras(x2d, dm)
+    assert R.shape == (3, 2, 3)
+    np.testing.assert_allclose(np.einsum("fij,fkj->fik", R, R), np.broadcast_to(np.eye(2), (3, 2, 2)),
+                               atol=1e-6)
+    np.testing.assert_array_equal(R, mean_shape_cameras(x2d, np.ones((3, x2d.shape[2])),
+                                                        mean - mean.mean(1, keepdims=True),
+                                                        dtype=dm.Bu.dtype))
+    assert start_cameras(x2d, dm, "identity") is None
+    with pytest.raises(ValueError, match="mean training shape"):
+        start_cameras(x2d, d, "mean")
+    with pytest.raises(ValueError, match="init must be"):
+        start_cameras(x2d, dm, "psychic")
 
 
 def _probe(displacements):
