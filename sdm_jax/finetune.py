@@ -408,7 +408,9 @@ def finetune(dictionary: Dictionary, data, *, protocol: str | None = None, camer
 
     lr = (optax.cosine_decay_schedule(rec["learning_rate"], rec["steps"])
           if rec["schedule"] == "cosine" else rec["learning_rate"])
-    layer = nn.SDMLayer.from_dictionary(dictionary, alpha0, beta0)
+    # start='identity' means [I | 0] everywhere, not the layer's mean-shape cameras
+    layer = nn.SDMLayer.from_dictionary(dictionary, alpha0, beta0,
+                                        init="identity" if start == "identity" else "auto")
     res = nn.fit(layer, X, G, steps=rec["steps"], learning_rate=lr, batch_size=rec["batch_size"],
                  train_hyper=train_hyper, R0=R0, progress=progress, seed=rec["seed"],
                  validation=vtuple, eval_every=eval_every)
