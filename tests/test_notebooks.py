@@ -9,6 +9,7 @@ CPU, so those runs are behind the ``slow`` marker: ``pytest -m slow tests/test_n
 from __future__ import annotations
 
 import importlib.util
+import json
 import shutil
 from pathlib import Path
 
@@ -31,6 +32,20 @@ def test_there_are_notebooks():
     assert {"quickstart.ipynb", "hyperparameters.ipynb", "differentiable_layer.ipynb"} <= names, (
         names)
     assert _runner().notebook_paths() == NOTEBOOKS
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
+def test_committed_notebooks_carry_their_outputs(path):
+    """The files in notebooks/ read without running them: every code cell ran, in order
+    (``python scripts/run_notebooks.py`` after a change), and none holds an error."""
+    nb = json.loads(path.read_text())
+    code = [c for c in nb["cells"] if c["cell_type"] == "code"]
+    assert [c["execution_count"] for c in code] == list(range(1, len(code) + 1)), (
+        f"{path.name}: rerun python scripts/run_notebooks.py")
+    outputs = [o for c in code for o in c["outputs"]]
+    assert outputs and not [o for o in outputs if o["output_type"] == "error"]
+    if any("plt." in "".join(c["source"]) for c in code):
+        assert any("image/png" in o.get("data", {}) for o in outputs)
 
 
 def test_runner_refuses_what_is_not_a_notebook(tmp_path):
