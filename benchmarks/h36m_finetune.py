@@ -38,7 +38,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from sdm_jax.recipes import TUNED  # noqa: E402
+from sdm_jax.recipes import TUNED
 
 
 def _log(msg):

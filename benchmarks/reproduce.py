@@ -190,7 +190,7 @@ def learn_or_load(protocol, D, info, skeleton, desc, *, method, K, Kv, learn, ca
 # (benchmarks/h36m_finetune.py, h36m_gap.md section 8); with it the last iterate is as good as the
 # best checkpoint, so the final dictionary is retrained on all five training subjects, with no
 # validation split. Its one home is sdm_jax.recipes.FINETUNE_RECIPES (sdm finetune's defaults).
-from sdm_jax.recipes import FINETUNE_RECIPES  # noqa: E402
+from sdm_jax.recipes import FINETUNE_RECIPES
 
 FINETUNE = {"h36m": dict(FINETUNE_RECIPES["h36m"])}
 FINETUNE_QUICK = {"train_frames": 32, "steps": 2, "batch_size": 8}

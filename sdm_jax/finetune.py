@@ -253,7 +253,7 @@ def _validation_split(protocol, pool: ProtocolSet, validation, seed):
     if len(keys) < 2:
         raise ValueError(f"a validation fraction needs at least 2 sequences, the training "
                          f"frames have {len(keys)}; give validation subjects or None")
-    n_val = min(len(keys) - 1, max(1, int(round(frac * len(keys)))))
+    n_val = min(len(keys) - 1, max(1, round(frac * len(keys))))
     rng = np.random.default_rng(seed)
     held = sorted(keys[i] for i in rng.choice(len(keys), size=n_val, replace=False))
     is_val = np.isin(pool.keys, held)
@@ -349,7 +349,7 @@ def finetune(dictionary: Dictionary, data, *, protocol: str | None = None, camer
 
     val_subjects = None
     if isinstance(validation, bool):
-        raise ValueError("validation must be a fraction, subject names, a ProtocolSet or None, "
+        raise ValueError("validation must be a fraction, subject names, a ProtocolSet or None, "  # noqa: TRY004 - a bad value of an accepted argument, like the others
                          f"not {validation!r}")
     if validation is None or isinstance(validation, ProtocolSet | int | float | np.floating):
         pass

@@ -18,8 +18,8 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from sdm_jax import engine
-from sdm_jax.lift import concat_results, lift_stream, solve_frames
 from sdm_jax.camera import residual_operator
+from sdm_jax.lift import concat_results, lift_stream, solve_frames
 from sdm_jax.solvers import alternating as alt
 from sdm_jax.solvers import dense
 from sdm_jax.solvers import rotation as rot

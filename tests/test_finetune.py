@@ -103,7 +103,7 @@ def test_the_fraction_split_holds_out_whole_sequences(recorder):
     _, rep = finetune(_tiny_dictionary(), ps, validation=0.25, val_frames=7, steps=3,
                       batch_size=2, progress=False)
     call = recorder.calls[0]
-    X, G, (vx, vg, vr) = call["x2d"], call["gt3d"], call["validation"]
+    G, (vx, vg, vr) = call["gt3d"], call["validation"]
     held = rep.validation_sequences
     assert len(held) == 5 and set(held) <= {k for k, _ in H36M}      # round(0.25 * 20)
     # every training frame comes from another sequence than every validation frame

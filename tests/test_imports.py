@@ -79,5 +79,5 @@ def test_the_engine_knows_nothing_of_lift():
 
 def test_import_sdm_jax_alone():
     out = subprocess.run([sys.executable, "-c", "import sdm_jax; print(sdm_jax.lift.__name__)"],
-                         capture_output=True, text=True, timeout=120)
+                         check=False, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr

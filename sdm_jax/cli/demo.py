@@ -39,9 +39,8 @@ def load_example():
 
 
 def run(args) -> int:
-    from sdm_jax.dictionary import Dictionary
+    from sdm_jax.dictionary import Dictionary, resolve_hyperparameters
     from sdm_jax.lift import lift
-    from sdm_jax.dictionary import resolve_hyperparameters
     from sdm_jax.metrics import pa_mpjpe
     from sdm_jax.viz import _pyplot, figure_lifts
 
