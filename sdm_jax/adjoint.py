@@ -25,7 +25,7 @@ non-smooth pieces are fixed:
 The implicit function theorem gives ``dz/dtheta = -H^-1 d_theta grad_z phi`` with
 ``H = hess_z phi`` (``theta = (X, Bu, Bv, alpha, beta)``). :func:`implicit_point` attaches it as a
 ``jax.custom_jvp`` rule: the Hessian and its factorisation are built only when a derivative is
-asked for (forward or reverse mode: the rule's linear part is a lineax solve, which transposes),
+asked for (forward or reverse mode: the rule's linear part is an LU solve, which transposes),
 never in a plain forward call. ``polish`` Newton steps on the same restricted system (kept only
 when they lower its residual without changing a sign on the support) refine the primal to
 machine precision first, so the derivative is that of the returned point.
@@ -36,9 +36,9 @@ each (``Config.fixed_inner``: the same iterates as the early-stopping loop, froz
 holds). Memory grows with ``n_steps``; Anderson mixing is off (its SO(3) logarithm has no
 derivative at a zero angle).
 
-Why lineax and not optimistix's ``ImplicitAdjoint``: the primal is the alternating solver, not an
-optimistix solver, and the smooth system exists only after the support and the chart are fixed
-(docs/optimistix.md).
+Why a custom rule and not optimistix's ``ImplicitAdjoint``: the primal is the alternating
+solver, not an optimistix solver, and the smooth system exists only after the support and the
+chart are fixed (docs/optimistix.md).
 """
 
 from __future__ import annotations
@@ -48,7 +48,6 @@ from functools import partial
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import lineax as lx
 
 from sdm_jax.camera import complete_rotation
 from sdm_jax.solvers import alternating as alt
@@ -74,12 +73,17 @@ def _stationary_jvp(objective, damping, primals, tangents):
 
 
 def _dense_solve(H, g, damping):
-    """``(H + damping I)^-1 g`` with lineax LU: ``(n, n), (n,) -> (n,)``; linear in ``g``."""
+    """``(H + damping I)^-1 g`` by LU (``jnp.linalg.solve``): ``(n, n), (n,) -> (n,)``; linear
+    in ``g``, and JAX transposes it for reverse mode.
+
+    A singular system (degenerate support) gives inf/NaN in that frame's derivative, in forward
+    and reverse mode alike, instead of a runtime error that would abort a training batch.
+    Not ``lineax.linear_solve``: its transpose checks the solve with a host callback whatever
+    ``throw`` says, so reverse mode raised there, and a program with a callback is never written
+    to JAX's persistent compilation cache (docs/optimistix.md).
+    """
     Hd = H + damping * jnp.eye(H.shape[0], dtype=H.dtype)
-    op = lx.MatrixLinearOperator(Hd, lx.symmetric_tag)
-    # throw=False: a singular system (degenerate support) gives inf/NaN instead of a runtime
-    # error that would abort a whole training batch; the caller sees it in the gradient.
-    return lx.linear_solve(op, g, solver=lx.LU(), throw=False).value
+    return jnp.linalg.solve(Hd, g)
 
 
 def implicit_point(z_star, objective, theta, *, damping: float = 0.0):

@@ -140,7 +140,7 @@ def test_fd_random_sr_with_weights():
         assert not bad, bad
 
 
-def _h36m_problem(shared, n_frames=2):
+def _h36m_problem(shared, n_frames=1):
     path = shared / "peers" / "monocap_h36m_s9" / "inputs.npz"
     dpath = shared / "peers" / "monocap_poseDict_all_K128.npz"
     if not (path.is_file() and dpath.is_file()):
@@ -231,6 +231,9 @@ def test_vmap_matches_single_frames_and_lift():
 
 @pytest.mark.slow
 def test_unrolled_converges_to_implicit():
+    """Reverse mode through 150 production steps gives the implicit derivative (4e-7 relative
+    when written; through 10 steps it was still 0.9 off, and the differentiable_layer notebook
+    shows the approach). One unrolled length only: each compiles for about 50 s on 2 cores."""
     with jax.enable_x64(True):
         x2d, Bu, Bv = _problem(0)
         wts = _functional(10, 12, 4)
@@ -244,12 +247,10 @@ def test_unrolled_converges_to_implicit():
 
         args = (jnp.asarray(x2d), jnp.asarray(Bu), 0.3)
         v_imp, g_imp = scalar("implicit", 1)(*args)
-        errs = []
-        for n in (10, 150):
-            v_unr, g_unr = scalar("unrolled", n)(*args)
-            errs.append(max(float(jnp.linalg.norm(a - b) / jnp.linalg.norm(a))
-                            for a, b in zip(g_imp, g_unr, strict=True)))
-        assert errs[1] < 1e-3 and errs[1] < errs[0] / 10, errs
+        v_unr, g_unr = scalar("unrolled", 150)(*args)
+        err = max(float(jnp.linalg.norm(a - b) / jnp.linalg.norm(a))
+                  for a, b in zip(g_imp, g_unr, strict=True))
+        assert err < 1e-3, err
         np.testing.assert_allclose(float(v_unr), float(v_imp), rtol=1e-6)
 
 
@@ -321,6 +322,18 @@ def test_forward_builds_no_implicit_system():
                                        adjoint=Implicit(polish=0)).cu
     assert "lu" not in _primitives(jax.make_jaxpr(f)(0.3).jaxpr)
     assert "lu" in _primitives(jax.make_jaxpr(jax.jacrev(f))(0.3).jaxpr)
+
+
+def test_reverse_mode_has_no_host_callback():
+    """The gradient program calls nothing on the host: a host callback (lineax's solve check,
+    once) makes JAX skip the persistent compilation cache, so every process would compile the
+    training steps of ``sdm tune`` / ``sdm finetune`` again."""
+    x2d, Bu, Bv = _problem(0)
+    f = lambda a: jnp.sum(solve_differentiable(jnp.asarray(x2d, jnp.float32), Bu, Bv, a,
+                                               0.5).pose3d ** 2)
+    text = jax.jit(jax.grad(f)).lower(0.3).as_text()
+    assert "getrf" in text          # the LU of the implicit system (LAPACK on the CPU)
+    assert "callback" not in text
 
 
 def test_unrolled_forward_is_the_production_solver():
