@@ -1,8 +1,7 @@
-"""The batch engine (through ``lift.solve_frames``) and the fast solver kernels behind it, against float64 NumPy references.
-
-The kernels (closed-form 3x3 algebra, Gauss-Jordan inverse, lambda_max bound, structured
-projected Gram) replaced LAPACK calls for speed; each is checked here against an independent
-NumPy/SciPy computation, and the engine against plain per-frame solves.
+"""The batch engine (through ``lift.solve_frames``): slot refilling, blocks, threads and
+streaming change nothing per frame, against plain per-frame solves; the unit-weight and
+``beta = 0`` kernels it selects. (The closed-form kernels inside the solver are checked in
+test_solvers_rotation, test_solvers_dense and test_solvers_alternating.)
 """
 
 from __future__ import annotations
@@ -13,16 +12,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from sdm_jax import engine
 from sdm_jax.camera import residual_operator
 from sdm_jax.lift import concat_results, lift_stream, solve_frames
 from sdm_jax.solvers import alternating as alt
-from sdm_jax.solvers import dense
-from sdm_jax.solvers import rotation as rot
+
+lift_module = importlib.import_module("sdm_jax.lift")  # the module; sdm_jax.lift is the function
 
 
 def _atoms(K, P, seed, Kv=None):
@@ -48,153 +45,6 @@ def _frames(Bu, Bv, F, seed):
     Q = Rotation.random(F, random_state=seed).as_matrix()
     X = Q[:, :2] @ Y + 0.01 * rng.standard_normal((F, 2, P))
     return X - X.mean(-1, keepdims=True)
-
-
-# -- kernels ---------------------------------------------------------------------------------
-@settings(max_examples=15, deadline=None)
-@given(st.integers(0, 10_000), st.floats(1e-3, 1e3))
-def test_sym3_eigvalsh_matches_numpy(seed, scale):
-    rng = np.random.default_rng(seed)
-    A = rng.standard_normal((3, 3))
-    A = scale * (A + A.T)
-    if seed % 5 == 0:  # repeated eigenvalues
-        A = scale * np.diag([1.0, 1.0, -2.0])
-    with jax.enable_x64(True):
-        got = np.asarray(rot.sym3_eigvalsh(jnp.asarray(A)))
-    np.testing.assert_allclose(got, np.linalg.eigvalsh(A), atol=1e-9 * scale * 10)
-
-
-def _local_cost(w, Q, C, N):
-    W = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
-    R = (Rotation.from_rotvec(w).as_matrix() @ Q)[:2]
-    del W
-    return -np.trace(R @ N) + 0.5 * np.sum((R @ C) * R)
-
-
-@pytest.mark.parametrize("seed", range(4))
-def test_grad_hess_match_finite_differences(seed):
-    rng = np.random.default_rng(seed)
-    Y = rng.standard_normal((3, 9))
-    X = rng.standard_normal((2, 9))
-    C, N = Y @ Y.T, Y @ X.T
-    Q = Rotation.random(random_state=seed).as_matrix()
-    with jax.enable_x64(True):
-        g, H = (np.asarray(a) for a in rot._grad_hess(jnp.asarray(Q), jnp.asarray(C), jnp.asarray(N)))
-    h = 1e-4
-    E = np.eye(3)
-    g_fd = np.array([(_local_cost(h * e, Q, C, N) - _local_cost(-h * e, Q, C, N)) / (2 * h) for e in E])
-    H_fd = np.array([[(_local_cost(h * (a + b), Q, C, N) - _local_cost(h * (a - b), Q, C, N)
-                       - _local_cost(h * (b - a), Q, C, N) + _local_cost(-h * (a + b), Q, C, N))
-                      / (4 * h * h) for b in E] for a in E])
-    np.testing.assert_allclose(g, g_fd, atol=1e-6)
-    # expm's second-order term makes the Hessian of the exact pull-back symmetric part agree
-    np.testing.assert_allclose(H, 0.5 * (H_fd + H_fd.T), atol=1e-4)
-
-
-@pytest.mark.parametrize("seed", range(3))
-def test_rotation_step_is_global_minimiser(seed):
-    """The exact rotation step reaches the best of 300 random starts refined by scipy."""
-    from scipy.optimize import minimize
-    rng = np.random.default_rng(seed)
-    Y = rng.standard_normal((3, 12)) * np.array([[1.0], [1.0], [rng.uniform(0.05, 1)]])
-    X = rng.standard_normal((2, 12))
-    C, N = Y @ Y.T, Y @ X.T
-    starts = Rotation.random(300, random_state=seed).as_matrix()
-    best = np.inf
-    for Q in starts[:: 10]:
-        r = minimize(lambda w, Q=Q: _local_cost(w, Q, C, N), np.zeros(3), method="BFGS")
-        best = min(best, r.fun)
-    with jax.enable_x64(True):
-        R = rot.rotation_step(jnp.asarray(C), jnp.asarray(N), jnp.asarray(np.eye(2, 3)))
-        got = float(rot.rotation_cost(R, jnp.asarray(C), jnp.asarray(N)))
-        np.testing.assert_allclose(np.asarray(R @ R.T), np.eye(2), atol=1e-12)
-    assert got <= best + 1e-9 * abs(best)
-
-
-@pytest.mark.parametrize("seed", range(3))
-def test_polar_rows_matches_svd(seed):
-    A = np.random.default_rng(seed).standard_normal((2, 3))
-    U, _, Vt = np.linalg.svd(A, full_matrices=False)
-    with jax.enable_x64(True):
-        got = np.asarray(rot.polar_rows(jnp.asarray(A), jnp.zeros((2, 3))))
-        fb = np.asarray(rot.polar_rows(jnp.zeros((2, 3)), jnp.eye(2, 3)))
-    np.testing.assert_allclose(got, U @ Vt, atol=1e-12)
-    np.testing.assert_array_equal(fb, np.eye(2, 3))  # rank-deficient input: the fallback
-
-
-@settings(max_examples=20, deadline=None)
-@given(st.integers(0, 10_000), st.floats(1e-2, 1e2), st.integers(1, 14), st.integers(1, 6),
-       st.sampled_from([1e-3, 1.0, 1e3]))
-def test_spd_inverse_and_lambda_bound(seed, beta, m, block, scale):
-    # sizes that are not multiples of the pivot block exercise the short last sweep; the scale
-    # catches a sweep that is not scale invariant (without its unit-diagonal scaling the block
-    # update lost 4 digits at A = 64 I)
-    rng = np.random.default_rng(seed)
-    A0 = rng.standard_normal((m, m + 8))
-    G = A0 @ A0.T
-    G, beta = scale * G, scale * beta
-    with jax.enable_x64(True):
-        inv = np.asarray(dense.spd_inverse(jnp.asarray(G + beta * np.eye(m)), block=block))
-        M = beta * inv
-        Gu = rng.standard_normal((m, 30))
-        Gu = Gu @ Gu.T
-        L = float(dense.lambda_max_bound(jnp.asarray(M @ Gu)))
-    ref = np.linalg.inv(G + beta * np.eye(m))
-    # relative to the matrix (backward-stable, not entrywise: small off-diagonals lose digits)
-    np.testing.assert_allclose(inv, ref, rtol=1e-8, atol=1e-10 * np.abs(ref).max())
-    w, V = np.linalg.eigh(M)
-    Mh = (V * np.sqrt(w)) @ V.T
-    lam = np.linalg.eigvalsh(Mh @ Gu @ Mh)[-1]
-    assert lam * (1 - 1e-10) <= L <= lam * m ** (1 / 8) * (1 + 1e-10)
-
-
-@pytest.mark.parametrize("weighted", [False, True])
-def test_projected_gram_matches_kron(weighted):
-    rng = np.random.default_rng(3)
-    P = 5
-    B = rng.standard_normal((7, 3 * P))
-    G = B.T @ B
-    R = Rotation.random(random_state=1).as_matrix()[:2]
-    w = rng.uniform(0.2, 1.0, P) if weighted else np.ones(P)
-    with jax.enable_x64(True):
-        S = np.asarray(residual_operator(jnp.asarray(w)))
-        got = np.asarray(alt.projected_gram(jnp.asarray(G), jnp.asarray(R),
-                                            jnp.asarray(S) if weighted else None))
-    T = np.kron(R, S.T)
-    np.testing.assert_allclose(got, T @ G @ T.T, atol=1e-10)
-
-
-def test_unit_weight_path_equals_explicit_S():
-    Bu, Bv = _atoms(12, 6, 0)
-    X = _frames(Bu, Bv, 2, 1)
-    with jax.enable_x64(True):
-        atoms = alt.Atoms.build(jnp.asarray(Bu), jnp.asarray(Bv))
-        S = residual_operator(jnp.ones(6))
-        # plain alternation: the two kernels follow the same iterates up to rounding, and the
-        # inner FISTA stops at inner_tol, so codes agree to ~1e-8 (on CI's CPU they differed by
-        # 2.7e-9, beyond an earlier 1e-9 tolerance). With Anderson mixing a rounding-level
-        # difference can flip one accept/reject decision near the end, which moves the stopping
-        # point within the tolerance, so only the solutions must agree. (One joint weight 0.9
-        # instead of 1 moves these codes by 6e-3 to 1e-2.)
-        for anderson, rtol_f, atol_c in ((0, 1e-12, 1e-7), (3, 1e-9, 1e-5)):
-            cfg = alt.Config(tol=1e-10, inner_tol=1e-10, inner_max_iter=200, anderson=anderson)
-            # one compiled program per kernel (an eager solve per frame recompiles its loop)
-            run = jax.jit(jax.vmap(lambda x, S, cfg=cfg: alt.solve(x, S, atoms, 0.05, 1.0, cfg),
-                                   in_axes=(0, None)))
-            a, b = run(jnp.asarray(X), S), run(jnp.asarray(X), None)
-            np.testing.assert_allclose(np.asarray(a.objective), np.asarray(b.objective),
-                                       rtol=rtol_f)
-            np.testing.assert_allclose(np.asarray(a.cu), np.asarray(b.cu), atol=atol_c)
-
-
-def test_beta_zero_uses_pseudo_inverse_branch():
-    """beta = 0 takes the spectral branch: finite, and a ridge-free least-squares cv."""
-    Bu, Bv = _atoms(8, 6, 2)
-    X = _frames(Bu, Bv, 1, 3)[0]
-    with jax.enable_x64(True):
-        atoms = alt.Atoms.build(jnp.asarray(Bu), jnp.asarray(Bv))
-        s = alt.solve(jnp.asarray(X), None, atoms, 0.05, 0.0, alt.Config(max_iter=50))
-        assert np.all(np.isfinite(np.asarray(s.cv))) and np.isfinite(float(s.objective))
 
 
 # -- scheduler ---------------------------------------------------------------------------------
@@ -234,6 +84,51 @@ def test_engine_matches_per_frame_solve(weights):
     np.testing.assert_allclose(out.cu, np.asarray(ref.cu), atol=1e-5)
     assert stats["frame_iterations"] == int(out.iterations.sum())
     assert stats["slot_iterations"] >= stats["frame_iterations"]
+
+
+def _blocks_to_the_end(X, w, atoms, a, b, cfg, unit):
+    """The engine's block program (batch 64, 3 steps per block) run until every frame stops."""
+    blk = importlib.import_module("sdm_jax.lift")._sdm_block
+    row = alt.init(atoms, jnp.float64, cfg)
+    state = jax.tree.map(lambda r: jnp.repeat(r[None], X.shape[0], 0), row)
+    for _ in range(cfg.max_iter):
+        state, done = blk(state, jnp.asarray(X), jnp.asarray(w), atoms, a, b, cfg, 3, unit)
+        if bool(np.all(done)):
+            return state
+    raise AssertionError("frames still running after max_iter blocks")
+
+
+def test_unit_weight_path_equals_explicit_S():
+    """Unit weights take a kernel that never forms ``S`` (centring by mean subtraction); it must
+    follow the explicit-``S`` kernel given all-one weights (the two batch-64 programs the engine
+    test above compiles; tolerances and iteration caps are traced, so the tight ones here reuse
+    those programs). With Anderson mixing a rounding-level difference can flip one
+    accept/reject decision near the end, which moves the stopping point within the tolerance,
+    so the solutions are compared, not the paths. (One joint weight 0.9 instead of 1 moves
+    these codes by 6e-3 to 1e-2.)"""
+    with jax.enable_x64(True):
+        X, w, atoms, cfg, a, b = _engine_problem("unit")
+        X, w = X[:64], w[:64]
+        cfg = cfg.replace(max_iter=1000, tol=1e-10, inner_tol=1e-10, inner_max_iter=200)
+        fast = _blocks_to_the_end(X, w, atoms, a, b, cfg, unit=True)
+        full = _blocks_to_the_end(X, w, atoms, a, b, cfg, unit=False)
+    np.testing.assert_allclose(np.asarray(fast.objective), np.asarray(full.objective), rtol=1e-9)
+    # flat frames (frame 48 here) differ most: 1.2e-5 on this CPU
+    np.testing.assert_allclose(np.asarray(fast.cu), np.asarray(full.cu), atol=1e-4)
+    assert np.asarray(fast.converged).all() and np.asarray(full.converged).all()
+
+
+def test_beta_zero_uses_pseudo_inverse_branch():
+    """beta = 0 takes the spectral branch (``eigh``): finite codes and objective, and the engine
+    runs it on one thread (LAPACK in concurrent programs can hang XLA CPU)."""
+    with jax.enable_x64(True):
+        X, w, atoms, cfg, a, _ = _engine_problem("unit")
+        assert lift_module.needs_lapack(atoms, jnp.float64(0.0), cfg)
+        stats = {}
+        out = solve_frames(X[:40], w[:40], atoms, a, 0.0, cfg.replace(max_iter=50),
+                           dtype=np.float64, batch_size=16, block=3, stats=stats, threads=2)
+    assert stats["threads"] == 1
+    assert np.all(np.isfinite(out.cv)) and np.all(np.isfinite(out.objective))
 
 
 @pytest.mark.parametrize("weights", ["unit", "random"])
@@ -300,9 +195,10 @@ def test_a_failing_thread_raises_in_the_caller(monkeypatch):
         raise RuntimeError("block failed")
 
     # the module, not the function sdm_jax.lift that the package re-exports under its name
-    monkeypatch.setattr(importlib.import_module("sdm_jax.lift"), "_sdm_block", broken)
+    monkeypatch.setattr(lift_module, "_sdm_block", broken)
     with pytest.raises(RuntimeError, match="block failed"):
-        lift(X, d, threads=2, batch_size=16, max_iter=5)
+        # identity start: the mean-shape camera fit would compile a program this test never needs
+        lift(X, d, threads=2, batch_size=16, max_iter=5, init="identity")
     assert calls  # the failure came from the worker's block, not from validation
 
 
@@ -331,7 +227,7 @@ def test_lift_threads_equal_one_thread():
     """``lift(threads=2)``: the same per-frame results as one thread (float64), with unit and
     random weights, and with ``beta = 0``, whose metric takes the ``eigh`` branch (a LAPACK call
     inside the programs, which XLA CPU cannot run from two threads at once: the engine then
-    uses one thread, checked below)."""
+    uses one thread, see test_programs_with_lapack_run_on_one_thread)."""
     from sdm_jax import Dictionary, lift
     d = Dictionary.default("sdm")
     X = _toy_inputs(d, 40, 4)
@@ -345,17 +241,27 @@ def test_lift_threads_equal_one_thread():
             np.testing.assert_array_equal(two.iterations, one.iterations)
             np.testing.assert_allclose(two.objective, one.objective, rtol=1e-9)
             np.testing.assert_allclose(two.pose3d, one.pose3d, rtol=1e-7, atol=1e-9)
-    Bu, Bv = _atoms(10, 6, 4)
+
+
+@pytest.mark.parametrize("beta, rotation, lapack", [(0.0, "exact", True), (1e-3, "exact", False),
+                                                    (1.0, "svd", True), (1.0, "ls", True)])
+def test_programs_with_lapack_run_on_one_thread(monkeypatch, beta, rotation, lapack):
+    """The metric's ``eigh`` (beta ~ 0) and the ``svd`` / ``ls`` rotation steps call batched
+    LAPACK: the engine then runs one thread. The block program is replaced by one that stops
+    every frame at once, so only the engine's decision runs."""
     with jax.enable_x64(True):
-        atoms = alt.Atoms.build(jnp.asarray(Bu), jnp.asarray(Bv))
-        for beta, rotation, used in ((0.0, "exact", 1), (1e-3, "exact", 2), (1.0, "svd", 1),
-                                     (1.0, "ls", 1)):
-            stats = {}
-            Xb = _frames(Bu, Bv, 40, 6)
-            solve_frames(Xb, np.ones(Xb[:, 0].shape), atoms, 0.05, beta,
-                         alt.Config(max_iter=5, rotation=rotation), dtype=np.float64,
-                         batch_size=16, block=3, stats=stats, threads=2)
-            assert stats["threads"] == used
+        X, w, atoms, _, a, _ = _engine_problem("unit")
+        cfg = alt.Config(max_iter=5, rotation=rotation)
+        assert lift_module.needs_lapack(atoms, jnp.float64(beta), cfg) == lapack
+
+        def stop_at_once(state, X, w, *args):
+            return state, np.ones(X.shape[0], bool)
+
+        monkeypatch.setattr(lift_module, "_sdm_block", stop_at_once)
+        stats = {}
+        solve_frames(X[:40], w[:40], atoms, a, beta, cfg, dtype=np.float64, batch_size=16,
+                     block=3, stats=stats, threads=2)
+    assert stats["threads"] == (1 if lapack else 2)
 
 
 def test_threads_must_be_a_positive_integer():

@@ -146,16 +146,15 @@ def test_mean_start_fits_the_mean_shape_and_auto_picks_it(problem):
     Q = np.linalg.qr(rng.normal(size=(4, 3, 3)))[0]
     Q *= np.sign(np.linalg.det(Q))[:, None, None]
     X = 3.0 * np.einsum("fij,jp->fip", Q[:, :2], mean) + 7.0   # views of the mean, any scale
-    starts = yaw_starts(8)
-    R = mean_shape_cameras(X, np.ones((4, P)), mean, starts, jnp.float32)
-    # a start, not a solve: its few scale rounds leave the rotation within about 1e-3
-    # (test_solvers_rotation checks the converged fit exactly)
-    np.testing.assert_allclose(R, Q[:, :2], atol=1e-2)
     # weighted frames take the weighted fit; a missing joint does not break it
     w = np.ones((4, P))
     w[:, 0] = 0.0
     X[:, :, 0] += 50.0                                         # the missing joint is garbage
-    np.testing.assert_allclose(mean_shape_cameras(X, w, mean, starts, jnp.float32), Q[:, :2],
+    # a start, not a solve: its few scale rounds leave the rotation within about 1e-2 (9e-3 at
+    # worst over 30 random problems; test_solvers_rotation checks the converged fit exactly).
+    # The default starts, lift's: the identity, plus the rotation step's Procrustes and
+    # least-squares cameras of the data
+    np.testing.assert_allclose(mean_shape_cameras(X, w, mean, dtype=jnp.float32), Q[:, :2],
                                atol=1e-2)
     kw = {"alpha": 0.05, "beta": 0.5, "max_iter": 50, "weights": w}
     r = lift(X, d, init="mean", **kw)

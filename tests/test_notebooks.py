@@ -60,9 +60,15 @@ def test_runner_refuses_what_is_not_a_notebook(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
-def test_notebook_runs(path, tmp_path):
+def test_notebook_runs(path, tmp_path, monkeypatch):
     pytest.importorskip("nbformat")
     pytest.importorskip("nbclient")
+    import jax
+    if jax.config.jax_compilation_cache_dir:
+        # the kernel loads what the test session (and the other notebooks) compiled already
+        monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", jax.config.jax_compilation_cache_dir)
+        monkeypatch.setenv("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", str(
+            jax.config.jax_persistent_cache_min_compile_time_secs))
     copy = tmp_path / path.name
     shutil.copyfile(path, copy)
     run = _runner()

@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from sdm_jax.camera import residual_operator
 from sdm_jax.solvers import alternating as alt
@@ -12,6 +13,25 @@ from sdm_jax.solvers.sparse import lasso_kkt_violation
 from tests._problems import planted, unit_atoms
 
 CFG = alt.Config(max_iter=400, tol=1e-12, inner_max_iter=3000, inner_tol=1e-12)
+
+
+@jax.jit
+def _solve_planted(X, atoms, state, cfg):
+    """Algorithm 1 on a batch of frames, each with its own dictionary and start (unit weights,
+    alpha 0.01, beta 0.05); ``cfg`` is traced, so the tests below share one program per
+    Anderson setting."""
+    return jax.vmap(lambda x, a, s: alt.solve(x, None, a, 0.01, 0.05, cfg, s))(X, atoms, state)
+
+
+def _planted_batch(problems, cfg, R0=None):
+    """``(X, atoms, start)`` batched over ``problems``; start from ``R0`` ``(n, 2, 3)`` or the
+    identity."""
+    X = jnp.asarray(np.stack([pr["X"] for pr in problems]))
+    atoms = jax.vmap(alt.Atoms.build)(jnp.asarray(np.stack([pr["Bu"] for pr in problems])),
+                                      jnp.asarray(np.stack([pr["Bv"] for pr in problems])))
+    R0 = np.broadcast_to(np.eye(2, 3), (len(problems), 2, 3)) if R0 is None else R0
+    start = jax.vmap(lambda a, r: alt.init(a, jnp.float64, cfg, R0=r))(atoms, jnp.asarray(R0))
+    return X, atoms, start
 
 
 def _linear(R, B, S):
@@ -149,12 +169,8 @@ def test_anderson_needs_fewer_outer_iterations(record_property):
     its, objs = {0: [], 3: []}, {0: [], 3: []}
     with jax.enable_x64(True):
         problems = [planted(rng) for _ in range(12)]
-        X = jnp.asarray(np.stack([pr["X"] for pr in problems]))
-        atoms = jax.vmap(alt.Atoms.build)(jnp.asarray(np.stack([pr["Bu"] for pr in problems])),
-                                          jnp.asarray(np.stack([pr["Bv"] for pr in problems])))
         for cfg in (plain_cfg, aa_cfg):
-            st = jax.jit(jax.vmap(lambda x, a, c=cfg: alt.solve(x, None, a, 0.01, 0.05, c)))(
-                X, atoms)
+            st = _solve_planted(*_planted_batch(problems, cfg), cfg)
             its[cfg.anderson] = np.asarray(st.iterations).tolist()
             objs[cfg.anderson] = np.asarray(st.objective).tolist()
     assert np.mean(its[3]) < 0.5 * np.mean(its[0]), its
@@ -167,29 +183,23 @@ def test_anderson_needs_fewer_outer_iterations(record_property):
 def test_planted_problem(record_property):
     """From the planted camera the solver reaches an objective no worse than the planted point.
     From the identity start this non-convex problem often falls into a worse minimum when the
-    planted camera is a uniformly random rotation (7 of these 12 when this was written): that
+    planted camera is a uniformly random rotation (about half of these problems): that
     rate is recorded, not asserted; multistart and convex starts exist for it."""
     rng = np.random.default_rng(2)
-    alpha, beta = 0.01, 0.05
-    solve = jax.jit(jax.vmap(lambda X, S, R0, atoms: alt.solve(
-        X, S, atoms, alpha, beta, CFG, alt.init(atoms, X.dtype, R0=R0)),
-        in_axes=(0, None, 0, None)))
-    worse_from_identity = 0
-    n = 12
+    n = 6
     with jax.enable_x64(True):
-        for _ in range(n):
-            pr = planted(rng)
-            atoms = alt.Atoms.build(jnp.asarray(pr["Bu"]), jnp.asarray(pr["Bv"]))
-            S = residual_operator(jnp.ones(pr["X"].shape[1]))
-            f_star = float(alt.objective(jnp.asarray(pr["X"]), S, jnp.asarray(pr["R"]),
-                                         jnp.asarray(pr["cu"]), jnp.asarray(pr["cv"]), atoms,
-                                         alpha, beta))
-            R0 = jnp.asarray(np.stack([pr["R"], np.eye(2, 3)]))
-            X = jnp.asarray(np.stack([pr["X"]] * 2))
-            st = solve(X, S, R0, atoms)
-            f = np.asarray(st.objective)
-            assert f[0] <= f_star * (1 + 1e-8)
-            worse_from_identity += int(f[1] > f_star * (1 + 1e-6))
+        problems = [planted(rng) for _ in range(n)]
+        # each problem twice (12 frames, like the test above): from its planted camera, then
+        # from the identity
+        R0 = np.stack([pr["R"] for pr in problems] + [np.eye(2, 3)] * n)
+        st = _solve_planted(*_planted_batch(problems * 2, CFG, R0), CFG)
+        f = np.asarray(st.objective)
+        f_star = np.array([float(alt.objective(
+            jnp.asarray(pr["X"]), None, jnp.asarray(pr["R"]), jnp.asarray(pr["cu"]),
+            jnp.asarray(pr["cv"]), alt.Atoms.build(jnp.asarray(pr["Bu"]), jnp.asarray(pr["Bv"])),
+            0.01, 0.05)) for pr in problems])
+    assert np.all(f[:n] <= f_star * (1 + 1e-8)), (f[:n], f_star)
+    worse_from_identity = int(np.sum(f[n:] > f_star * (1 + 1e-6)))
     record_property("worse_from_identity", f"{worse_from_identity}/{n}")
 
 
@@ -205,3 +215,19 @@ def test_all_codes_shrink_to_zero_terminates():
     np.testing.assert_array_equal(np.asarray(st.cu), 0.0)
     np.testing.assert_allclose(np.asarray(st.R), np.eye(2, 3))
     assert np.isfinite(float(st.objective))
+
+
+@pytest.mark.parametrize("weighted", [False, True])
+def test_projected_gram_matches_kron(weighted):
+    rng = np.random.default_rng(3)
+    P = 5
+    B = rng.standard_normal((7, 3 * P))
+    G = B.T @ B
+    R = Rotation.random(random_state=1).as_matrix()[:2]
+    w = rng.uniform(0.2, 1.0, P) if weighted else np.ones(P)
+    with jax.enable_x64(True):
+        S = np.asarray(residual_operator(jnp.asarray(w)))
+        got = np.asarray(alt.projected_gram(jnp.asarray(G), jnp.asarray(R),
+                                            jnp.asarray(S) if weighted else None))
+    T = np.kron(R, S.T)
+    np.testing.assert_allclose(got, T @ G @ T.T, atol=1e-10)

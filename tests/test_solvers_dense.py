@@ -4,6 +4,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from sdm_jax.solvers import dense
 from sdm_jax.solvers.dense import RidgeFactor, ridge
 
 # Drawn problems are embedded in one (M_PAD, K_PAD) shape, so one compiled program serves every
@@ -43,3 +44,29 @@ def test_metric_and_beta_zero_limit():
                 # beta -> 0: M -> projector onto the null space of A^T (what cv cannot explain)
                 P_null = np.eye(6) - A @ np.linalg.pinv(A)
                 np.testing.assert_allclose(M, P_null, atol=1e-8)
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(0, 10_000), st.floats(1e-2, 1e2), st.integers(1, 14), st.integers(1, 6),
+       st.sampled_from([1e-3, 1.0, 1e3]))
+def test_spd_inverse_and_lambda_bound(seed, beta, m, block, scale):
+    # sizes that are not multiples of the pivot block exercise the short last sweep; the scale
+    # catches a sweep that is not scale invariant (without its unit-diagonal scaling the block
+    # update lost 4 digits at A = 64 I)
+    rng = np.random.default_rng(seed)
+    A0 = rng.standard_normal((m, m + 8))
+    G = A0 @ A0.T
+    G, beta = scale * G, scale * beta
+    with jax.enable_x64(True):
+        inv = np.asarray(dense.spd_inverse(jnp.asarray(G + beta * np.eye(m)), block=block))
+        M = beta * inv
+        Gu = rng.standard_normal((m, 30))
+        Gu = Gu @ Gu.T
+        L = float(dense.lambda_max_bound(jnp.asarray(M @ Gu)))
+    ref = np.linalg.inv(G + beta * np.eye(m))
+    # relative to the matrix (backward-stable, not entrywise: small off-diagonals lose digits)
+    np.testing.assert_allclose(inv, ref, rtol=1e-8, atol=1e-10 * np.abs(ref).max())
+    w, V = np.linalg.eigh(M)
+    Mh = (V * np.sqrt(w)) @ V.T
+    lam = np.linalg.eigvalsh(Mh @ Gu @ Mh)[-1]
+    assert lam * (1 - 1e-10) <= L <= lam * m ** (1 / 8) * (1 + 1e-10)

@@ -4,11 +4,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.optimize import minimize
 from scipy.spatial.transform import Rotation
 
 from sdm_jax.camera import residual_operator
 from sdm_jax.lift import yaw_starts
+from sdm_jax.solvers import rotation as rot
 from sdm_jax.solvers.rotation import (
     moments,
     riemannian_gradient,
@@ -143,3 +146,74 @@ def test_shape_camera_is_the_scale_free_optimum_and_honours_weights():
         R1 = _camera(X64, Y64, None, s64, n_scale=30)
         R2 = _camera_w(X64, Y64, jnp.ones(15, jnp.float64), s64)
         np.testing.assert_allclose(R1, R2, atol=1e-7)
+
+
+# -- the closed-form 3x3 kernels inside the step ------------------------------------------
+@settings(max_examples=15, deadline=None)
+@given(st.integers(0, 10_000), st.floats(1e-3, 1e3))
+def test_sym3_eigvalsh_matches_numpy(seed, scale):
+    rng = np.random.default_rng(seed)
+    A = rng.standard_normal((3, 3))
+    A = scale * (A + A.T)
+    if seed % 5 == 0:  # repeated eigenvalues
+        A = scale * np.diag([1.0, 1.0, -2.0])
+    with jax.enable_x64(True):
+        got = np.asarray(rot.sym3_eigvalsh(jnp.asarray(A)))
+    np.testing.assert_allclose(got, np.linalg.eigvalsh(A), atol=1e-9 * scale * 10)
+
+
+def _local_cost(w, Q, C, N):
+    W = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
+    R = (Rotation.from_rotvec(w).as_matrix() @ Q)[:2]
+    del W
+    return -np.trace(R @ N) + 0.5 * np.sum((R @ C) * R)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_grad_hess_match_finite_differences(seed):
+    rng = np.random.default_rng(seed)
+    Y = rng.standard_normal((3, 9))
+    X = rng.standard_normal((2, 9))
+    C, N = Y @ Y.T, Y @ X.T
+    Q = Rotation.random(random_state=seed).as_matrix()
+    with jax.enable_x64(True):
+        g, H = (np.asarray(a) for a in rot._grad_hess(jnp.asarray(Q), jnp.asarray(C), jnp.asarray(N)))
+    h = 1e-4
+    E = np.eye(3)
+    g_fd = np.array([(_local_cost(h * e, Q, C, N) - _local_cost(-h * e, Q, C, N)) / (2 * h) for e in E])
+    H_fd = np.array([[(_local_cost(h * (a + b), Q, C, N) - _local_cost(h * (a - b), Q, C, N)
+                       - _local_cost(h * (b - a), Q, C, N) + _local_cost(-h * (a + b), Q, C, N))
+                      / (4 * h * h) for b in E] for a in E])
+    np.testing.assert_allclose(g, g_fd, atol=1e-6)
+    # expm's second-order term makes the Hessian of the exact pull-back symmetric part agree
+    np.testing.assert_allclose(H, 0.5 * (H_fd + H_fd.T), atol=1e-4)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_rotation_step_is_global_minimiser(seed):
+    """The exact rotation step reaches the best of 300 random starts refined by scipy."""
+    rng = np.random.default_rng(seed)
+    Y = rng.standard_normal((3, 12)) * np.array([[1.0], [1.0], [rng.uniform(0.05, 1)]])
+    X = rng.standard_normal((2, 12))
+    C, N = Y @ Y.T, Y @ X.T
+    starts = Rotation.random(300, random_state=seed).as_matrix()
+    best = np.inf
+    for Q in starts[:: 10]:
+        r = minimize(lambda w, Q=Q: _local_cost(w, Q, C, N), np.zeros(3), method="BFGS")
+        best = min(best, r.fun)
+    with jax.enable_x64(True):
+        R = _step(jnp.asarray(C), jnp.asarray(N), jnp.asarray(np.eye(2, 3)))
+        got = float(_cost(R, jnp.asarray(C), jnp.asarray(N)))
+        np.testing.assert_allclose(np.asarray(R @ R.T), np.eye(2), atol=1e-12)
+    assert got <= best + 1e-9 * abs(best)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_polar_rows_matches_svd(seed):
+    A = np.random.default_rng(seed).standard_normal((2, 3))
+    U, _, Vt = np.linalg.svd(A, full_matrices=False)
+    with jax.enable_x64(True):
+        got = np.asarray(rot.polar_rows(jnp.asarray(A), jnp.zeros((2, 3))))
+        fb = np.asarray(rot.polar_rows(jnp.zeros((2, 3)), jnp.eye(2, 3)))
+    np.testing.assert_allclose(got, U @ Vt, atol=1e-12)
+    np.testing.assert_array_equal(fb, np.eye(2, 3))  # rank-deficient input: the fallback

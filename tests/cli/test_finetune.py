@@ -83,7 +83,7 @@ def test_a_short_run_writes_a_dictionary_recording_alpha_beta(sdm, tiny_cmu, tin
     text = sdm("finetune", "--protocol", "cmu", "--data", tiny_cmu, "--dictionary",
                tiny_dictionary, "--out", out, "--steps", 2, "--batch-size", 4,
                "--train-frames", 24, "--val-frames", 8, "--eval-every", 1, "--alpha", 0.05,
-               "--quiet").stdout
+               "--lr", 0.02, "--schedule", "constant", "--quiet").stdout
     assert "trained on 24 frames of train; 2 steps" in text
     d = Dictionary.load(out)
     start = Dictionary.load(tiny_dictionary)
@@ -92,7 +92,8 @@ def test_a_short_run_writes_a_dictionary_recording_alpha_beta(sdm, tiny_cmu, tin
     assert isinstance(solver["alpha"], float) and isinstance(solver["beta"], float)
     assert solver["alpha"] == 0.05 and solver["beta"] == start.hyperparameters["beta"]
     assert solver["source"].startswith("sdm finetune: cmu, 2 steps on 24 frames of train")
-    assert d.metadata["fine_tuned"]["steps"] == 2
+    ft = d.metadata["fine_tuned"]
+    assert ft["steps"] == 2 and ft["learning_rate"] == 0.02 and ft["schedule"] == "constant"
     rep = json.loads(out.with_suffix(".json").read_text())
     # one of the three sequences held out (0.1 of 3 rounds up to 1), 8 of its 16 frames
     assert len(rep["validation_sequences"]) == 1 and rep["val_frames"] == 8

@@ -106,7 +106,7 @@ def test_real_cmu_with_the_grid_and_a_test_report(sdm, shared_dir, tiny_dictiona
     out = tmp_path / "t.npz"
     sdm("tune", "--protocol", "cmu", "--data", shared_dir / "data" / "cmu" / "positions_3d.npz",
         "--dictionary", tiny_dictionary, "--out", out, "--report", tmp_path / "r.json",
-        "--val-frames", 6, "--test-frames", 6, "--steps", 2, "--grid", "--grid-alphas", "0.1",
+        "--val-frames", 8, "--test-frames", 6, "--steps", 2, "--grid", "--grid-alphas", "0.1",
         "--grid-betas", 1, "--keep", "gradient", "--quiet")
     rep = json.loads((tmp_path / "r.json").read_text())
     assert rep["gradient"]["solver_calls"] == 2 and rep["grid"]["solver_calls"] == 1
