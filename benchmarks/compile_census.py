@@ -93,9 +93,10 @@ def summarise(where: Path, top: int = 15) -> str:
         lines.append(f"| {name} | {f['n']} | {f['compile']:.0f} | {f['trace']:.0f} | "
                      f"{f['test']:.0f} |")
     total = {k: sum(f[k] for f in by_file.values()) for k in ("compile", "trace", "test")}
-    lines += ["", f"all: compile {total['compile']:.0f} s, trace+lower {total['trace']:.0f} s, "
-              f"tests {total['test']:.0f} s (summed over workers)", "",
-              "| jitted function | programs over 1 s | compile s |", "|---|---|---|"]
+    summary = (f"all: compile {total['compile']:.0f} s, trace+lower {total['trace']:.0f} s, "
+               f"tests {total['test']:.0f} s (summed over workers)")
+    lines += ["", summary, "", "| jitted function | programs over 1 s | compile s |",
+              "|---|---|---|"]
     for fun, (n, s) in sorted(by_fun.items(), key=lambda kv: -kv[1][1])[:top]:
         lines.append(f"| {fun} | {n} | {s:.0f} |")
     lines += ["", "| test | compile s |", "|---|---|"]
