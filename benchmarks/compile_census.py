@@ -2,7 +2,10 @@
 
 Record (every pytest-xdist worker writes its own file)::
 
-    SDM_CENSUS_DIR=/tmp/census python -m pytest -p benchmarks.compile_census
+    SDM_TEST_XLA_CACHE=off SDM_CENSUS_DIR=/tmp/census python -m pytest -p benchmarks.compile_census
+
+(``SDM_TEST_XLA_CACHE=off``: with the suite's persistent XLA cache warm, programs load instead of
+compiling and the census shows little.)
 
 Summarise (per test file: XLA compiles over 1 s, compile and trace+lower seconds, test wall
 time; per jitted function: programs and compile seconds; the costliest tests)::
