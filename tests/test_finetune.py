@@ -203,8 +203,8 @@ def test_a_few_steps_lower_the_validation_loss_and_keep_the_best_checkpoint():
     noisy = Dictionary.from_arrays(np.asarray(d0.Bu) + 0.2 * rng.standard_normal(d0.Bu.shape),
                                    d0.Bv, skeleton="cmu15", metadata=d0.metadata)
     # 24 training and 8 validation frames, batches of 4, Adam at 0.02: the shapes and settings
-    # of the console-script run in tests/cli/test_finetune.py, which then loads the compiled
-    # training step from the test session's cache instead of compiling it again
+    # of the console-script run in tests/cli/test_finetune.py, so whichever of the two runs
+    # second loads the compiled training step from the XLA cache instead of compiling it
     ps = _frames([(f"S1/a{i}", 8) for i in range(4)], seed=1)
     out, rep = finetune(noisy, ps, subjects=["S1"], validation=0.25, steps=3, batch_size=4,
                         learning_rate=0.02, schedule="constant", eval_every=1, alpha=0.1,
