@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from sdm_jax.adjoint import Implicit, Unrolled
+from sdm_jax.adjoint import Implicit, Unrolled, implicit_point
 from sdm_jax.implicit import DiffSolution, lasso_differentiable, solve_differentiable
 from sdm_jax.solvers import alternating as alt
 
@@ -334,6 +334,19 @@ def test_reverse_mode_has_no_host_callback():
     text = jax.jit(jax.grad(f)).lower(0.3).as_text()
     assert "getrf" in text          # the LU of the implicit system (LAPACK on the CPU)
     assert "callback" not in text
+
+
+def test_a_singular_system_gives_nan_not_an_error():
+    """A flat direction at the stationary point (singular Hessian) makes the derivative inf/NaN
+    in forward and reverse mode, and raises nothing: one degenerate frame must not abort a
+    training batch."""
+    objective = lambda z, th: 0.5 * (z[0] - th) ** 2          # z[1] is free: H = diag(1, 0)
+    f = lambda th: jnp.sum(implicit_point(jnp.array([th, 0.0]), objective, th))
+    assert not np.isfinite(float(jax.jit(jax.grad(f))(1.0)))
+    assert not np.isfinite(float(jax.jvp(f, (1.0,), (1.0,))[1]))
+    # with damping the same system is regular, and the free coordinate does not move
+    g = lambda th: implicit_point(jnp.array([th, 0.0]), objective, th, damping=1e-3)
+    np.testing.assert_allclose(np.asarray(jax.jacfwd(g)(1.0)), [1.0 / 1.001, 0.0], rtol=1e-6)
 
 
 def test_unrolled_forward_is_the_production_solver():
