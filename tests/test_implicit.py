@@ -216,8 +216,9 @@ def test_vmap_matches_single_frames_and_lift():
         batched = jax.jit(jax.vmap(solve))(jnp.asarray(X))
         assert isinstance(batched, DiffSolution)
         assert batched.pose3d.shape == (3, 3, 10) and batched.cu.shape == (3, 12)
+        single_frame = jax.jit(solve)   # eagerly, every call would trace and compile its loops
         for j in range(3):
-            single = solve(jnp.asarray(X[j]))
+            single = single_frame(jnp.asarray(X[j]))
             np.testing.assert_allclose(batched.pose3d[j], single.pose3d, rtol=1e-9, atol=1e-12)
         d = Dictionary.from_arrays(Bu, Bv, dtype=jnp.float64)
         ref = lift(X, d, alpha=0.3, beta=0.5, max_iter=5000, tol=1e-15, inner_max_iter=500,
