@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -157,21 +158,29 @@ def solve_differentiable(x2d, Bu, Bv=None, alpha=DEFAULT_ALPHA, beta=DEFAULT_BET
         if not isinstance(R0, jax.core.Tracer):
             check_cameras(R0, None, "R0", tol=1e-3)
     dtype = jnp.result_type(x2d, Bu, jnp.float32)
-    X = jnp.asarray(x2d, dtype)
     K, _, P = jnp.shape(Bu)
     Bu_f = jnp.asarray(Bu, dtype).reshape(K, 3 * P)
     Bv_f = (jnp.zeros((0, 3 * P), dtype) if Bv is None
             else jnp.asarray(Bv, dtype).reshape(jnp.shape(Bv)[0], 3 * P))
-    alpha = jnp.asarray(alpha, dtype)
-    beta = jnp.asarray(beta, dtype)
-    w = jnp.ones(P, dtype) if weights is None else sg(jnp.asarray(weights, dtype))
+    w = jnp.ones(P, dtype) if weights is None else jnp.asarray(weights, dtype)
+    config = default_config(dtype) if config is None else config
+    R0 = None if R0 is None else jnp.asarray(R0, dtype)
+    return _solve(jnp.asarray(x2d, dtype), Bu_f, Bv_f, jnp.asarray(alpha, dtype),
+                  jnp.asarray(beta, dtype), w, R0, config, adjoint, bool(normalize))
+
+
+# one compiled program per shape, dtype and static setting: called eagerly, the solve would
+# trace and compile its loops again on every call (14-24 s a frame); inside a caller's jit,
+# vmap or grad it is inlined
+@eqx.filter_jit
+def _solve(X, Bu_f, Bv_f, alpha, beta, w, R0, config, adjoint, normalize) -> DiffSolution:
+    P = X.shape[1]
+    w = sg(w)
     S = residual_operator(w)
     if normalize:
         Xn, _, scale = normalise_2d(X, w)
     else:
-        Xn, scale = X, jnp.ones((), dtype)
-    config = default_config(dtype) if config is None else config
-    R0 = None if R0 is None else jnp.asarray(R0, dtype)
+        Xn, scale = X, jnp.ones((), X.dtype)
     Q, cu, cv, info = adjoint.solve(Xn, S, Bu_f, Bv_f, alpha, beta, config, R0)
     Y = (cu @ Bu_f + cv @ Bv_f).reshape(3, P)
     R = Q[:2]
