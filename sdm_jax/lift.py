@@ -26,6 +26,7 @@ from sdm_jax.camera import complete_rotation, residual_operator
 from sdm_jax.dictionary import DEFAULT_INIT, Dictionary, resolve_hyperparameters
 from sdm_jax.skeletons import get_skeleton
 from sdm_jax.solvers import alternating as alt
+from sdm_jax.solvers import temporal
 from sdm_jax.solvers.convex import convex_init, convex_relaxation
 from sdm_jax.solvers.pmp import pmp
 from sdm_jax.solvers.rotation import shape_camera
@@ -617,3 +618,166 @@ def lift_parallel(x2d, dictionary, *, n_workers: int | None = None, weights=None
             else:
                 os.environ["XLA_FLAGS"] = old
     return LiftResult(*[np.concatenate(f) for f in zip(*outs)])
+
+
+# -- sequences: the temporal SDM --------------------------------------------------------------
+#: Default weight of :func:`lift_sequence`'s temporal prior (second differences of the pose and
+#: camera, per frame at :data:`REFERENCE_FPS`); chosen on CMU training sequences
+#: (docs/temporal.md). The ``sdm lift --temporal`` default reads it from here.
+DEFAULT_SMOOTHNESS = 1.0
+#: The frame rate ``smoothness`` refers to when ``fps`` is given: the prior's weight is
+#: ``smoothness * (fps / REFERENCE_FPS) ** 4``: a motion's second differences per frame shrink
+#: as ``1 / fps^2``, their squares as ``fps^-4``, against the same data term per frame, so one
+#: value then smooths the same motion (the same cut-off in Hz) at any frame rate.
+REFERENCE_FPS = 30.0
+#: Camera term weight per unit pose weight and joint: ``mu = CAMERA_WEIGHT * P * lam``, because
+#: ``||D2(R) Y||^2`` is about ``P ||D2(R)||^2`` for a normalised (unit RMS) shape.
+CAMERA_WEIGHT = 1.0
+#: Block sweeps (codes, then cameras) of the joint solve, and its relative objective tolerance.
+SEQUENCE_SWEEPS = 20
+SEQUENCE_TOL = 1e-5
+
+
+@partial(jax.jit, static_argnames=("n_newton",))
+def _temporal_solve(problem, atoms, R0, c0, weights, budget, n_newton=4):
+    st = temporal.solve(problem, atoms, R0, c0, weights, budget, n_newton)
+    return st, temporal.frame_objective(problem, atoms, st.R, st.c, weights)
+
+
+def _sequence_slots(n: int) -> int:
+    """Frame slots of a joint solve: 16 times a power of 2 up to 1024, then multiples of 1024,
+    so few programs get compiled and padding wastes at most about half."""
+    b = 16
+    while b < n and b < 1024:
+        b *= 2
+    return b if n <= b else -(-n // 1024) * 1024
+
+
+def _split_sequences(x2d, weights):
+    """``([X_i (T_i, 2, P)], [w_i or None], is_list)`` from one array or a list of them."""
+    is_list = isinstance(x2d, (list, tuple))
+    seqs = list(x2d) if is_list else [x2d]
+    if is_list and not seqs:
+        raise ValueError("x2d is an empty list of sequences")
+    if weights is None:
+        ws = [None] * len(seqs)
+    elif is_list:
+        if not isinstance(weights, (list, tuple)) or len(weights) != len(seqs):
+            raise ValueError(f"weights must be a list of {len(seqs)} arrays (one per sequence) "
+                             "or None")
+        ws = list(weights)
+    else:
+        ws = [weights]
+    for i, s in enumerate(seqs):
+        if np.ndim(s) != 3:
+            what = f"x2d[{i}]" if is_list else "x2d"
+            raise ValueError(f"{what} must be one sequence of shape (T, 2, P), got shape "
+                             f"{tuple(np.shape(s))}")
+    return seqs, ws, is_list
+
+
+def lift_sequence(x2d, dictionary: Dictionary, *, smoothness: float = DEFAULT_SMOOTHNESS,
+                  weights=None, fps: float | None = None, sweeps: int = SEQUENCE_SWEEPS,
+                  sweep_tol: float = SEQUENCE_TOL, **lift_options):
+    """Lift video: every frame of a sequence jointly, with a temporal prior (docs/temporal.md).
+
+    Minimises the SDM objective of all frames plus ``lam/2 ||D2(pose)||^2 + mu/2 ||D2(R)||^2``
+    (second differences along time of the canonical-frame 3D pose and of the camera), so a
+    frame with missing or noisy joints borrows from its neighbours and the camera cannot flip
+    between frames. Starts from :func:`lift`'s per-frame answer, then block-coordinate sweeps
+    over all frames at once (:mod:`sdm_jax.solvers.temporal`).
+
+    Args:
+      x2d: one sequence ``(T, 2, P)`` (frames in time order) or a list of them (any lengths;
+        they are solved together but never coupled).
+      dictionary: a :class:`Dictionary` with ``P`` joints.
+      smoothness: prior weight ``>= 0`` (default :data:`DEFAULT_SMOOTHNESS`); 0 returns
+        :func:`lift`'s per-frame answer. Per frame when ``fps`` is None, else per frame at
+        :data:`REFERENCE_FPS` (``lam = smoothness (fps / 30)^4``).
+      weights: ``(T, P)`` / ``(P,)`` per-joint confidences (0 = missing), or a list like x2d.
+      fps: the frame rate of the input, or None.
+      sweeps, sweep_tol: joint block sweeps at most, and their relative objective tolerance.
+      lift_options: keywords of :func:`lift` (``alpha``, ``beta``, ``method`` ``"sdm"`` or
+        ``"sr"``, ``init``, ``options``, ``progress``, any :class:`LiftOptions` field), used for
+        the per-frame start and, with ``inner_max_iter`` / ``inner_tol``, the joint FISTA.
+    Returns:
+      a :class:`LiftResult` per sequence (a list for a list). ``objective`` is each frame's own
+      SDM objective (without the prior); ``iterations`` and ``converged`` are the joint
+      solve's, the same for every frame (for ``smoothness = 0``: ``lift``'s).
+    Raises:
+      ValueError: bad shapes, NaN/inf, negative smoothness, bad fps (before anything is traced).
+    """
+    _refuse_tracers(x2d, dictionary, weights)
+    seqs, ws, is_list = _split_sequences(x2d, weights)
+    smoothness = nonneg_scalar(smoothness, "smoothness")
+    if fps is not None and not (np.isfinite(fps) and fps > 0):
+        raise ValueError(f"fps must be a positive number or None, got {fps!r}")
+    sweeps = positive_int(sweeps, "sweeps")
+    sweep_tol = nonneg_scalar(sweep_tol, "sweep_tol")
+    checked = [validate_inputs(s, dictionary, w)[:2] for s, w in zip(seqs, ws)]
+    lengths = [X.shape[0] for X, _ in checked]
+    X = np.concatenate([X for X, _ in checked])
+    w = np.concatenate([w for _, w in checked])
+    method = lift_options.get("method", "sdm")
+    if smoothness > 0 and method not in ("sdm", "sr"):
+        raise ValueError(f"lift_sequence solves the SDM or SR objective (method 'sdm' or 'sr'), "
+                         f"got method={method!r}")
+    start = lift(X, dictionary, weights=w, **lift_options)
+    if smoothness > 0:
+        start = _refine_sequences(start, X, w, lengths, dictionary, smoothness, fps, sweeps,
+                                  sweep_tol, lift_options)
+    cuts = np.cumsum(lengths)[:-1]
+    out = [LiftResult(*parts) for parts in zip(*[np.split(f, cuts) for f in start])]
+    return out if is_list else out[0]
+
+
+def _refine_sequences(start: LiftResult, X, w, lengths, d, smoothness, fps, sweeps, sweep_tol,
+                      lift_options) -> LiftResult:
+    """The joint solve from ``lift``'s per-frame answer ``start`` over the concatenated
+    sequences ``X`` ``(F, 2, P)``, ``w`` ``(F, P)`` of ``lengths``."""
+    overrides = {k: v for k, v in lift_options.items() if k in _OPTION_NAMES}
+    opts = dataclasses.replace(lift_options.get("options") or LiftOptions(), **overrides)
+    opts = opts.checked()
+    dtype, F, P = opts.dtype, X.shape[0], X.shape[2]
+    alpha, beta = resolve_hyperparameters(d, lift_options.get("alpha"), lift_options.get("beta"))
+    method = lift_options.get("method", "sdm")
+    if opts.normalize:
+        Xn, centre, scale = _normalise(X, w)
+    else:
+        Xn, centre, scale = X, np.zeros((F, 2)), np.ones(F)
+    ids = np.repeat(np.arange(len(lengths)), lengths)
+    seq_scale = np.array([np.median(scale[ids == i]) for i in range(len(lengths))])
+    ratio = scale / seq_scale[ids]
+    lam = smoothness * (1.0 if fps is None else (float(fps) / REFERENCE_FPS) ** 4)
+    # padding: copies of frame 0, each its own sequence (never linked), dropped afterwards
+    n = _sequence_slots(F)
+    pad = np.zeros(n - F, int)
+    ids = np.concatenate([ids, -1 - np.arange(n - F)])
+    link = np.zeros(n)
+    link[1:-1] = (ids[:-2] == ids[1:-1]) & (ids[1:-1] == ids[2:])
+    take = lambda a: np.concatenate([a, a[pad]]).astype(dtype)
+    dn = d.astype(dtype)
+    atoms = alt.Atoms.build(dn.Bu, dn.Bv if method == "sdm" else None)
+    cv0 = start.coef_dense if method == "sdm" else np.zeros((F, 0), dtype)
+    problem = temporal.Problem(
+        X=jnp.asarray(take(Xn)), S=jax.vmap(residual_operator)(jnp.asarray(take(w))),
+        ratio=jnp.asarray(take(ratio)), link=jnp.asarray(link, dtype))
+    weights = temporal.Weights(*[jnp.asarray(v, dtype) for v in
+                                 (alpha, beta, lam, CAMERA_WEIGHT * P * lam)])
+    budget = temporal.Budget(jnp.asarray(sweeps, jnp.int32), jnp.asarray(sweep_tol, dtype),
+                             jnp.asarray(opts.inner_max_iter, jnp.int32),
+                             jnp.asarray(opts.inner_tol, dtype))
+    c0 = np.concatenate([start.coef_sparse, cv0], axis=1)
+    st, per_frame = _temporal_solve(problem, atoms, jnp.asarray(take(start.rotation)),
+                                    jnp.asarray(take(c0)), weights, budget)
+    R, c = np.asarray(st.R)[:F], np.asarray(st.c)[:F]
+    K = atoms.Bu.shape[0]
+    Y = np.asarray(temporal._shapes(jnp.asarray(c), atoms))
+    Q = np.asarray(jax.vmap(complete_rotation)(jnp.asarray(R)))
+    obj = np.asarray(per_frame)[:F]
+    finite = bool(np.isfinite(np.asarray(st.objective)))
+    conv = np.full(F, bool(st.converged))
+    code = np.full(F, alt.RESULTS.successful if conv[0] else (
+        alt.RESULTS.max_steps_reached if finite else alt.RESULTS.nonfinite))
+    return _result(Y, Q, R, c[:, :K], c[:, K:] if method == "sdm" else start.coef_dense, obj,
+                   np.full(F, int(st.iterations)), conv, code, scale, centre, dtype)

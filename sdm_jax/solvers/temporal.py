@@ -1,0 +1,255 @@
+"""Temporal SDM: the SDM objective of every frame of a sequence, solved jointly with a
+smoothness prior along time (docs/temporal.md).
+
+With frames ``t`` on one axis (several sequences concatenated; ``link`` says where one ends),
+the objective is::
+
+    sum_t 1/2 ||(X_t - R_t Y_t) S_t||^2 + alpha ||cu_t||_1 + beta/2 ||cv_t||^2
+        + lam/2 sum_t ||D2(r Y)_t||^2 + mu/2 sum_t ||D2(R)_t||^2
+
+with ``Y_t = cu_t Bu + cv_t Bv`` the canonical-frame shape, ``D2(Z)_t = Z_{t-1} - 2 Z_t +
+Z_{t+1}`` (only where the three frames belong to one sequence) and ``r_t`` the ratio of frame
+``t``'s normalisation scale to its sequence's, so the prior compares poses in one unit even
+though every frame keeps ``lift``'s own normalisation. ``lam = mu = 0`` is ``lift``'s per-frame
+problem.
+
+Block-coordinate descent, each block solved on all frames at once (no loop over frames):
+
+* codes: FISTA on all ``(cu_t, cv_t)`` jointly, the temporal term in the smooth part, with one
+  step size per frame (a block-diagonal majoriser of the Hessian, so frames whose projected
+  dictionary is small are not held back by the others);
+* cameras: the exact rotation step of :mod:`~sdm_jax.solvers.rotation` per frame, on three
+  colour classes ``t mod 3`` in turn. The camera term is linear in ``R_t`` (rows orthonormal,
+  so ``||R_t||^2 = 2``) and enters the step as a change of the cross moment ``N``; frames of one
+  colour do not share a second difference, so each class is an exact block update.
+
+Pure functions of arrays; shapes are given per argument (F frames, P joints, K + Kv atoms).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from sdm_jax.solvers.alternating import Atoms, projected_gram
+from sdm_jax.solvers.dense import lambda_max_bound
+from sdm_jax.solvers.rotation import moments, rotation_step
+from sdm_jax.solvers.sparse import fista
+
+
+class Problem(NamedTuple):
+    """The data of a joint solve (a pytree; every field has the frame axis F first).
+
+    X: ``(F, 2, P)`` normalised 2D joints; S: ``(F, P, P)`` residual operators
+    (:func:`~sdm_jax.camera.residual_operator` of each frame's weights); ratio: ``(F,)`` frame
+    scale over its sequence's scale; link: ``(F,)`` 1.0 where frames ``t - 1, t, t + 1`` belong to
+    one sequence (a second difference is centred at ``t``), else 0.0.
+    """
+
+    X: jax.Array
+    S: jax.Array
+    ratio: jax.Array
+    link: jax.Array
+
+
+class Weights(NamedTuple):
+    """Penalty weights, all ``()`` and traced: alpha (l1 on cu), beta (ridge on cv), lam (pose
+    second differences), mu (camera second differences)."""
+
+    alpha: jax.Array
+    beta: jax.Array
+    lam: jax.Array
+    mu: jax.Array
+
+
+class Budget(NamedTuple):
+    """Iteration settings, all ``()`` and traced (one program serves them all): max_iter outer
+    block sweeps, tol relative objective change to stop, inner_max_iter / inner_tol FISTA."""
+
+    max_iter: jax.Array
+    tol: jax.Array
+    inner_max_iter: jax.Array
+    inner_tol: jax.Array
+
+
+class State(NamedTuple):
+    """Joint solver state: R ``(F, 2, 3)``; c ``(F, K + Kv)`` codes ``[cu | cv]``; objective,
+    prev ``()`` total objective now and one sweep before; iterations ``()`` int32 sweeps;
+    converged ``()`` bool; fista ``()`` int32 FISTA iterations so far."""
+
+    R: jax.Array
+    c: jax.Array
+    objective: jax.Array
+    prev: jax.Array
+    iterations: jax.Array
+    converged: jax.Array
+    fista: jax.Array
+
+
+# -- the difference operators along time ------------------------------------------------------
+def second_difference(Z, link):
+    """``D2(Z)`` ``(F, ...)``: ``link_t (Z_{t-1} - 2 Z_t + Z_{t+1})`` (0 at the two ends).
+
+    Args:
+      Z: ``(F, ...)``; link: ``(F,)`` (see :class:`Problem`).
+    """
+    pad = [(1, 1)] + [(0, 0)] * (Z.ndim - 1)
+    Zp = jnp.pad(Z, pad)
+    d = Zp[:-2] - 2.0 * Zp[1:-1] + Zp[2:]
+    return d * link.reshape((-1,) + (1,) * (Z.ndim - 1))
+
+
+def second_difference_adjoint(G):
+    """``D2^T`` without the mask: ``G_{t-1} - 2 G_t + G_{t+1}`` with zeros beyond the ends.
+
+    The (1, -2, 1) stencil is symmetric, so ``D2^T G = D2^T (link G)`` is this applied to a
+    masked ``G``: callers pass ``second_difference``'s output, which is masked already.
+    """
+    return second_difference(G, jnp.ones(G.shape[0], G.dtype))
+
+
+def _abs_stencil(z, link):
+    """``|D2|^T |D2| z`` for ``z`` ``(F,)``: row sums of the absolute difference operator."""
+    zp = jnp.pad(z, (1, 1))
+    y = link * (zp[:-2] + 2.0 * zp[1:-1] + zp[2:])
+    yp = jnp.pad(y, (1, 1))
+    return yp[:-2] + 2.0 * yp[1:-1] + yp[2:]
+
+
+# -- objective --------------------------------------------------------------------------------
+def _basis(atoms: Atoms):
+    """``(K + Kv, 3P)`` all atoms stacked: the codes ``c = [cu | cv]`` give ``Y = c B``."""
+    return jnp.concatenate([atoms.Bu, atoms.Bv], axis=0)
+
+
+def _shapes(c, atoms: Atoms):
+    """``(F, 3, P)`` shapes of codes ``c`` ``(F, K + Kv)``."""
+    return (c @ _basis(atoms)).reshape(c.shape[0], 3, atoms.num_joints)
+
+
+def _residual(problem: Problem, R, Y):
+    """``(X_t - R_t Y_t) S_t`` ``(F, 2, P)``."""
+    return jnp.einsum("fdp,fpq->fdq", problem.X - jnp.einsum("fij,fjp->fip", R, Y), problem.S)
+
+
+def frame_objective(problem: Problem, atoms: Atoms, R, c, w: Weights):
+    """``(F,)`` each frame's own SDM objective (no temporal term) at cameras ``R`` ``(F, 2, 3)``
+    and codes ``c`` ``(F, K + Kv)``."""
+    K = atoms.Bu.shape[0]
+    r = _residual(problem, R, _shapes(c, atoms))
+    return (0.5 * jnp.sum(r * r, axis=(1, 2)) + w.alpha * jnp.sum(jnp.abs(c[:, :K]), axis=1)
+            + 0.5 * w.beta * jnp.sum(c[:, K:] ** 2, axis=1))
+
+
+def temporal_terms(problem: Problem, atoms: Atoms, R, c):
+    """``(pose, camera)``, both ``()``: ``1/2 ||D2(r Y)||^2`` and ``1/2 ||D2(R)||^2``
+    (unweighted; the objective multiplies them by ``lam`` and ``mu``)."""
+    Z = problem.ratio[:, None, None] * _shapes(c, atoms)
+    dz, dr = second_difference(Z, problem.link), second_difference(R, problem.link)
+    return 0.5 * jnp.sum(dz * dz), 0.5 * jnp.sum(dr * dr)
+
+
+def objective(problem: Problem, atoms: Atoms, R, c, w: Weights):
+    """``()`` the joint objective of the module docstring."""
+    pose, cam = temporal_terms(problem, atoms, R, c)
+    return jnp.sum(frame_objective(problem, atoms, R, c, w)) + w.lam * pose + w.mu * cam
+
+
+# -- the two blocks ---------------------------------------------------------------------------
+def _step_sizes(problem: Problem, atoms: Atoms, R, w: Weights):
+    """``(F, 1)`` per-frame Lipschitz bounds of the codes' smooth part.
+
+    A block-diagonal matrix above the Hessian: each frame's projected Gram bound (data), plus
+    ``beta``, plus the temporal part bounded by its absolute row sums (Gershgorin: ``diag(|A|
+    1) - A`` is diagonally dominant, hence PSD) times the dictionary Gram's largest eigenvalue.
+    """
+    G = atoms.Gu + atoms.Gv
+    data = jax.vmap(lambda Rt, St: lambda_max_bound(projected_gram(G, Rt, St)))(R, problem.S)
+    r = problem.ratio
+    temporal = w.lam * lambda_max_bound(G) * r * _abs_stencil(r, problem.link)
+    return (data + w.beta + temporal)[:, None]
+
+
+def codes_step(problem: Problem, atoms: Atoms, R, c0, w: Weights, budget: Budget):
+    """Joint minimiser over all codes for fixed cameras ``R`` ``(F, 2, 3)``: FISTA from ``c0``
+    ``(F, K + Kv)``, the l1 term on the ``cu`` columns only. Returns ``(c (F, K + Kv), its ())``.
+    """
+    K, Kv = atoms.Bu.shape[0], atoms.Bv.shape[0]
+    B = _basis(atoms)
+    F, P = c0.shape[0], atoms.num_joints
+    r = problem.ratio[:, None, None]
+    XS = jnp.einsum("fdp,fpq->fdq", problem.X, problem.S)
+    ridge = jnp.concatenate([jnp.zeros(K, c0.dtype), jnp.ones(Kv, c0.dtype)])
+
+    def grad(c):
+        Y = (c @ B).reshape(F, 3, P)
+        resid = XS - jnp.einsum("fij,fjp,fpq->fiq", R, Y, problem.S)
+        g_data = -jnp.einsum("fji,fjp,fqp->fiq", R, resid, problem.S)
+        g_time = w.lam * r * second_difference_adjoint(second_difference(r * Y, problem.link))
+        return (g_data + g_time).reshape(F, 3 * P) @ B.T + w.beta * ridge * c
+
+    L = jax.lax.stop_gradient(_step_sizes(problem, atoms, R, w))
+    alpha = jnp.concatenate([jnp.full(K, 1.0, c0.dtype), jnp.zeros(Kv, c0.dtype)]) * w.alpha
+    res = fista(grad, c0, alpha, L, max_iter=budget.inner_max_iter, tol=budget.inner_tol)
+    return res.x, res.iterations
+
+
+def camera_step(problem: Problem, atoms: Atoms, R, c, w: Weights, n_newton: int = 4):
+    """Exact rotation step of every frame with the camera coupling, colour by colour.
+
+    For frame ``t`` the camera term is ``mu tr(R_t^T b_t) + const`` with ``b_t`` the
+    off-diagonal part of ``(D2^T D2 R)_t``, so the step minimises ``-tr(R (N - mu b_t^T)) +
+    1/2 tr(R C R^T)``: :func:`~sdm_jax.solvers.rotation.rotation_step` with a shifted ``N``.
+
+    Args:
+      R: ``(F, 2, 3)`` cameras; c: ``(F, K + Kv)`` codes (fixed). Returns ``(F, 2, 3)``.
+    """
+    Y = _shapes(c, atoms)
+    C, N = jax.vmap(moments)(problem.X, Y, problem.S)          # (F, 3, 3), (F, 3, 2)
+    link = problem.link
+    lp = jnp.pad(link, (1, 1))
+    diag = lp[:-2] + 4.0 * lp[1:-1] + lp[2:]                  # (D2^T D2)_tt
+    colour = jnp.arange(R.shape[0]) % 3
+    step = jax.vmap(lambda C, N, R: rotation_step(C, N, R, n_newton=n_newton))
+
+    def sweep(k, R):
+        b = second_difference_adjoint(second_difference(R, link)) - diag[:, None, None] * R
+        R_new = step(C, N - w.mu * jnp.swapaxes(b, 1, 2), R)
+        return jnp.where((colour == k)[:, None, None], R_new, R)
+
+    return jax.lax.fori_loop(0, 3, sweep, R)
+
+
+# -- the loop ---------------------------------------------------------------------------------
+def init(problem: Problem, atoms: Atoms, R0, c0, w: Weights) -> State:
+    """Start state at cameras ``R0`` ``(F, 2, 3)`` and codes ``c0`` ``(F, K + Kv)`` (typically
+    ``lift``'s per-frame solution)."""
+    f = objective(problem, atoms, R0, c0, w)
+    zero = jnp.zeros((), jnp.int32)
+    return State(R0, c0, f, jnp.asarray(jnp.inf, f.dtype), zero, jnp.zeros((), bool), zero)
+
+
+def step(state: State, problem: Problem, atoms: Atoms, w: Weights, budget: Budget,
+         n_newton: int = 4) -> State:
+    """One block sweep (codes, then cameras) and the stopping test (relative change of the
+    joint objective below ``tol``)."""
+    c, its = codes_step(problem, atoms, state.R, state.c, w, budget)
+    R = camera_step(problem, atoms, state.R, c, w, n_newton)
+    f = objective(problem, atoms, R, c, w)
+    tiny = jnp.finfo(f.dtype).tiny
+    conv = jnp.abs(state.objective - f) <= budget.tol * jnp.maximum(jnp.abs(f), tiny)
+    return State(R, c, f, state.objective, state.iterations + 1, conv, state.fista + its)
+
+
+def solve(problem: Problem, atoms: Atoms, R0, c0, w: Weights, budget: Budget,
+          n_newton: int = 4) -> State:
+    """Block sweeps from ``(R0, c0)`` until the objective's relative change is below ``tol``,
+    ``max_iter`` sweeps, or a non-finite objective. Returns the final :class:`State`."""
+
+    def cond(s):
+        return (s.iterations < budget.max_iter) & ~s.converged & jnp.isfinite(s.objective)
+
+    return jax.lax.while_loop(cond, lambda s: step(s, problem, atoms, w, budget, n_newton),
+                              init(problem, atoms, R0, c0, w))
