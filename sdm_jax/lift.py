@@ -633,8 +633,10 @@ REFERENCE_FPS = 30.0
 #: Camera term weight per unit pose weight and joint: ``mu = CAMERA_WEIGHT * P * lam``, because
 #: ``||D2(R) Y||^2`` is about ``P ||D2(R)||^2`` for a normalised (unit RMS) shape.
 CAMERA_WEIGHT = 1.0
-#: Block sweeps (codes, then cameras) of the joint solve, and its relative objective tolerance.
-SEQUENCE_SWEEPS = 20
+#: Block sweeps (codes, then cameras) of the joint solve, FISTA iterations per sweep, and the
+#: relative objective tolerance (docs/temporal.md: accuracy against this budget).
+SEQUENCE_SWEEPS = 10
+SEQUENCE_INNER = 100
 SEQUENCE_TOL = 1e-5
 
 
@@ -678,7 +680,8 @@ def _split_sequences(x2d, weights):
 
 def lift_sequence(x2d, dictionary: Dictionary, *, smoothness: float = DEFAULT_SMOOTHNESS,
                   weights=None, fps: float | None = None, sweeps: int = SEQUENCE_SWEEPS,
-                  sweep_tol: float = SEQUENCE_TOL, **lift_options):
+                  sweep_inner: int = SEQUENCE_INNER, sweep_tol: float = SEQUENCE_TOL,
+                  **lift_options):
     """Lift video: every frame of a sequence jointly, with a temporal prior (docs/temporal.md).
 
     Minimises the SDM objective of all frames plus ``lam/2 ||D2(pose)||^2 + mu/2 ||D2(R)||^2``
@@ -696,10 +699,11 @@ def lift_sequence(x2d, dictionary: Dictionary, *, smoothness: float = DEFAULT_SM
         :data:`REFERENCE_FPS` (``lam = smoothness (fps / 30)^4``).
       weights: ``(T, P)`` / ``(P,)`` per-joint confidences (0 = missing), or a list like x2d.
       fps: the frame rate of the input, or None.
-      sweeps, sweep_tol: joint block sweeps at most, and their relative objective tolerance.
+      sweeps, sweep_inner, sweep_tol: joint block sweeps at most, FISTA iterations per sweep
+        at most, and the sweeps' relative objective tolerance (all traced: no new program).
       lift_options: keywords of :func:`lift` (``alpha``, ``beta``, ``method`` ``"sdm"`` or
         ``"sr"``, ``init``, ``options``, ``progress``, any :class:`LiftOptions` field), used for
-        the per-frame start and, with ``inner_max_iter`` / ``inner_tol``, the joint FISTA.
+        the per-frame start (``inner_tol`` also for the joint FISTA).
     Returns:
       a :class:`LiftResult` per sequence (a list for a list). ``objective`` is each frame's own
       SDM objective (without the prior); ``iterations`` and ``converged`` are the joint
@@ -713,6 +717,7 @@ def lift_sequence(x2d, dictionary: Dictionary, *, smoothness: float = DEFAULT_SM
     if fps is not None and not (np.isfinite(fps) and fps > 0):
         raise ValueError(f"fps must be a positive number or None, got {fps!r}")
     sweeps = positive_int(sweeps, "sweeps")
+    sweep_inner = positive_int(sweep_inner, "sweep_inner")
     sweep_tol = nonneg_scalar(sweep_tol, "sweep_tol")
     checked = [validate_inputs(s, dictionary, w)[:2] for s, w in zip(seqs, ws)]
     lengths = [X.shape[0] for X, _ in checked]
@@ -724,14 +729,14 @@ def lift_sequence(x2d, dictionary: Dictionary, *, smoothness: float = DEFAULT_SM
                          f"got method={method!r}")
     start = lift(X, dictionary, weights=w, **lift_options)
     if smoothness > 0:
-        start = _refine_sequences(start, X, w, lengths, dictionary, smoothness, fps, sweeps,
-                                  sweep_tol, lift_options)
+        start = _refine_sequences(start, X, w, lengths, dictionary, smoothness, fps,
+                                  (sweeps, sweep_inner, sweep_tol), lift_options)
     cuts = np.cumsum(lengths)[:-1]
     out = [LiftResult(*parts) for parts in zip(*[np.split(f, cuts) for f in start])]
     return out if is_list else out[0]
 
 
-def _refine_sequences(start: LiftResult, X, w, lengths, d, smoothness, fps, sweeps, sweep_tol,
+def _refine_sequences(start: LiftResult, X, w, lengths, d, smoothness, fps, budget,
                       lift_options) -> LiftResult:
     """The joint solve from ``lift``'s per-frame answer ``start`` over the concatenated
     sequences ``X`` ``(F, 2, P)``, ``w`` ``(F, P)`` of ``lengths``."""
@@ -760,13 +765,13 @@ def _refine_sequences(start: LiftResult, X, w, lengths, d, smoothness, fps, swee
     atoms = alt.Atoms.build(dn.Bu, dn.Bv if method == "sdm" else None)
     cv0 = start.coef_dense if method == "sdm" else np.zeros((F, 0), dtype)
     problem = temporal.Problem(
-        X=jnp.asarray(take(Xn)), S=jax.vmap(residual_operator)(jnp.asarray(take(w))),
+        X=jnp.asarray(take(Xn)), w=jnp.asarray(take(w)),
         ratio=jnp.asarray(take(ratio)), link=jnp.asarray(link, dtype))
     weights = temporal.Weights(*[jnp.asarray(v, dtype) for v in
                                  (alpha, beta, lam, CAMERA_WEIGHT * P * lam)])
-    budget = temporal.Budget(jnp.asarray(sweeps, jnp.int32), jnp.asarray(sweep_tol, dtype),
-                             jnp.asarray(opts.inner_max_iter, jnp.int32),
-                             jnp.asarray(opts.inner_tol, dtype))
+    sweeps, inner, tol = budget
+    budget = temporal.Budget(jnp.asarray(sweeps, jnp.int32), jnp.asarray(tol, dtype),
+                             jnp.asarray(inner, jnp.int32), jnp.asarray(opts.inner_tol, dtype))
     c0 = np.concatenate([start.coef_sparse, cv0], axis=1)
     st, per_frame = _temporal_solve(problem, atoms, jnp.asarray(take(start.rotation)),
                                     jnp.asarray(take(c0)), weights, budget)

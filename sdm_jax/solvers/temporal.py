@@ -33,23 +33,24 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from sdm_jax.camera import residual_operator
 from sdm_jax.solvers.alternating import Atoms, projected_gram
 from sdm_jax.solvers.dense import lambda_max_bound
-from sdm_jax.solvers.rotation import moments, rotation_step
+from sdm_jax.solvers.rotation import rotation_step
 from sdm_jax.solvers.sparse import fista
 
 
 class Problem(NamedTuple):
     """The data of a joint solve (a pytree; every field has the frame axis F first).
 
-    X: ``(F, 2, P)`` normalised 2D joints; S: ``(F, P, P)`` residual operators
-    (:func:`~sdm_jax.camera.residual_operator` of each frame's weights); ratio: ``(F,)`` frame
-    scale over its sequence's scale; link: ``(F,)`` 1.0 where frames ``t - 1, t, t + 1`` belong to
-    one sequence (a second difference is centred at ``t``), else 0.0.
+    X: ``(F, 2, P)`` normalised 2D joints; w: ``(F, P)`` joint weights >= 0 (0 = missing, at
+    least one positive per frame); ratio: ``(F,)`` frame scale over its sequence's scale;
+    link: ``(F,)`` 1.0 where frames ``t - 1, t, t + 1`` belong to one sequence (a second
+    difference is centred at ``t``), else 0.0.
     """
 
     X: jax.Array
-    S: jax.Array
+    w: jax.Array
     ratio: jax.Array
     link: jax.Array
 
@@ -129,17 +130,31 @@ def _shapes(c, atoms: Atoms):
     return (c @ _basis(atoms)).reshape(c.shape[0], 3, atoms.num_joints)
 
 
-def _residual(problem: Problem, R, Y):
-    """``(X_t - R_t Y_t) S_t`` ``(F, 2, P)``."""
-    return jnp.einsum("fdp,fpq->fdq", problem.X - jnp.einsum("fij,fjp->fip", R, Y), problem.S)
+def _rmul(R, Y):
+    """``R_t Y_t`` for ``R`` ``(F, m, n)`` and ``Y`` ``(F, n, P)``, as ``n`` broadcast products:
+    a batched tiny matmul runs matrix by matrix on XLA CPU, this fuses across frames."""
+    return sum(R[:, :, j, None] * Y[:, None, j, :] for j in range(R.shape[2]))
+
+
+def _centre(Z, w):
+    """``Z - weighted mean over joints`` for ``Z`` ``(F, D, P)``, ``w`` ``(F, P)``."""
+    return Z - jnp.sum(Z * w[:, None, :], axis=2, keepdims=True) / jnp.sum(
+        w, axis=1)[:, None, None]
+
+
+def _weighted_residual(problem: Problem, R, Y):
+    """``E S S^T`` ``(F, 2, P)`` for ``E = X - R Y``: with ``S`` the residual operator of
+    :func:`~sdm_jax.camera.residual_operator`, ``S S^T`` is ``w`` times the weighted centring
+    (the weighted centred residual sums to zero), so no ``P x P`` product is needed."""
+    return problem.w[:, None, :] * _centre(problem.X - _rmul(R, Y), problem.w)
 
 
 def frame_objective(problem: Problem, atoms: Atoms, R, c, w: Weights):
     """``(F,)`` each frame's own SDM objective (no temporal term) at cameras ``R`` ``(F, 2, 3)``
     and codes ``c`` ``(F, K + Kv)``."""
     K = atoms.Bu.shape[0]
-    r = _residual(problem, R, _shapes(c, atoms))
-    return (0.5 * jnp.sum(r * r, axis=(1, 2)) + w.alpha * jnp.sum(jnp.abs(c[:, :K]), axis=1)
+    E = _centre(problem.X - _rmul(R, _shapes(c, atoms)), problem.w)
+    return (0.5 * jnp.sum(problem.w[:, None, :] * E * E, axis=(1, 2)) + w.alpha * jnp.sum(jnp.abs(c[:, :K]), axis=1)
             + 0.5 * w.beta * jnp.sum(c[:, K:] ** 2, axis=1))
 
 
@@ -166,7 +181,8 @@ def _step_sizes(problem: Problem, atoms: Atoms, R, w: Weights):
     1) - A`` is diagonally dominant, hence PSD) times the dictionary Gram's largest eigenvalue.
     """
     G = atoms.Gu + atoms.Gv
-    data = jax.vmap(lambda Rt, St: lambda_max_bound(projected_gram(G, Rt, St)))(R, problem.S)
+    S = jax.vmap(residual_operator)(problem.w)
+    data = jax.vmap(lambda Rt, St: lambda_max_bound(projected_gram(G, Rt, St)))(R, S)
     r = problem.ratio
     temporal = w.lam * lambda_max_bound(G) * r * _abs_stencil(r, problem.link)
     return (data + w.beta + temporal)[:, None]
@@ -180,13 +196,11 @@ def codes_step(problem: Problem, atoms: Atoms, R, c0, w: Weights, budget: Budget
     B = _basis(atoms)
     F, P = c0.shape[0], atoms.num_joints
     r = problem.ratio[:, None, None]
-    XS = jnp.einsum("fdp,fpq->fdq", problem.X, problem.S)
     ridge = jnp.concatenate([jnp.zeros(K, c0.dtype), jnp.ones(Kv, c0.dtype)])
 
     def grad(c):
         Y = (c @ B).reshape(F, 3, P)
-        resid = XS - jnp.einsum("fij,fjp,fpq->fiq", R, Y, problem.S)
-        g_data = -jnp.einsum("fji,fjp,fqp->fiq", R, resid, problem.S)
+        g_data = -_rmul(jnp.swapaxes(R, 1, 2), _weighted_residual(problem, R, Y))
         g_time = w.lam * r * second_difference_adjoint(second_difference(r * Y, problem.link))
         return (g_data + g_time).reshape(F, 3 * P) @ B.T + w.beta * ridge * c
 
@@ -207,7 +221,12 @@ def camera_step(problem: Problem, atoms: Atoms, R, c, w: Weights, n_newton: int 
       R: ``(F, 2, 3)`` cameras; c: ``(F, K + Kv)`` codes (fixed). Returns ``(F, 2, 3)``.
     """
     Y = _shapes(c, atoms)
-    C, N = jax.vmap(moments)(problem.X, Y, problem.S)          # (F, 3, 3), (F, 3, 2)
+    Yc = _centre(Y, problem.w) * jnp.sqrt(problem.w)[:, None, :]
+    Xc = _centre(problem.X, problem.w) * jnp.sqrt(problem.w)[:, None, :]
+    # the moments Y S (X S)^T of rotation.py, from the weighted centring (see
+    # _weighted_residual)
+    C = jnp.einsum("fip,fjp->fij", Yc, Yc)                     # (F, 3, 3)
+    N = jnp.einsum("fip,fjp->fij", Yc, Xc)                     # (F, 3, 2)
     link = problem.link
     lp = jnp.pad(link, (1, 1))
     diag = lp[:-2] + 4.0 * lp[1:-1] + lp[2:]                  # (D2^T D2)_tt
