@@ -160,14 +160,31 @@ def _extent_2d(x2d, weights):
     return xs.min() - pad, xs.max() + pad, ys.min() - pad, ys.max() + pad
 
 
+TRAIL_KEYS = ("lwrist", "rwrist", "lankle", "rankle")
+
+
+def _draw_trail(ax, poses_cam, skeleton, azimuth_deg, elevation_deg=10.0):
+    """Paths of the wrists and ankles over ``poses_cam`` ``(n, 3, P)`` (oldest first), each
+    pose centred on its own mean as :func:`draw_3d_view` draws it: how much the limbs shake."""
+    skel = get_skeleton(skeleton)
+    Rv = view_rotation(azimuth_deg, elevation_deg)
+    p = np.einsum("ij,njp->nip", Rv, poses_cam - poses_cam.mean(axis=2, keepdims=True))
+    for key in TRAIL_KEYS:
+        if key in skel.keys:
+            j = skel.keys.index(key)
+            ax.plot(p[:, 0, j], p[:, 1, j], color=COLOURS[skel.sides[j]], lw=0.8, alpha=0.45)
+
+
 def animate_lifts(path, x2d, pose3d_camera, skeleton, *, weights=None, views=(60.0, -90.0),
-                  fps: float = 10.0, frames=None, titles=None, dpi: int = 80):
+                  fps: float = 10.0, frames=None, titles=None, dpi: int = 80, trail: int = 0):
     """Write an animated ``.gif`` or ``.mp4``: per frame the 2D input and two novel 3D views.
 
     Args:
       path: output file (``.gif``: Pillow; ``.mp4``: ffmpeg).
       x2d: ``(F, 2, P)``; pose3d_camera: ``(F, 3, P)``; weights: optional ``(F, P)``.
       frames: indices to animate (default all); titles: per-frame labels (length F).
+      trail: draw the paths of the wrists and ankles over the last ``trail`` animated frames
+        in the 3D views (0: none), which shows a sequence's jitter at a glance.
     Returns:
       the path. Raises ``ValueError`` when the writer for the suffix is not installed.
     """
@@ -184,6 +201,10 @@ def animate_lifts(path, x2d, pose3d_camera, skeleton, *, weights=None, views=(60
     cen = pose3d_camera - pose3d_camera.mean(axis=2, keepdims=True)
     half = 1.1 * float(np.linalg.norm(cen[frames], axis=1).max())
     fig, axes = plt.subplots(1, 1 + len(views), figsize=(2.4 * (1 + len(views)), 2.6))
+    order = {int(f): k for k, f in enumerate(frames)}
+    trail = int(trail)
+    if trail < 0:
+        raise ValueError(f"trail must be >= 0 frames, got {trail}")
 
     def draw(f):
         for ax in axes:
@@ -191,7 +212,11 @@ def animate_lifts(path, x2d, pose3d_camera, skeleton, *, weights=None, views=(60
         t = titles[f] if titles is not None else f"frame {f}"
         draw_2d(axes[0], x2d[f], skeleton, title=f"2D input, {t}", limits=lim2,
                 weights=None if weights is None else weights[f])
+        k = order[f]
+        past = pose3d_camera[frames[max(0, k - trail):k + 1]] if trail > 0 else None
         for c, az in enumerate(views):
+            if past is not None and past.shape[0] > 1:
+                _draw_trail(axes[1 + c], past, skeleton, az)
             draw_3d_view(axes[1 + c], pose3d_camera[f], skeleton, az, half_width=half,
                          title=f"3D, view {az:+.0f} deg")
         return []
@@ -208,9 +233,10 @@ STILL_SUFFIXES = (".png", ".pdf", ".svg", ".jpg", ".jpeg")
 
 
 def save_poses_figure(path, poses, *, frames=None, max_frames: int = 6, fps: float = 10.0,
-                      views=(60.0, -90.0)):
+                      views=(60.0, -90.0), trail: int = 0):
     """Picture of a lifted-poses file (:class:`sdm_jax.io.PosesFile`): a still page of frames
-    (``.png``, ``.pdf``, ``.svg``, ``.jpg``) or an animation of every frame (``.gif``, ``.mp4``).
+    (``.png``, ``.pdf``, ``.svg``, ``.jpg``) or an animation of every frame (``.gif``, ``.mp4``;
+    ``trail``: see :func:`animate_lifts`).
 
     Returns the path; ``ValueError`` for another suffix or a missing animation writer.
     """
@@ -223,7 +249,7 @@ def save_poses_figure(path, poses, *, frames=None, max_frames: int = 6, fps: flo
                                                                   poses.person.tolist())]
     if suffix in ANIMATION_SUFFIXES:
         return animate_lifts(path, x2d, cam, poses.skeleton, weights=w, views=views, fps=fps,
-                             frames=frames, titles=labels)
+                             frames=frames, titles=labels, trail=trail)
     if suffix not in STILL_SUFFIXES:
         raise ValueError(f"{path}: picture must end in one of "
                          f"{STILL_SUFFIXES + ANIMATION_SUFFIXES}")

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from sdm_jax.cli._common import add_init, add_solver_weights, hyperparameter_source
+from sdm_jax.lift import DEFAULT_SMOOTHNESS, REFERENCE_FPS
 
 LIFT_EPILOG = """\
 input formats (--format, default from the suffix):
@@ -30,6 +31,11 @@ weights: a keypoint with confidence < --min-score is missing (weight 0); the oth
   warning. Output (.npz or .json): pose3d (F,P,3) camera frame, pose3d_canonical, rotation
   (F,3,3), residual (F,) weighted RMS reprojection error in input pixels, frame_ids, person,
   joint_names, x2d, weights (see sdm_jax.io).
+
+video (--temporal): the frames are one sequence in time order (COCO: sorted by image_id;
+  arrays and csv: file order), lifted jointly by sdm_jax.lift_sequence with a smoothness prior
+  on the pose and camera (docs/temporal.md). Skipped frames are left out, so their neighbours
+  become adjacent; one person per frame (--people best).
 """
 
 
@@ -56,6 +62,13 @@ def register(subparsers) -> argparse.ArgumentParser:
                    help="joint order of array input: auto = 17 joints are COCO unless the "
                         "dictionary itself has 17 (e.g. h36m17)")
     p.add_argument("--max-iter", type=int, default=1000, help="outer iterations (default 1000)")
+    p.add_argument("--temporal", type=float, nargs="?", const=DEFAULT_SMOOTHNESS, default=None,
+                   metavar="S",
+                   help="lift the frames as one video with temporal smoothness S (default when "
+                        f"given without a value: {DEFAULT_SMOOTHNESS:g}; 0 = per frame)")
+    p.add_argument("--fps", type=float, default=None,
+                   help="--temporal: the video's frame rate; S then refers to "
+                        f"{REFERENCE_FPS:g} fps (the same S smooths alike at any rate)")
     p.add_argument("--out", default="poses3d.npz", help="output .npz or .json (default "
                                                          "poses3d.npz)")
     p.add_argument("--plot", default=None, help="also write a picture (.png/.pdf/.svg, or an "
@@ -104,16 +117,35 @@ def _joint_order(kp, order: str, d):
     return dataclasses.replace(kp, layout=None)
 
 
+def _time_order(frames, coco: bool):
+    """``frames`` in time order: COCO results sorted by ``image_id`` (a file may list images in
+    any order), other formats as in the file."""
+    import dataclasses
+
+    if not coco:
+        return frames
+    order = np.argsort(frames.frame_ids, kind="stable")
+    return dataclasses.replace(frames, x2d=frames.x2d[order], weights=frames.weights[order],
+                               frame_ids=frames.frame_ids[order], person=frames.person[order])
+
+
 def run(args) -> int:
     """Read ``args.input``, lift, write ``args.out`` (and ``args.plot``). Returns 0."""
     from sdm_jax import io
-    from sdm_jax.data.keypoints import read_keypoints, to_skeleton
+    from sdm_jax.data.keypoints import guess_format, read_keypoints, to_skeleton
     from sdm_jax.dictionary import resolve_hyperparameters
-    from sdm_jax.lift import lift
+    from sdm_jax.lift import lift, lift_sequence
 
     out = Path(args.out)
     if out.suffix.lower() not in (".npz", ".json"):
         raise ValueError(f"--out must end in .npz or .json, got {args.out!r}")
+    if args.temporal is not None:
+        if not (np.isfinite(args.temporal) and args.temporal >= 0):
+            raise ValueError(f"--temporal must be a number >= 0, got {args.temporal:g}")
+        if args.people == "all":
+            raise ValueError("--temporal lifts one person's video: use --people best")
+        if args.fps is not None and not (np.isfinite(args.fps) and args.fps > 0):
+            raise ValueError(f"--fps must be a positive number, got {args.fps:g}")
     if args.plot is not None:
         from sdm_jax.viz import ANIMATION_SUFFIXES, STILL_SUFFIXES, animation_writer
 
@@ -137,21 +169,31 @@ def run(args) -> int:
         finally:
             _report(caught)
     alpha, beta = resolve_hyperparameters(d, args.alpha, args.beta)
+    kw = {"alpha": alpha, "beta": beta, "method": method, "init": args.init,
+          "max_iter": args.max_iter, "progress": not args.quiet}
     t0 = time.perf_counter()
-    res = lift(frames.x2d, d, alpha=alpha, beta=beta, method=method, init=args.init,
-               weights=frames.weights, max_iter=args.max_iter, progress=not args.quiet)
+    if args.temporal is None:
+        res = lift(frames.x2d, d, weights=frames.weights, **kw)
+    else:
+        coco = (args.format or guess_format(args.input)) == "coco"
+        frames = _time_order(frames, coco)
+        res = lift_sequence(frames.x2d, d, weights=frames.weights, smoothness=args.temporal,
+                            fps=args.fps, **kw)
     wall = time.perf_counter() - t0
     meta = {"input": str(args.input), "input_layout": kp.layout or d.skeleton,
             "dictionary": dname, "init": args.init, "min_score": args.min_score,
             "people": args.people,
             "hyperparameters_source": hyperparameter_source(d, args.alpha, args.beta),
             "skipped": [list(s) for s in frames.skipped]}
+    if args.temporal is not None:
+        meta["temporal"] = {"smoothness": args.temporal, "fps": args.fps}
     poses = io.from_lift(frames, res, method=method, alpha=alpha, beta=beta, metadata=meta)
     io.save(out, poses)
     if not args.quiet:
         print(f"sdm lift: {poses.num_frames} frame(s) from {args.input} "
               f"({len(frames.skipped)} skipped), {d!r}, method={method} init={args.init} "
-              f"alpha={alpha:g} beta={beta:g}: "
+              f"alpha={alpha:g} beta={beta:g}"
+              + ("" if args.temporal is None else f" temporal={args.temporal:g}") + ": "
               f"median residual {np.median(poses.residual):.2f} px, converged "
               f"{poses.converged.mean():.0%}, {wall:.1f} s")
         print(f"wrote {out}")
