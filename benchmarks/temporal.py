@@ -46,7 +46,7 @@ sys.path.insert(0, str(REPO))
 PX_PER_MM = 0.4
 CENTRE_PX = 500.0
 NOISES = (0.0, 5.0, 10.0)
-SMOOTHNESS_GRID = (0.03, 0.1, 0.3, 1.0, 3.0, 10.0)
+SMOOTHNESS_GRID = (0.1, 0.3, 1.0, 3.0, 10.0)
 ONE_EURO_GRID = [(mc, b) for mc in (0.3, 1.0, 3.0, 10.0) for b in (0.0, 0.003, 0.03)]
 SAVGOL_GRID = [(wl, po) for wl in (9, 17, 33, 65) for po in (2, 3)]
 
@@ -221,39 +221,38 @@ def tune(name, grid, evaluate):
     return best, {str(k): v for k, v in scores.items()}
 
 
-def run_dataset(name, train, test, fps, d, noises, seed, smooth_grid, oe_grid, sg_grid):
-    results = []
-    for noise in noises:
-        tr_in = make_inputs(train, noise, seed + 1000 + int(noise))
-        te_in = make_inputs(test, noise, seed + int(noise))
-        tr_lift = lift_all(tr_in, d)
-        oe, oe_s = tune("one euro", oe_grid, lambda v: score(
-            tr_lift, tr_in, lambda p, v=v: one_euro(p, fps, *v)))
-        sg, sg_s = tune("savgol", sg_grid, lambda v: score(
-            tr_lift, tr_in, lambda p, v=v: savgol(p, *v)))
-        sm, sm_s = tune("smoothness", smooth_grid, lambda v: score(
-            sequence_all(tr_in, d, v, fps), tr_in))
-        te_lift = lift_all(te_in, d)
-        rows = {
-            "lift": score(te_lift, te_in),
-            "lift + One Euro": score(te_lift, te_in, lambda p: one_euro(p, fps, *oe)),
-            "lift + Savitzky-Golay": score(te_lift, te_in, lambda p: savgol(p, *sg)),
-            "lift_sequence": score(sequence_all(te_in, d, sm, fps), te_in),
-        }
-        results.append({"dataset": name, "noise_px": noise, "methods": rows,
-                         "tuned": {"one_euro": {"min_cutoff": oe[0], "beta": oe[1],
-                                                "train_mpjpe": oe_s},
-                                   "savgol": {"window": sg[0], "order": sg[1],
-                                              "train_mpjpe": sg_s},
-                                   "smoothness": {"value": sm, "train_mpjpe": sm_s}},
-                         "test_frames": int(sum(i[0].shape[0] for i in te_in)),
-                         "train_frames": int(sum(i[0].shape[0] for i in tr_in)),
-                         "missing_per_frame": float(np.mean(np.concatenate(
-                             [1 - i[1] for i in te_in]).sum(axis=1)))})
-        print(f"{name} noise {noise:g} px: " + "; ".join(
-            f"{k}: PA {v['PA-MPJPE']:.1f} MPJPE {v['MPJPE']:.1f} acc {v['accel']:.2f} "
-            f"flip {v['flip']:.4f}" for k, v in rows.items()), flush=True)
-    return results
+def run_condition(name, train, test, fps, d, noise, seed, smooth_grid, oe_grid, sg_grid):
+    """One noise level: tune on ``train``, score every method on ``test``."""
+    tr_in = make_inputs(train, noise, seed + 1000 + int(noise))
+    te_in = make_inputs(test, noise, seed + int(noise))
+    tr_lift = lift_all(tr_in, d)
+    oe, oe_s = tune("one euro", oe_grid, lambda v: score(
+        tr_lift, tr_in, lambda p: one_euro(p, fps, *v)))
+    sg, sg_s = tune("savgol", sg_grid, lambda v: score(tr_lift, tr_in, lambda p: savgol(p, *v)))
+    sm, sm_s = tune("smoothness", smooth_grid, lambda v: score(
+        sequence_all(tr_in, d, v, fps), tr_in))
+    te_lift = lift_all(te_in, d)
+    rows = {
+        "lift": score(te_lift, te_in),
+        "lift + One Euro": score(te_lift, te_in, lambda p: one_euro(p, fps, *oe)),
+        "lift + Savitzky-Golay": score(te_lift, te_in, lambda p: savgol(p, *sg)),
+        "lift_sequence": score(sequence_all(te_in, d, sm, fps), te_in),
+    }
+    print(f"{name} noise {noise:g} px: " + "; ".join(
+        f"{k}: PA {v['PA-MPJPE']:.1f} MPJPE {v['MPJPE']:.1f} acc {v['accel']:.2f} "
+        f"flip {v['flip']:.4f}" for k, v in rows.items()), flush=True)
+    return {"dataset": name, "noise_px": noise, "methods": rows, "fps": fps,
+            "tuned": {"one_euro": {"min_cutoff": oe[0], "beta": oe[1], "train_mpjpe": oe_s},
+                      "savgol": {"window": sg[0], "order": sg[1], "train_mpjpe": sg_s},
+                      "smoothness": {"value": sm, "train_mpjpe": sm_s}},
+            "test_frames": int(sum(i[0].shape[0] for i in te_in)),
+            "train_frames": int(sum(i[0].shape[0] for i in tr_in)),
+            "missing_per_frame": float(np.mean(np.concatenate(
+                [1 - i[1] for i in te_in]).sum(axis=1)))}
+
+
+def run_dataset(name, train, test, fps, d, noises, seed, *grids):
+    return [run_condition(name, train, test, fps, d, n, seed, *grids) for n in noises]
 
 
 def throughput(inputs, d, smoothness, fps, repeats=2):
@@ -316,20 +315,20 @@ def trajectory_plot(path, inputs, outs_lift, outs_seq, sg, fps, joint, seq=0):
 
 def write_md(path, doc):
     L = ["# Video lifting: per-frame `lift`, post-hoc filters and `lift_sequence`", "",
-         f"Command: `{doc['command']}`  ", f"Date: {doc['date']}; machine: {doc['hardware']}; "
-         f"commit {doc['commit']}.", "",
+         f"Command: `{doc['command']}`  ", (f"Date: {doc['date']}; machine: {doc['hardware']}; "
+         f"commit {doc['commit']}."), "",
          "Data: " + doc["data"], "",
-         "Settings per condition (filters and smoothness chosen on the training sequences by "
+         ("Settings per condition (filters and smoothness chosen on the training sequences by "
          "root-aligned MPJPE; see `temporal.json`). accel: acceleration error, mm/frame^2; "
-         "flip: fraction of consecutive frames whose cameras differ by > 90 degrees.", ""]
+         "flip: fraction of consecutive frames whose cameras differ by > 90 degrees."), ""]
     for r in doc["results"]:
         t = r["tuned"]
-        L += [f"## {r['dataset']}, noise {r['noise_px']:g} px, dropouts "
+        L += [(f"## {r['dataset']}, noise {r['noise_px']:g} px, dropouts "
               f"({r['missing_per_frame']:.2f} missing joints/frame), {r['test_frames']} test "
-              "frames", "",
-              f"One Euro min_cutoff {t['one_euro']['min_cutoff']:g} Hz, beta "
+              "frames"), "",
+              (f"One Euro min_cutoff {t['one_euro']['min_cutoff']:g} Hz, beta "
               f"{t['one_euro']['beta']:g}; Savitzky-Golay window {t['savgol']['window']}, order "
-              f"{t['savgol']['order']}; smoothness {t['smoothness']['value']:g}.", "",
+              f"{t['savgol']['order']}; smoothness {t['smoothness']['value']:g}."), "",
               "| method | PA-MPJPE (mm) | MPJPE root-aligned (mm) | accel (mm/frame^2) | flip |",
               "|---|---|---|---|---|"]
         for k, v in r["methods"].items():
@@ -356,10 +355,10 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "temporal"))
     args = ap.parse_args(argv)
     q = args.quick
-    test_frames = args.test_frames or (96 if q else 1200)
-    train_seqs = args.train_seqs or (2 if q else 8)
-    train_frames = args.train_frames or (96 if q else 600)
-    grids = ((1.0, 10.0), [(1.0, 0.003), (3.0, 0.003)], [(9, 2), (17, 2)]) if q else (
+    test_frames = args.test_frames or (60 if q else 1200)
+    train_seqs = args.train_seqs or (1 if q else 8)
+    train_frames = args.train_frames or (60 if q else 600)
+    grids = ((1.0,), [(1.0, 0.003), (3.0, 0.003)], [(9, 2), (17, 2)]) if q else (
         SMOOTHNESS_GRID, ONE_EURO_GRID, SAVGOL_GRID)
     noises = (5.0,) if q else NOISES
 
@@ -367,7 +366,7 @@ def main(argv=None) -> int:
 
     d = Dictionary.default("sdm")
     train, fps = cmu_sequences("train", train_seqs, train_frames)
-    test, _ = cmu_sequences("test", 3 if q else None, test_frames)
+    test, _ = cmu_sequences("test", 2 if q else None, test_frames)
     results = run_dataset("CMU", train, test, fps, d, noises, args.seed, *grids)
     five = next(r for r in results if r["noise_px"] == 5.0)
     sm = five["tuned"]["smoothness"]["value"]

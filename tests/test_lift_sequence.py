@@ -103,3 +103,25 @@ def test_bad_input(dictionary, kwargs, match):
     x = kwargs.pop("x2d", np.random.default_rng(0).random((4, 2, 15)))
     with pytest.raises(ValueError, match=match):
         lift_sequence(x, dictionary, **kwargs)
+
+
+@pytest.mark.slow
+@pytest.mark.shared
+def test_quick_temporal_benchmark(shared_dir, tmp_path, monkeypatch):
+    import json
+    import sys
+    from pathlib import Path
+
+    monkeypatch.setenv("SDM_SHARED", str(shared_dir))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import temporal as bench
+
+    out = tmp_path / "temporal"
+    assert bench.main(["--quick", "--out", str(out)]) == 0
+    doc = json.loads(out.with_suffix(".json").read_text())
+    rows = doc["results"][0]["methods"]
+    assert set(rows) == {"lift", "lift + One Euro", "lift + Savitzky-Golay", "lift_sequence"}
+    assert rows["lift_sequence"]["accel"] < rows["lift"]["accel"]
+    assert doc["throughput"]["lift_sequence"] > 0
+    assert out.with_name("temporal_trajectory.png").stat().st_size > 10_000
+    assert "| lift_sequence |" in out.with_suffix(".md").read_text()
