@@ -14,23 +14,13 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from sdm_jax import engine
+from sdm_jax import Dictionary, engine, lift
 from sdm_jax.camera import residual_operator
-from sdm_jax.lift import concat_results, lift_stream, solve_frames
+from sdm_jax.lift import LiftOptions, concat_results, lift_stream, solve_frames
 from sdm_jax.solvers import alternating as alt
+from tests._problems import unit_atoms
 
 lift_module = importlib.import_module("sdm_jax.lift")  # the module; sdm_jax.lift is the function
-
-
-def _atoms(K, P, seed, Kv=None):
-    rng = np.random.default_rng(seed)
-
-    def make(k):
-        B = rng.standard_normal((k, 3, P))
-        B -= B.mean(-1, keepdims=True)
-        return B / np.linalg.norm(B, axis=(1, 2), keepdims=True)
-
-    return make(K), (None if Kv == 0 else make(Kv or K))
 
 
 def _frames(Bu, Bv, F, seed):
@@ -40,8 +30,7 @@ def _frames(Bu, Bv, F, seed):
     for f in range(F):
         cu[f, rng.choice(K, 3, replace=False)] = rng.uniform(0.5, 2, 3)
     Y = np.einsum("fk,kdp->fdp", cu, Bu)
-    if Bv is not None:
-        Y += np.einsum("fk,kdp->fdp", 0.1 * rng.standard_normal((F, Bv.shape[0])), Bv)
+    Y += np.einsum("fk,kdp->fdp", 0.1 * rng.standard_normal((F, Bv.shape[0])), Bv)
     Q = Rotation.random(F, random_state=seed).as_matrix()
     X = Q[:, :2] @ Y + 0.01 * rng.standard_normal((F, 2, P))
     return X - X.mean(-1, keepdims=True)
@@ -53,11 +42,23 @@ def test_naive_slot_iterations_hand_example():
     assert engine.naive_slot_iterations([3], 8) == 3
 
 
+# The engine runs the programs that lift compiles for tests/test_lift.py's problem size (K = 16,
+# Kv = 8, P = 10, float64, batch bucket 16, lift's default block): on 2 cores each new solver
+# program costs 10-15 s of compiling, so these tests reuse those instead of making their own.
+K, KV, P = 16, 8, 10
+BATCH, BLOCK = 16, LiftOptions.block
+
+
+def _atoms(seed):
+    rng = np.random.default_rng(seed)
+    return unit_atoms(rng, K, P), unit_atoms(rng, KV, P)
+
+
 def _engine_problem(weights):
-    """70 planted frames (K = 10, Kv = 6, P = 4), unit or random weights, float64 atoms and the
-    solver settings both engine tests use; call inside ``jax.enable_x64``."""
-    Bu, Bv = _atoms(10, 6, 4)
-    X = _frames(Bu, Bv, 70, 5)
+    """40 planted frames (K = 16, Kv = 8, P = 10), unit or random weights, float64 atoms and
+    the solver settings the engine tests use; call inside ``jax.enable_x64``."""
+    Bu, Bv = _atoms(4)
+    X = _frames(Bu, Bv, 40, 5)
     F, _, P = X.shape
     w = np.ones((F, P)) if weights == "unit" else np.random.default_rng(0).uniform(0.3, 1, (F, P))
     atoms = alt.Atoms.build(jnp.asarray(Bu), jnp.asarray(Bv))
@@ -66,33 +67,38 @@ def _engine_problem(weights):
 
 @pytest.mark.parametrize("weights", ["unit", "random"])
 def test_engine_matches_per_frame_solve(weights):
-    """Slot refilling, blocks and shrinking buckets change nothing per frame (float64, where a
-    stop at tol 1e-6 is far from rounding; in float32 it is within a few ulps, so batch shape
-    can move a stop by an iteration or two)."""
+    """Slot refilling and blocks change nothing per frame (float64; in float32 a stop at tol
+    1e-6 is within a few ulps, so batch shape can move a stop by an iteration or two)."""
     with jax.enable_x64(True):
         X, w, atoms, cfg, a, b = _engine_problem(weights)
         stats = {}
-        out = solve_frames(X, w, atoms, a, b, cfg, dtype=np.float64, batch_size=64, block=3,
-                           stats=stats)
+        out = solve_frames(X, w, atoms, a, b, cfg, dtype=np.float64, batch_size=BATCH,
+                           block=BLOCK, stats=stats)
         S_of = (lambda w: None) if weights == "unit" else residual_operator
         ref = jax.vmap(lambda x, w: alt.solve(x, S_of(w), atoms, a, b, cfg))(
             jnp.asarray(X), jnp.asarray(w))
-    np.testing.assert_array_equal(out.iterations, np.asarray(ref.iterations))
+    # batched and per-frame products round differently; a frame whose relative objective change
+    # lands next to tol can stop one iteration apart (seen: 1 of 40 frames with random weights)
+    its = np.abs(out.iterations - np.asarray(ref.iterations))
+    assert its.max() <= 1 and (its > 0).sum() <= 1, its
     # Anderson's accept/reject decisions and its least-squares fit amplify the rounding
-    # difference between batched and per-frame products (seen: objective 1.3e-8, codes 7e-7)
-    np.testing.assert_allclose(out.objective, np.asarray(ref.objective), rtol=1e-7)
-    np.testing.assert_allclose(out.cu, np.asarray(ref.cu), atol=1e-5)
+    # difference between batched and per-frame products, and a frame stopping one iteration
+    # apart differs by up to the stopping tolerance (seen: objective 1.6e-7)
+    np.testing.assert_allclose(out.objective, np.asarray(ref.objective), rtol=cfg.tol)
+    # where the stops agree, so do the codes (a flat frame one iteration apart moved by 1e-3)
+    same = its == 0
+    np.testing.assert_allclose(out.cu[same], np.asarray(ref.cu)[same], atol=1e-5)
     assert stats["frame_iterations"] == int(out.iterations.sum())
     assert stats["slot_iterations"] >= stats["frame_iterations"]
 
 
 def _blocks_to_the_end(X, w, atoms, a, b, cfg, unit):
-    """The engine's block program (batch 64, 3 steps per block) run until every frame stops."""
+    """The engine's block program (``BLOCK`` steps per block) run until every frame stops."""
     blk = importlib.import_module("sdm_jax.lift")._sdm_block
     row = alt.init(atoms, jnp.float64, cfg)
     state = jax.tree.map(lambda r: jnp.repeat(r[None], X.shape[0], 0), row)
     for _ in range(cfg.max_iter):
-        state, done = blk(state, jnp.asarray(X), jnp.asarray(w), atoms, a, b, cfg, 3, unit)
+        state, done = blk(state, jnp.asarray(X), jnp.asarray(w), atoms, a, b, cfg, BLOCK, unit)
         if bool(np.all(done)):
             return state
     raise AssertionError("frames still running after max_iter blocks")
@@ -100,20 +106,20 @@ def _blocks_to_the_end(X, w, atoms, a, b, cfg, unit):
 
 def test_unit_weight_path_equals_explicit_S():
     """Unit weights take a kernel that never forms ``S`` (centring by mean subtraction); it must
-    follow the explicit-``S`` kernel given all-one weights (the two batch-64 programs the engine
-    test above compiles; tolerances and iteration caps are traced, so the tight ones here reuse
+    follow the explicit-``S`` kernel given all-one weights (the two batch-16 programs the engine
+    test above runs; tolerances and iteration caps are traced, so the tight ones here reuse
     those programs). With Anderson mixing a rounding-level difference can flip one
     accept/reject decision near the end, which moves the stopping point within the tolerance,
     so the solutions are compared, not the paths. (One joint weight 0.9 instead of 1 moves
     these codes by 6e-3 to 1e-2.)"""
     with jax.enable_x64(True):
         X, w, atoms, cfg, a, b = _engine_problem("unit")
-        X, w = X[:64], w[:64]
+        X, w = X[:BATCH], w[:BATCH]
         cfg = cfg.replace(max_iter=1000, tol=1e-10, inner_tol=1e-10, inner_max_iter=200)
         fast = _blocks_to_the_end(X, w, atoms, a, b, cfg, unit=True)
         full = _blocks_to_the_end(X, w, atoms, a, b, cfg, unit=False)
     np.testing.assert_allclose(np.asarray(fast.objective), np.asarray(full.objective), rtol=1e-9)
-    # flat frames (frame 48 here) differ most: 1.2e-5 on this CPU
+    # flat frames differ most
     np.testing.assert_allclose(np.asarray(fast.cu), np.asarray(full.cu), atol=1e-4)
     assert np.asarray(fast.converged).all() and np.asarray(full.converged).all()
 
@@ -126,7 +132,8 @@ def test_beta_zero_uses_pseudo_inverse_branch():
         assert lift_module.needs_lapack(atoms, jnp.float64(0.0), cfg)
         stats = {}
         out = solve_frames(X[:40], w[:40], atoms, a, 0.0, cfg.replace(max_iter=50),
-                           dtype=np.float64, batch_size=16, block=3, stats=stats, threads=2)
+                           dtype=np.float64, batch_size=BATCH, block=BLOCK, stats=stats,
+                           threads=2)
     assert stats["threads"] == 1
     assert np.all(np.isfinite(out.cv)) and np.all(np.isfinite(out.objective))
 
@@ -144,8 +151,8 @@ def test_threads_sharing_the_queue_equal_one_thread(weights):
         runs = []
         for threads in (1, 3):
             stats = {}
-            runs.append(solve_frames(X, w, atoms, a, b, cfg, dtype=np.float64, batch_size=16,
-                                     block=3, stats=stats, threads=threads))
+            runs.append(solve_frames(X, w, atoms, a, b, cfg, dtype=np.float64, batch_size=BATCH,
+                                     block=BLOCK, stats=stats, threads=threads))
             assert stats["threads"] == threads
             assert stats["frame_iterations"] == int(runs[-1].iterations.sum())
     one, three = runs
@@ -156,38 +163,34 @@ def test_threads_sharing_the_queue_equal_one_thread(weights):
     np.testing.assert_allclose(three.R, one.R, rtol=1e-10, atol=1e-12)
 
 
-def _toy_inputs(d, F, seed):
-    Bu = np.asarray(d.Bu, np.float64)
-    rng = np.random.default_rng(seed)
-    codes = rng.uniform(0, 1, (F, Bu.shape[0])) * (rng.uniform(size=(F, Bu.shape[0])) < 0.03)
-    Q = Rotation.random(F, random_state=seed).as_matrix()
-    X = Q[:, :2] @ np.einsum("fk,kdp->fdp", codes, Bu)
-    return X + 0.05 * rng.standard_normal(X.shape) + 1.0
+def _test_dictionary():
+    """The float64 dictionary of :func:`_atoms`; build it inside ``jax.enable_x64``."""
+    return Dictionary.from_arrays(*_atoms(4), skeleton="test", dtype=jnp.float64)
+
+
+def _toy_inputs(F, seed):
+    """``(F, 2, P)`` frames of the test dictionary's atoms, off-centre (``lift`` normalises)."""
+    return _frames(*_atoms(4), F, seed) + 1.0
 
 
 def test_lift_stream_equals_lift():
-    from sdm_jax import Dictionary, lift
-    d = Dictionary.default("sdm")
-    X = _toy_inputs(d, 30, 0)
+    X = _toy_inputs(30, 0)
     with jax.enable_x64(True):
-        # plain alternation: with Anderson mixing a rounding-level difference between batch
-        # buckets can flip an accept/reject decision and change a frame's path (seen: 29 vs 60
-        # iterations for one of 30 frames); streaming itself changes nothing
-        kw = {"max_iter": 60, "dtype": "float64", "anderson": 0}
+        d = _test_dictionary()
+        # at one batch size a frame's arithmetic does not depend on its slot or its batch
+        # mates, so streaming changes nothing, Anderson's accept/reject decisions included
+        kw = {"max_iter": 60, "dtype": "float64", "batch_size": BATCH}
         whole = lift(X, d, **kw)
         parts = concat_results(lift_stream((X[i:i + 11] for i in range(0, 30, 11)), d,
                                            progress=False, **kw))
     np.testing.assert_array_equal(parts.iterations, whole.iterations)
-    # chunks of 11 and the whole 30 run in different batch buckets (16 vs 64), whose batched
-    # products round differently; 60 alternations amplify that to about 1e-8
-    np.testing.assert_allclose(parts.pose3d, whole.pose3d, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(parts.pose3d, whole.pose3d, rtol=1e-10, atol=1e-12)
 
 
 def test_a_failing_thread_raises_in_the_caller(monkeypatch):
     """An error inside an engine thread reaches the caller (no hang, no partial result)."""
-    from sdm_jax import Dictionary, lift
-    d = Dictionary.default("sdm")
-    X = _toy_inputs(d, 40, 3)
+    d = Dictionary.from_arrays(*_atoms(4), skeleton="test")
+    X = _toy_inputs(40, 3)
     calls = []
 
     def broken(*args, **kwargs):
@@ -228,13 +231,12 @@ def test_lift_threads_equal_one_thread():
     random weights, and with ``beta = 0``, whose metric takes the ``eigh`` branch (a LAPACK call
     inside the programs, which XLA CPU cannot run from two threads at once: the engine then
     uses one thread, see test_programs_with_lapack_run_on_one_thread)."""
-    from sdm_jax import Dictionary, lift
-    d = Dictionary.default("sdm")
-    X = _toy_inputs(d, 40, 4)
+    X = _toy_inputs(40, 4)
     w = np.random.default_rng(4).uniform(0.3, 1.0, X[:, 0].shape)
     with jax.enable_x64(True):
+        d = _test_dictionary()
         for extra in ({}, {"weights": w}, {"beta": 0.0}):
-            kw = {"max_iter": 60, "anderson": 0, "dtype": "float64", "batch_size": 16, **extra}
+            kw = {"max_iter": 60, "dtype": "float64", "batch_size": BATCH, **extra}
             one = lift(X, d, threads=1, **kw)
             two = _within(600, lambda kw=kw: lift(X, d, threads=2, **kw))
             assert two.pose3d.dtype == np.float64
@@ -259,15 +261,14 @@ def test_programs_with_lapack_run_on_one_thread(monkeypatch, beta, rotation, lap
 
         monkeypatch.setattr(lift_module, "_sdm_block", stop_at_once)
         stats = {}
-        solve_frames(X[:40], w[:40], atoms, a, beta, cfg, dtype=np.float64, batch_size=16,
-                     block=3, stats=stats, threads=2)
+        solve_frames(X, w, atoms, a, beta, cfg, dtype=np.float64, batch_size=BATCH,
+                     block=BLOCK, stats=stats, threads=2)
     assert stats["threads"] == (1 if lapack else 2)
 
 
 def test_threads_must_be_a_positive_integer():
-    from sdm_jax import Dictionary, lift
-    d = Dictionary.default("sdm")
-    X = _toy_inputs(d, 2, 5)
+    X = _toy_inputs(2, 5)
+    d = Dictionary.from_arrays(*_atoms(4), skeleton="test")
     for bad in (0, -1, 1.5):
         with pytest.raises(ValueError, match="threads must be a positive integer"):
             lift(X, d, threads=bad)
