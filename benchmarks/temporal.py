@@ -352,6 +352,8 @@ def main(argv=None) -> int:
     ap.add_argument("--train-frames", type=int, default=None)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-h36m", action="store_true")
+    ap.add_argument("--h36m-seqs", type=int, default=10, help="S9 sequences (spread over S9)")
+    ap.add_argument("--h36m-frames", type=int, default=600, help="frames per S9 sequence")
     ap.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "temporal"))
     args = ap.parse_args(argv)
     q = args.quick
@@ -383,13 +385,14 @@ def main(argv=None) -> int:
             f"{fps:g} Hz), tuning on {len(train)} CMU train sequences (at most {train_frames} "
             "frames each); shipped dictionary cmu15_sdm")
     if not (q or args.no_h36m):
-        h_test = h36m_sequences("S9", None, test_frames)
+        h_test = h36m_sequences("S9", args.h36m_seqs, args.h36m_frames)
         h_train = h36m_sequences("S1", train_seqs, train_frames)
         if h_test is not None:
             results += run_dataset("Human3.6M S9", h_train[0], h_test[0], h_test[1], d, noises,
                                    args.seed, *grids)
-            data += (f"; Human3.6M S9 ({len(h_test[0])} sequences, 10 Hz, h36m17 mapped to "
-                     f"cmu15), tuning on {len(h_train[0])} S1 sequences")
+            data += (f"; Human3.6M S9 ({len(h_test[0])} sequences spread over S9, at most "
+                     f"{args.h36m_frames} frames each, 10 Hz, h36m17 mapped to cmu15), tuning on "
+                     f"{len(h_train[0])} S1 sequences")
     doc = {"command": "python benchmarks/temporal.py" + (" " + " ".join(argv or sys.argv[1:])
                                                           ).rstrip(),
            "date": datetime.date.today().isoformat(),

@@ -761,9 +761,19 @@ def _refine_sequences(start: LiftResult, X, w, lengths, d, smoothness, fps, budg
     link = np.zeros(n)
     link[1:-1] = (ids[:-2] == ids[1:-1]) & (ids[1:-1] == ids[2:])
     take = lambda a: np.concatenate([a, a[pad]]).astype(dtype)
-    dn = d.astype(dtype)
-    atoms = alt.Atoms.build(dn.Bu, dn.Bv if method == "sdm" else None)
-    cv0 = start.coef_dense if method == "sdm" else np.zeros((F, 0), dtype)
+    Bu = np.asarray(d.Bu, np.float64)
+    # the dense codes enter only through cv Bv and the isotropic ridge, so with Bv = U s V^T
+    # they can be solved as z = U^T cv on the atoms s V^T (at most 3P rows instead of Kv): the
+    # same iterates (lift's cv lies in the range of U, and FISTA keeps it there), fewer flops
+    if method == "sdm":
+        U, sv, Vt = np.linalg.svd(np.asarray(d.Bv, np.float64).reshape(d.Bv.shape[0], -1),
+                                  full_matrices=False)
+        Bz = (sv[:, None] * Vt).reshape(-1, 3, P)
+        cv0 = start.coef_dense.astype(np.float64) @ U
+    else:
+        U, Bz, cv0 = None, None, np.zeros((F, 0))
+    atoms = alt.Atoms.build(jnp.asarray(Bu, dtype),
+                            None if Bz is None else jnp.asarray(Bz, dtype))
     problem = temporal.Problem(
         X=jnp.asarray(take(Xn)), w=jnp.asarray(take(w)),
         ratio=jnp.asarray(take(ratio)), link=jnp.asarray(link, dtype))
@@ -784,5 +794,6 @@ def _refine_sequences(start: LiftResult, X, w, lengths, d, smoothness, fps, budg
     conv = np.full(F, bool(st.converged))
     code = np.full(F, alt.RESULTS.successful if conv[0] else (
         alt.RESULTS.max_steps_reached if finite else alt.RESULTS.nonfinite))
-    return _result(Y, Q, R, c[:, :K], c[:, K:] if method == "sdm" else start.coef_dense, obj,
+    cv = (c[:, K:].astype(np.float64) @ U.T) if method == "sdm" else start.coef_dense
+    return _result(Y, Q, R, c[:, :K], cv, obj,
                    np.full(F, int(st.iterations)), conv, code, scale, centre, dtype)
