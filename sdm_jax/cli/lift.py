@@ -200,7 +200,9 @@ def run(args) -> int:
     if args.plot is not None:
         from sdm_jax.viz import save_poses_figure
 
-        save_poses_figure(args.plot, poses)
+        video = args.temporal is not None   # an animation at the video's rate, with trails
+        save_poses_figure(args.plot, poses, fps=(args.fps or 10.0) if video else 10.0,
+                          trail=10 if video else 0)
         if not args.quiet:
             print(f"wrote {args.plot}")
     return 0
