@@ -48,7 +48,7 @@ def one_step(problem):
 
 def test_mean_shape_start_is_lifts_and_travels_with_the_dictionary(problem):
     """A dictionary that records a mean shape gives the layer lift's ``init="auto"`` start
-    cameras (no gradient reaches them), and ``to_dictionary`` records the shape and the layer's
+    cameras, and ``to_dictionary`` records the shape and the layer's
     alpha/beta, so that ``lift`` with that dictionary's defaults solves the layer's problem."""
     from sdm_jax.lift import mean_shape, mean_shape_cameras
 
@@ -67,11 +67,20 @@ def test_mean_shape_start_is_lifts_and_travels_with_the_dictionary(problem):
     np.testing.assert_allclose(mean_shape(back), mean_shape(d), atol=1e-6)
     assert back.hyperparameters["alpha"] == pytest.approx(float(layer.alpha))
     assert back.hyperparameters["beta"] == pytest.approx(float(layer.beta))
+    with pytest.raises(ValueError, match="init must be"):
+        SDMLayer.from_dictionary(d, init="psychic")
+
+
+# slow: differentiating the camera fit's loops compiles two more programs (about 20 s)
+@pytest.mark.slow
+def test_no_gradient_reaches_the_start_cameras(problem):
+    x, g, _, _, start = problem
+    d = start.to_dictionary(skeleton="test", metadata={"normalisation": {
+        "mean_shape": np.asarray(g[0]).tolist()}})
+    layer = SDMLayer.from_dictionary(d)
     grad = jax.grad(lambda m: jnp.sum(m.start_cameras(jnp.asarray(x, jnp.float32)) ** 2),
                     allow_int=True)(layer)
     assert float(jnp.abs(grad.mean_shape).max()) == 0.0
-    with pytest.raises(ValueError, match="init must be"):
-        SDMLayer.from_dictionary(d, init="psychic")
 
 
 def test_layer_shapes_and_dtypes(problem):
