@@ -635,8 +635,8 @@ REFERENCE_FPS = 30.0
 CAMERA_WEIGHT = 1.0
 #: Block sweeps (codes, then cameras) of the joint solve, FISTA iterations per sweep, and the
 #: relative objective tolerance (docs/temporal.md: accuracy against this budget).
-SEQUENCE_SWEEPS = 10
-SEQUENCE_INNER = 100
+SEQUENCE_SWEEPS = 20
+SEQUENCE_INNER = 20
 SEQUENCE_TOL = 1e-5
 
 
@@ -762,23 +762,29 @@ def _refine_sequences(start: LiftResult, X, w, lengths, d, smoothness, fps, budg
     link[1:-1] = (ids[:-2] == ids[1:-1]) & (ids[1:-1] == ids[2:])
     take = lambda a: np.concatenate([a, a[pad]]).astype(dtype)
     Bu = np.asarray(d.Bu, np.float64)
-    # the dense codes enter only through cv Bv and the isotropic ridge, so with Bv = U s V^T
-    # they can be solved as z = U^T cv on the atoms s V^T (at most 3P rows instead of Kv): the
-    # same iterates (lift's cv lies in the range of U, and FISTA keeps it there), fewer flops
+    # The dense codes enter only through cv Bv and the ridge, and the optimal cv lies in the
+    # range of Bv = U s V^T. So they are solved as y = cv U s on the orthonormal atoms V^T (at
+    # most 3P instead of Kv), the ridge beta/2 ||cv||^2 becoming 1/2 sum beta / s_k^2 y_k^2: the
+    # same problem, fewer flops, and FISTA's per-coordinate steps then move every pose
+    # direction at its own rate instead of at the rate the atoms' largest direction allows.
+    ridge = beta
     if method == "sdm":
         U, sv, Vt = np.linalg.svd(np.asarray(d.Bv, np.float64).reshape(d.Bv.shape[0], -1),
                                   full_matrices=False)
-        Bz = (sv[:, None] * Vt).reshape(-1, 3, P)
-        cv0 = start.coef_dense.astype(np.float64) @ U
+        keep = sv > 1e-6 * sv[0]         # directions carrying (numerically) no pose are dropped
+        U, sv, Vt = U[:, keep], sv[keep], Vt[keep]
+        By = Vt.reshape(-1, 3, P)
+        cv0 = start.coef_dense.astype(np.float64) @ U * sv
+        ridge = beta / sv ** 2
     else:
-        U, Bz, cv0 = None, None, np.zeros((F, 0))
+        U, By, cv0 = None, None, np.zeros((F, 0))
     atoms = alt.Atoms.build(jnp.asarray(Bu, dtype),
-                            None if Bz is None else jnp.asarray(Bz, dtype))
+                            None if By is None else jnp.asarray(By, dtype))
     problem = temporal.Problem(
         X=jnp.asarray(take(Xn)), w=jnp.asarray(take(w)),
         ratio=jnp.asarray(take(ratio)), link=jnp.asarray(link, dtype))
     weights = temporal.Weights(*[jnp.asarray(v, dtype) for v in
-                                 (alpha, beta, lam, CAMERA_WEIGHT * P * lam)])
+                                 (alpha, ridge, lam, CAMERA_WEIGHT * P * lam)])
     sweeps, inner, tol = budget
     budget = temporal.Budget(jnp.asarray(sweeps, jnp.int32), jnp.asarray(tol, dtype),
                              jnp.asarray(inner, jnp.int32), jnp.asarray(opts.inner_tol, dtype))
@@ -794,6 +800,6 @@ def _refine_sequences(start: LiftResult, X, w, lengths, d, smoothness, fps, budg
     conv = np.full(F, bool(st.converged))
     code = np.full(F, alt.RESULTS.successful if conv[0] else (
         alt.RESULTS.max_steps_reached if finite else alt.RESULTS.nonfinite))
-    cv = (c[:, K:].astype(np.float64) @ U.T) if method == "sdm" else start.coef_dense
+    cv = (c[:, K:].astype(np.float64) / sv @ U.T) if method == "sdm" else start.coef_dense
     return _result(Y, Q, R, c[:, :K], cv, obj,
                    np.full(F, int(st.iterations)), conv, code, scale, centre, dtype)

@@ -15,9 +15,9 @@ problem.
 
 Block-coordinate descent, each block solved on all frames at once (no loop over frames):
 
-* codes: FISTA on all ``(cu_t, cv_t)`` jointly, the temporal term in the smooth part, with one
-  step size per frame (a block-diagonal majoriser of the Hessian, so frames whose projected
-  dictionary is small are not held back by the others);
+* codes: FISTA on all ``(cu_t, cv_t)`` jointly, the temporal term in the smooth part, with a
+  step size per frame and block (a diagonal majoriser of the Hessian, so neither frames whose
+  projected dictionary is small nor the dense block are held back by the others);
 * cameras: the exact rotation step of :mod:`~sdm_jax.solvers.rotation` per frame, on three
   colour classes ``t mod 3`` in turn. The camera term is linear in ``R_t`` (rows orthonormal,
   so ``||R_t||^2 = 2``) and enters the step as a change of the cross moment ``N``; frames of one
@@ -56,8 +56,10 @@ class Problem(NamedTuple):
 
 
 class Weights(NamedTuple):
-    """Penalty weights, all ``()`` and traced: alpha (l1 on cu), beta (ridge on cv), lam (pose
-    second differences), mu (camera second differences)."""
+    """Penalty weights, traced: alpha ``()`` (l1 on cu), beta ``()`` or ``(Kv,)`` (ridge on cv,
+    ``1/2 sum_k beta_k cv_k^2``: a per-coordinate ridge lets a caller solve the dense codes in
+    a rescaled basis), lam ``()`` (pose second differences), mu ``()`` (camera second
+    differences)."""
 
     alpha: jax.Array
     beta: jax.Array
@@ -155,7 +157,7 @@ def frame_objective(problem: Problem, atoms: Atoms, R, c, w: Weights):
     K = atoms.Bu.shape[0]
     E = _centre(problem.X - _rmul(R, _shapes(c, atoms)), problem.w)
     return (0.5 * jnp.sum(problem.w[:, None, :] * E * E, axis=(1, 2)) + w.alpha * jnp.sum(jnp.abs(c[:, :K]), axis=1)
-            + 0.5 * w.beta * jnp.sum(c[:, K:] ** 2, axis=1))
+            + 0.5 * jnp.sum(w.beta * c[:, K:] ** 2, axis=1))
 
 
 def temporal_terms(problem: Problem, atoms: Atoms, R, c):
@@ -174,18 +176,29 @@ def objective(problem: Problem, atoms: Atoms, R, c, w: Weights):
 
 # -- the two blocks ---------------------------------------------------------------------------
 def _step_sizes(problem: Problem, atoms: Atoms, R, w: Weights):
-    """``(F, 1)`` per-frame Lipschitz bounds of the codes' smooth part.
+    """``(F, K + Kv)`` per-frame, per-block Lipschitz bounds of the codes' smooth part.
 
-    A block-diagonal matrix above the Hessian: each frame's projected Gram bound (data), plus
-    ``beta``, plus the temporal part bounded by its absolute row sums (Gershgorin: ``diag(|A|
-    1) - A`` is diagonally dominant, hence PSD) times the dictionary Gram's largest eigenvalue.
+    A diagonal matrix above the Hessian. Per block (``cu``, ``cv``): each frame's projected Gram
+    bound (data), plus the temporal part bounded by its absolute row sums (Gershgorin: ``diag(|A|
+    1) - A`` is diagonally dominant, hence PSD) times the block's Gram's largest eigenvalue, plus
+    the ridge on ``cv``. With both blocks the sum is doubled (``H <= 2 diag(H_uu, H_vv)`` for
+    any PSD ``H``): a little slower for both, but each block gets its own scale, so a
+    well-scaled ``cv`` basis is not held back by the sparse atoms' largest direction.
     """
-    G = atoms.Gu + atoms.Gv
     S = jax.vmap(residual_operator)(problem.w)
-    data = jax.vmap(lambda Rt, St: lambda_max_bound(projected_gram(G, Rt, St)))(R, S)
     r = problem.ratio
-    temporal = w.lam * lambda_max_bound(G) * r * _abs_stencil(r, problem.link)
-    return (data + w.beta + temporal)[:, None]
+    rows = w.lam * r * _abs_stencil(r, problem.link)                    # (F,)
+    K, Kv = atoms.Bu.shape[0], atoms.Bv.shape[0]
+
+    def block(G):
+        data = jax.vmap(lambda Rt, St: lambda_max_bound(projected_gram(G, Rt, St)))(R, S)
+        return data + lambda_max_bound(G) * rows
+
+    if Kv == 0:
+        return jnp.broadcast_to(block(atoms.Gu)[:, None], (R.shape[0], K))
+    Lu = jnp.broadcast_to(block(atoms.Gu)[:, None], (R.shape[0], K))
+    Lv = block(atoms.Gv)[:, None] + jnp.broadcast_to(w.beta, (Kv,))[None, :]
+    return 2.0 * jnp.concatenate([Lu, Lv], axis=1)
 
 
 def codes_step(problem: Problem, atoms: Atoms, R, c0, w: Weights, budget: Budget):
@@ -196,13 +209,13 @@ def codes_step(problem: Problem, atoms: Atoms, R, c0, w: Weights, budget: Budget
     B = _basis(atoms)
     F, P = c0.shape[0], atoms.num_joints
     r = problem.ratio[:, None, None]
-    ridge = jnp.concatenate([jnp.zeros(K, c0.dtype), jnp.ones(Kv, c0.dtype)])
+    ridge = jnp.concatenate([jnp.zeros(K, c0.dtype), jnp.broadcast_to(w.beta, (Kv,))])
 
     def grad(c):
         Y = (c @ B).reshape(F, 3, P)
         g_data = -_rmul(jnp.swapaxes(R, 1, 2), _weighted_residual(problem, R, Y))
         g_time = w.lam * r * second_difference_adjoint(second_difference(r * Y, problem.link))
-        return (g_data + g_time).reshape(F, 3 * P) @ B.T + w.beta * ridge * c
+        return (g_data + g_time).reshape(F, 3 * P) @ B.T + ridge * c
 
     L = jax.lax.stop_gradient(_step_sizes(problem, atoms, R, w))
     alpha = jnp.concatenate([jnp.full(K, 1.0, c0.dtype), jnp.zeros(Kv, c0.dtype)]) * w.alpha
