@@ -103,7 +103,7 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         res = command_times(args.frames, Path(tmp))
     res.update(one_frame_latency(args.repeats))
-    doc = {"command": "python -m benchmarks.cold_start " + " ".join(argv or sys.argv[1:]),
+    doc = {"command": " ".join(["python -m benchmarks.cold_start", *(argv or sys.argv[1:])]),
            "hardware": f"{os.cpu_count()}-core {platform.machine()} CPU",
            "date": datetime.date.today().isoformat(), "results": res}
     args.out.parent.mkdir(parents=True, exist_ok=True)
