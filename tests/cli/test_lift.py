@@ -151,6 +151,9 @@ def run(argv):
 @pytest.mark.parametrize("extra, match", [
     (["--out", "x.txt"], "--out must end in .npz or .json"),
     (["--plot", "x.bmpx"], "--plot must end in one of"),
+    (["--temporal", "-1"], "--temporal must be a number >= 0"),
+    (["--temporal", "--people", "all"], "--people best"),
+    (["--temporal", "--fps", "0"], "--fps must be a positive number"),
 ])
 def test_bad_options_fail_before_lifting(coco_file, extra, match):
     with pytest.raises(ValueError, match=match):

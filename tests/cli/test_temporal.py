@@ -1,15 +1,14 @@
-"""``sdm lift --temporal`` (a video lifted jointly) and ``sdm show`` animating its result."""
+"""``sdm lift --temporal`` (a video lifted jointly) and ``sdm show`` animating its result (the
+option refusals are in test_lift.py)."""
 
 from __future__ import annotations
 
-import argparse
 import json
 
 import numpy as np
 import pytest
 
 from sdm_jax import io
-from sdm_jax.cli import lift as cli_lift
 from sdm_jax.cli import main
 from sdm_jax.lift import DEFAULT_SMOOTHNESS
 from sdm_jax.metrics import pa_mpjpe
@@ -75,20 +74,3 @@ def test_coco_frames_in_image_id_order(tmp_path, example):
     np.testing.assert_array_equal(poses.frame_ids, 10 + np.arange(6))
     j = CMU.index("LWrist")
     np.testing.assert_allclose(poses.x2d_fcp[:, :, j], x2d[:6, :, j], atol=1e-3)
-
-
-def run(argv):
-    parser = argparse.ArgumentParser(prog="sdm")
-    cli_lift.register(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(argv)
-    return args.func(args)
-
-
-@pytest.mark.parametrize("extra, match", [
-    (["--temporal", "-1"], "--temporal must be a number >= 0"),
-    (["--temporal", "--people", "all"], "--people best"),
-    (["--temporal", "--fps", "0"], "--fps must be a positive number"),
-])
-def test_bad_temporal_options(video, extra, match):
-    with pytest.raises(ValueError, match=match):
-        run(["lift", str(video / "x.npz"), *extra])
