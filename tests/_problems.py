@@ -26,6 +26,23 @@ def planted(rng, K=24, Kv=12, P=12, n_active=3, noise=0.0):
     return {"X": X, "Bu": Bu, "Bv": Bv, "cu": cu, "cv": cv, "R": Q[:2], "Y": Y}
 
 
+def planted_frames(rng, Bu, Bv, F, n_active=3):
+    """``F`` planted frames of one dictionary, each drawn like :func:`planted`: ``X (F, 2, P)``,
+    ``cu (F, K)``, ``cv (F, Kv)``, ``R (F, 2, 3)``."""
+    frames = []
+    for _ in range(F):
+        K = Bu.shape[0]
+        cu = np.zeros(K)
+        cu[rng.choice(K, n_active, replace=False)] = rng.uniform(1.0, 3.0, n_active) * rng.choice(
+            [-1, 1], n_active)
+        cv = 0.3 * rng.normal(size=Bv.shape[0])
+        Q = Rotation.random(random_state=rng).as_matrix()
+        Y = np.tensordot(cu, Bu, 1) + np.tensordot(cv, Bv, 1)
+        frames.append((Q[:2] @ Y, cu, cv, Q[:2]))
+    X, cu, cv, R = (np.stack(a) for a in zip(*frames, strict=True))
+    return {"X": X, "cu": cu, "cv": cv, "R": R}
+
+
 def synthetic_frames(seed=0, K=8, Kv=3, P=9, F=8, noise=0.02):
     """Frames from a known dictionary: ``(x2d (F,2,P), gt3d (F,3,P), Bu, Bv)``; 2 active atoms,
     small dense part, a random rotation per frame."""

@@ -65,20 +65,19 @@ def _engine_problem(weights):
     return X, w, atoms, alt.Config(max_iter=200, tol=1e-6), jnp.float64(0.05), jnp.float64(1.0)
 
 
-@pytest.mark.parametrize("weights", ["unit", "random"])
-def test_engine_matches_per_frame_solve(weights):
-    """Slot refilling and blocks change nothing per frame (float64; in float32 a stop at tol
-    1e-6 is within a few ulps, so batch shape can move a stop by an iteration or two)."""
+def test_engine_matches_per_frame_solve():
+    """Slot refilling and blocks change nothing per frame, against per-frame solves
+    (``alt.solve``'s while loop; random weights, float64; in float32 a stop at tol 1e-6 is
+    within a few ulps, so batch shape can move a stop by an iteration or two)."""
     with jax.enable_x64(True):
-        X, w, atoms, cfg, a, b = _engine_problem(weights)
+        X, w, atoms, cfg, a, b = _engine_problem("random")
         stats = {}
         out = solve_frames(X, w, atoms, a, b, cfg, dtype=np.float64, batch_size=BATCH,
                            block=BLOCK, stats=stats)
-        S_of = (lambda w: None) if weights == "unit" else residual_operator
-        ref = jax.vmap(lambda x, w: alt.solve(x, S_of(w), atoms, a, b, cfg))(
+        ref = jax.vmap(lambda x, w: alt.solve(x, residual_operator(w), atoms, a, b, cfg))(
             jnp.asarray(X), jnp.asarray(w))
     # batched and per-frame products round differently; a frame whose relative objective change
-    # lands next to tol can stop one iteration apart (seen: 1 of 40 frames with random weights)
+    # lands next to tol can stop one iteration apart (seen: 1 of 40 frames)
     its = np.abs(out.iterations - np.asarray(ref.iterations))
     assert its.max() <= 1 and (its > 0).sum() <= 1, its
     # Anderson's accept/reject decisions and its least-squares fit amplify the rounding
@@ -90,6 +89,32 @@ def test_engine_matches_per_frame_solve(weights):
     np.testing.assert_allclose(out.cu[same], np.asarray(ref.cu)[same], atol=1e-5)
     assert stats["frame_iterations"] == int(out.iterations.sum())
     assert stats["slot_iterations"] >= stats["frame_iterations"]
+
+
+def test_refilling_equals_batches_run_to_the_end():
+    """The engine (40 frames through 16 slots, finished frames swapped out between blocks) gives
+    every frame exactly what the same block program gives when each batch of 16 runs until all
+    its frames stop (unit weights): a slot's arithmetic depends neither on its neighbours nor on
+    when the frame entered. (The unit-weight kernel is the explicit-``S`` kernel's, see
+    test_unit_weight_path_equals_explicit_S; per-frame solves are the test above.)"""
+    with jax.enable_x64(True):
+        X, w, atoms, cfg, a, b = _engine_problem("unit")
+        stats = {}
+        out = solve_frames(X, w, atoms, a, b, cfg, dtype=np.float64, batch_size=BATCH,
+                           block=BLOCK, stats=stats)
+        chunks = []
+        for i in range(0, X.shape[0], BATCH):
+            idx = np.arange(i, i + BATCH) % X.shape[0]          # the last batch wraps around
+            chunks.append(_blocks_to_the_end(X[idx], w[idx], atoms, a, b, cfg, unit=True))
+        ref = jax.tree.map(lambda *c: np.concatenate(c)[:X.shape[0]], *chunks)
+    # and refilling saves work: a batch run to the end spends its slowest frame's blocks in
+    # every slot
+    to_the_end = sum(-(-int(np.max(c.iterations)) // BLOCK) * BLOCK * BATCH for c in chunks)
+    assert stats["slot_iterations"] < to_the_end, (stats, to_the_end)
+    np.testing.assert_array_equal(out.iterations, ref.iterations)
+    np.testing.assert_array_equal(out.objective, ref.objective)
+    np.testing.assert_array_equal(out.cu, ref.cu)
+    np.testing.assert_array_equal(out.R, ref.R)
 
 
 def _blocks_to_the_end(X, w, atoms, a, b, cfg, unit):

@@ -255,14 +255,6 @@ def test_unrolled_converges_to_implicit():
         np.testing.assert_allclose(float(v_unr), float(v_imp), rtol=1e-6)
 
 
-def test_float32_gradients_are_finite():
-    x2d, Bu, Bv = _problem(5)
-    g = jax.jit(jax.grad(lambda a, b: jnp.sum(solve_differentiable(
-        jnp.asarray(x2d, jnp.float32), jnp.asarray(Bu, jnp.float32), jnp.asarray(Bv, jnp.float32),
-        a, b).pose3d ** 2), argnums=(0, 1)))(0.3, 0.5)
-    assert all(np.isfinite(float(x)) for x in g) and g[0].dtype == jnp.float32
-
-
 @pytest.mark.parametrize("bad, match", [
     ({"x2d": np.zeros((3, 10))}, "x2d must have shape"),
     ({"x2d": np.zeros((5, 2, 10))}, "x2d must have shape"),
@@ -287,15 +279,20 @@ def test_bad_input_raises(bad, match):
         solve_differentiable(kw.pop("x2d"), kw.pop("Bu"), kw.pop("Bv"), 0.3, 0.5, **kw)
 
 
+# The primal without polish (plain alternation, the problem size of _problem): one program for
+# the two tests below (tolerances and iteration caps are traced, the start camera an argument)
+PLAIN = alt.Config(max_iter=5000, tol=1e-15, inner_max_iter=500, inner_tol=1e-15, anderson=0)
+_primal = jax.jit(lambda x, Bu, Bv, r, cfg: solve_differentiable(
+    x, Bu, Bv, 0.3, 0.5, config=cfg, R0=r, normalize=False, adjoint=Implicit(polish=0)))
+
+
 def test_start_camera_reaches_the_primal():
     """``R0`` is the primal's start: the converged camera as start returns the same solution
     after a few iterations instead of many."""
     with jax.enable_x64(True):
-        x2d, Bu, Bv = _problem(3)
-        solve = jax.jit(lambda x, r: solve_differentiable(x, Bu, Bv, 0.3, 0.5, config=TIGHT,
-                                                          R0=r))
-        ident = solve(jnp.asarray(x2d), jnp.eye(2, 3))
-        warm = solve(jnp.asarray(x2d), ident.R)
+        x2d, Bu, Bv = (jnp.asarray(a) for a in _problem(3))
+        ident = _primal(x2d, Bu, Bv, jnp.eye(2, 3), PLAIN)
+        warm = _primal(x2d, Bu, Bv, ident.R, PLAIN)
         np.testing.assert_allclose(warm.pose3d_camera, ident.pose3d_camera, atol=1e-8)
         assert int(ident.iterations) > 5
         assert int(warm.iterations) < int(ident.iterations) / 2, (warm.iterations,
@@ -352,16 +349,14 @@ def test_a_singular_system_gives_nan_not_an_error():
 
 def test_unrolled_forward_is_the_production_solver():
     """``Unrolled(n)`` differentiates the production iterations: its value equals ``n`` steps
-    of :func:`alternating.solve` (plain alternation) to rounding."""
+    of :func:`alternating.solve` (plain alternation, the implicit adjoint's primal) to
+    rounding."""
     with jax.enable_x64(True):
-        x2d, Bu, Bv = _problem(1)
-        cfg = alt.Config(max_iter=7, tol=0.0, inner_max_iter=30, inner_tol=1e-12, anderson=0)
+        x2d, Bu, Bv = (jnp.asarray(a) for a in _problem(1))
+        cfg = PLAIN.replace(max_iter=7, tol=0.0, inner_max_iter=30, inner_tol=1e-12)
         s = solve_differentiable(x2d, Bu, Bv, 0.3, 0.5, config=cfg, normalize=False,
                                  adjoint=Unrolled(n_steps=7, n_inner=30))
-        atoms = alt.Atoms.build(jnp.asarray(Bu), jnp.asarray(Bv))
-        from sdm_jax.camera import residual_operator
-        ref = alt.solve(jnp.asarray(x2d), residual_operator(jnp.ones(x2d.shape[1])), atoms, 0.3,
-                        0.5, cfg)
+        ref = _primal(x2d, Bu, Bv, jnp.eye(2, 3), cfg)
         assert int(ref.iterations) == 7
         np.testing.assert_allclose(s.cu, ref.cu, atol=1e-10)
         # two different compiled programs round differently: 1.7e-9 in R after the 7 steps

@@ -106,6 +106,8 @@ def test_camera_output_is_the_rotated_canonical_pose(problem):
 
 
 def test_one_step_reaches_every_parameter(problem, one_step):
+    """Float32 implicit gradients (the layer's solve) are finite and nonzero for every
+    parameter: the default suite's float32 gradient check."""
     _, _, _, _, start = problem
     free, frozen, frozen_eye = one_step
     # Adam's first step moves a parameter by exactly lr * |g| / (|g| + 1e-8): lr for every

@@ -46,23 +46,31 @@ def test_metric_and_beta_zero_limit():
                 np.testing.assert_allclose(M, P_null, atol=1e-8)
 
 
+# (m, block): one block, blocks that divide m, and sizes that are not multiples of the pivot
+# block (a short last sweep); each pair is one compiled program (eager, every size of every
+# operation compiled anew, 20 drawn sizes took 24 s)
+_SPD_SIZES = [(1, 1), (2, 4), (6, 3), (7, 3), (13, 4), (14, 6)]
+_spd_inverse = jax.jit(dense.spd_inverse, static_argnames="block")
+_lambda_max_bound = jax.jit(dense.lambda_max_bound)
+
+
 @settings(max_examples=20, deadline=None)
-@given(st.integers(0, 10_000), st.floats(1e-2, 1e2), st.integers(1, 14), st.integers(1, 6),
+@given(st.integers(0, 10_000), st.floats(1e-2, 1e2), st.sampled_from(_SPD_SIZES),
        st.sampled_from([1e-3, 1.0, 1e3]))
-def test_spd_inverse_and_lambda_bound(seed, beta, m, block, scale):
-    # sizes that are not multiples of the pivot block exercise the short last sweep; the scale
-    # catches a sweep that is not scale invariant (without its unit-diagonal scaling the block
-    # update lost 4 digits at A = 64 I)
+def test_spd_inverse_and_lambda_bound(seed, beta, size, scale):
+    # the scale catches a sweep that is not scale invariant (without its unit-diagonal scaling
+    # the block update lost 4 digits at A = 64 I)
+    m, block = size
     rng = np.random.default_rng(seed)
     A0 = rng.standard_normal((m, m + 8))
     G = A0 @ A0.T
     G, beta = scale * G, scale * beta
     with jax.enable_x64(True):
-        inv = np.asarray(dense.spd_inverse(jnp.asarray(G + beta * np.eye(m)), block=block))
+        inv = np.asarray(_spd_inverse(jnp.asarray(G + beta * np.eye(m)), block=block))
         M = beta * inv
         Gu = rng.standard_normal((m, 30))
         Gu = Gu @ Gu.T
-        L = float(dense.lambda_max_bound(jnp.asarray(M @ Gu)))
+        L = float(_lambda_max_bound(jnp.asarray(M @ Gu)))
     ref = np.linalg.inv(G + beta * np.eye(m))
     # relative to the matrix (backward-stable, not entrywise: small off-diagonals lose digits)
     np.testing.assert_allclose(inv, ref, rtol=1e-8, atol=1e-10 * np.abs(ref).max())
