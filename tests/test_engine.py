@@ -1,5 +1,5 @@
 """The batch engine (through ``lift.solve_frames``): slot refilling, blocks, threads and
-streaming change nothing per frame, against plain per-frame solves; the unit-weight and
+streaming change nothing per frame; the unit-weight and
 ``beta = 0`` kernels it selects. (The closed-form kernels inside the solver are checked in
 test_solvers_rotation, test_solvers_dense and test_solvers_alternating.)
 """
@@ -15,7 +15,6 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from sdm_jax import Dictionary, engine, lift
-from sdm_jax.camera import residual_operator
 from sdm_jax.lift import LiftOptions, concat_results, lift_stream, solve_frames
 from sdm_jax.solvers import alternating as alt
 from tests._problems import unit_atoms
@@ -65,38 +64,15 @@ def _engine_problem(weights):
     return X, w, atoms, alt.Config(max_iter=200, tol=1e-6), jnp.float64(0.05), jnp.float64(1.0)
 
 
-def test_engine_matches_per_frame_solve():
-    """Slot refilling and blocks change nothing per frame, against per-frame solves
-    (``alt.solve``'s while loop; random weights, float64; in float32 a stop at tol 1e-6 is
-    within a few ulps, so batch shape can move a stop by an iteration or two)."""
-    with jax.enable_x64(True):
-        X, w, atoms, cfg, a, b = _engine_problem("random")
-        stats = {}
-        out = solve_frames(X, w, atoms, a, b, cfg, dtype=np.float64, batch_size=BATCH,
-                           block=BLOCK, stats=stats)
-        ref = jax.vmap(lambda x, w: alt.solve(x, residual_operator(w), atoms, a, b, cfg))(
-            jnp.asarray(X), jnp.asarray(w))
-    # batched and per-frame products round differently; a frame whose relative objective change
-    # lands next to tol can stop one iteration apart (seen: 1 of 40 frames)
-    its = np.abs(out.iterations - np.asarray(ref.iterations))
-    assert its.max() <= 1 and (its > 0).sum() <= 1, its
-    # Anderson's accept/reject decisions and its least-squares fit amplify the rounding
-    # difference between batched and per-frame products, and a frame stopping one iteration
-    # apart differs by up to the stopping tolerance (seen: objective 1.6e-7)
-    np.testing.assert_allclose(out.objective, np.asarray(ref.objective), rtol=cfg.tol)
-    # where the stops agree, so do the codes (a flat frame one iteration apart moved by 1e-3)
-    same = its == 0
-    np.testing.assert_allclose(out.cu[same], np.asarray(ref.cu)[same], atol=1e-5)
-    assert stats["frame_iterations"] == int(out.iterations.sum())
-    assert stats["slot_iterations"] >= stats["frame_iterations"]
-
-
 def test_refilling_equals_batches_run_to_the_end():
     """The engine (40 frames through 16 slots, finished frames swapped out between blocks) gives
     every frame exactly what the same block program gives when each batch of 16 runs until all
     its frames stop (unit weights): a slot's arithmetic depends neither on its neighbours nor on
-    when the frame entered. (The unit-weight kernel is the explicit-``S`` kernel's, see
-    test_unit_weight_path_equals_explicit_S; per-frame solves are the test above.)"""
+    when the frame entered, so every frame gets its per-frame solve. (The unit-weight kernel
+    follows the explicit-``S`` kernel, see test_unit_weight_path_equals_explicit_S; one frame
+    at a time through ``lift`` is tests/test_lift.py::test_batch_equals_frame_by_frame; the
+    block loop is the while loop's iterations, tests/test_implicit.py::
+    test_unrolled_forward_is_the_production_solver.)"""
     with jax.enable_x64(True):
         X, w, atoms, cfg, a, b = _engine_problem("unit")
         stats = {}
