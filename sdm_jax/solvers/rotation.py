@@ -99,21 +99,8 @@ def _mm(a, b):
     loop; the unrolled sums are elementwise work that fuses across the batch.
     """
     m, k, n = a.shape[0], a.shape[1], b.shape[1]
-    a, b = _entries(a), _entries(b)
-    return jnp.stack([jnp.stack([sum(a[i][l] * b[l][j] for l in range(k)) for j in range(n)])
+    return jnp.stack([jnp.stack([sum(a[i, l] * b[l, j] for l in range(k)) for j in range(n)])
                       for i in range(m)])
-
-
-def _entries(A):
-    """The entries of ``A`` ``(m, k, *b)`` as nested lists of ``(*b)`` arrays, split out once.
-
-    Indexing an entry where it is used costs two traced operations per use (slice, squeeze);
-    XLA merges the repeats, but tracing and lowering pay for each (a 3x3 product uses every
-    entry three times)."""
-    m, k = A.shape[0], A.shape[1]
-    rest = A.shape[2:]
-    parts = jax.lax.split(A.reshape((m * k,) + rest), [1] * (m * k))
-    return [[parts[i * k + j].reshape(rest) for j in range(k)] for i in range(m)]
 
 
 def _sum2(A):
