@@ -66,7 +66,10 @@ def pytest_runtest_logstart(nodeid, location):
 
 
 def pytest_runtest_logreport(report):
-    if _state["out"] is not None and report.when == "call":
+    # under pytest-xdist the controller receives every worker's reports again (with the worker
+    # as report.node): only the process that ran the test records it
+    if (_state["out"] is not None and report.when == "call"
+            and getattr(report, "node", None) is None):
         _write(event="test", seconds=report.duration)
 
 
