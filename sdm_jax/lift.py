@@ -639,11 +639,14 @@ CAMERA_WEIGHT = 1.0
 SEQUENCE_SWEEPS = 20
 SEQUENCE_INNER = 20
 SEQUENCE_TOL = 1e-5
+#: Sweeps of Anderson history in the joint solve (0: plain sweeps; docs/temporal.md).
+SEQUENCE_ANDERSON = 5
 
 
-@partial(jax.jit, static_argnames=("n_newton",))
-def _temporal_solve(problem, atoms, R0, c0, weights, budget, n_newton=4):
-    st = temporal.solve(problem, atoms, R0, c0, weights, budget, n_newton)
+@partial(jax.jit, static_argnames=("n_newton", "memory"))
+def _temporal_solve(problem, atoms, R0, c0, weights, budget, n_newton=4,
+                    memory=SEQUENCE_ANDERSON):
+    st = temporal.solve(problem, atoms, R0, c0, weights, budget, n_newton, memory)
     return st, temporal.frame_objective(problem, atoms, st.R, st.c, weights)
 
 

@@ -8,6 +8,8 @@ settings traced, so the file compiles a handful of small programs once.
 
 from __future__ import annotations
 
+from functools import partial
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -172,3 +174,37 @@ def test_solve_lowers_the_joint_objective():
         reference_objective(Bu, Bv, X, w, ratio, np.asarray(st.R, np.float64),
                             np.asarray(st.c, np.float64), 0.1, 1.0, 3.0, 10.0), rel=1e-4)
     assert 1 <= int(st.iterations) <= 5
+
+
+def test_nearest_cameras_is_the_polar_factor():
+    """Against the SVD polar factor ``U V^T`` in float64 NumPy."""
+    rng = np.random.default_rng(5)
+    A = rng.standard_normal((F, 2, 3))
+    U, _, Vt = np.linalg.svd(A, full_matrices=False)
+    got = np.asarray(jax.jit(T._nearest_cameras)(jnp.asarray(A, jnp.float32)))
+    np.testing.assert_allclose(got, U @ Vt, atol=1e-5)
+
+
+@partial(jax.jit, static_argnames="memory")
+def _step_objectives(problem, atoms, R0, c0, w, budget, memory):
+    """The joint objective after each of ``budget.max_iter`` sweeps (no stopping), ``(n,)``."""
+    def body(s, _):
+        s = T.step(s, problem, atoms, w, budget)
+        return s, s.objective
+    state = T.init(problem, atoms, R0, c0, w, memory)
+    return jax.lax.scan(body, state, None, length=40)[1]
+
+
+def test_anderson_sweeps_never_increase_the_objective_and_beat_plain_sweeps():
+    """Safeguarded mixing: the objective is non-increasing sweep by sweep, and after 40 sweeps it
+    is clearly below plain sweeps' (on this problem 11.3 against 13.4)."""
+    Bu, Bv, X, w, ratio, R, c = random_problem(6)
+    atoms, problem = as_jax(Bu, Bv, X, w, ratio)
+    wts = weights(0.05, 1.0, 3.0, 10.0)
+    R0, c0 = jnp.asarray(R, jnp.float32), jnp.asarray(0.1 * c, jnp.float32)
+    budget = T.Budget(jnp.int32(40), jnp.float32(0.0), jnp.int32(5), jnp.float32(0.0))
+    plain = np.asarray(_step_objectives(problem, atoms, R0, c0, wts, budget, 0))
+    mixed = np.asarray(_step_objectives(problem, atoms, R0, c0, wts, budget, 5))
+    for f in (plain, mixed):
+        assert np.all(np.diff(f) <= 1e-6 * np.abs(f[1:]))
+    assert mixed[-1] < 0.95 * plain[-1]

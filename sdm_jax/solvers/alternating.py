@@ -26,6 +26,7 @@ import jax.numpy as jnp
 
 from sdm_jax.camera import complete_rotation
 from sdm_jax.objective import penalised
+from sdm_jax.solvers import anderson
 from sdm_jax.solvers.dense import RidgeFactor, lambda_max_bound, spd_inverse
 from sdm_jax.solvers.rotation import _mm, expm_so3, moments, rotation_step
 from sdm_jax.solvers.sparse import fista
@@ -363,20 +364,13 @@ def _log_so3(Q):
     return k * jnp.stack([Q[2, 1] - Q[1, 2], Q[0, 2] - Q[2, 0], Q[1, 0] - Q[0, 1]])
 
 
-# Ridge on the Anderson fit, relative to its trace: the differences become nearly collinear
-# near convergence (the ridge's effect on iteration counts: docs/performance.md).
-_ANDERSON_RIDGE = 1e-6
-
-
 def _anderson_candidate(state: State):
     """Type-II Anderson proposal ``(3, 3)`` for the camera map ``Q -> rotation_step(codes(Q))``.
 
     Works in rotation-vector coordinates at the newest history camera ``Q_k``: with ``x_j``,
-    ``g_j`` the coordinates of the history cameras and of their rotation steps and
-    ``f_j = g_j - x_j``, it returns ``exp(g_k - dG gamma) Q_k`` with ``gamma`` the (slightly
-    regularised) least-squares fit of ``f_k`` by the differences ``dF``. With fewer than two
-    history entries it returns the plain step ``g_k`` (the current ``R``). A non-finite result
-    also falls back to the plain step.
+    ``g_j`` the coordinates of the history cameras and of their rotation steps, it returns
+    ``exp(x) Q_k`` for ``x`` the :func:`~sdm_jax.solvers.anderson.mix` of them. With fewer than
+    two history entries, or a non-finite proposal, it returns the plain step (the current ``R``).
     """
     m1 = state.hist_q.shape[-1]
     G = complete_rotation(state.R)
@@ -385,16 +379,7 @@ def _anderson_candidate(state: State):
     Qk = state.hist_q[..., -1]
     xs = _log_so3(_mm(state.hist_q, Qk.T[..., None]))     # (3, m+1)
     gs = _log_so3(_mm(state.hist_g, Qk.T[..., None]))
-    fs = gs - xs
-    valid = jnp.arange(m1 - 1) >= (m1 - state.n_hist)      # both ends of the difference valid
-    dF = jnp.where(valid, fs[:, 1:] - fs[:, :-1], 0.0)      # (3, m)
-    dG = jnp.where(valid, gs[:, 1:] - gs[:, :-1], 0.0)
-    A = dF.T @ dF
-    A = A + jnp.diag(jnp.where(valid, _ANDERSON_RIDGE * jnp.trace(A) + jnp.finfo(A.dtype).tiny,
-                               1.0))
-    gamma = spd_inverse(A) @ (dF.T @ fs[:, -1])
-    x = gs[:, -1] - dG @ gamma
-    use = (state.n_hist >= 2) & jnp.all(jnp.isfinite(x))
+    x, use = anderson.mix(xs, gs, state.n_hist)
     Qc = _mm(expm_so3(jnp.where(use, x, 0.0)), Qk)
     return jnp.where(use, Qc, G), use
 

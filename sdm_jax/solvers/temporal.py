@@ -23,6 +23,13 @@ Block-coordinate descent, each block solved on all frames at once (no loop over 
   so ``||R_t||^2 = 2``) and enters the step as a change of the cross moment ``N``; frames of one
   colour do not share a second difference, so each class is an exact block update.
 
+The sweeps converge linearly (like the per-frame alternation), so they are accelerated with
+safeguarded Anderson mixing (:mod:`~sdm_jax.solvers.anderson`) on the map ``(R, c) -> sweep(R,
+c)`` of all frames at once: a sweep is taken from the mixed point (its cameras projected back to
+orthonormal rows) and kept only if it lowers the joint objective by more than ``tol``; otherwise
+the state is left as it was and the next sweep is a plain one. So the objective never increases
+and only plain sweeps can stop the loop, as in :func:`~sdm_jax.solvers.alternating.step`.
+
 Pure functions of arrays; shapes are given per argument (F frames, P joints, K + Kv atoms).
 """
 
@@ -34,6 +41,7 @@ import jax
 import jax.numpy as jnp
 
 from sdm_jax.camera import residual_operator
+from sdm_jax.solvers import anderson
 from sdm_jax.solvers.alternating import Atoms, projected_gram
 from sdm_jax.solvers.dense import lambda_max_bound
 from sdm_jax.solvers.rotation import rotation_step
@@ -79,8 +87,11 @@ class Budget(NamedTuple):
 
 class State(NamedTuple):
     """Joint solver state: R ``(F, 2, 3)``; c ``(F, K + Kv)`` codes ``[cu | cv]``; objective,
-    prev ``()`` total objective now and one sweep before; iterations ``()`` int32 sweeps;
-    converged ``()`` bool; fista ``()`` int32 FISTA iterations so far."""
+    prev ``()`` total objective now and one accepted sweep before; iterations ``()`` int32 sweeps
+    (rejected Anderson proposals included); converged ``()`` bool; fista ``()`` int32 FISTA
+    iterations so far; hist_x, hist_g ``(F (6 + K + Kv), m + 1)`` the Anderson history, the
+    flattened ``[R | c]`` each sweep started from and the one it reached (oldest first; ``(0,
+    1)`` without mixing); n_hist ``()`` int32 valid history columns."""
 
     R: jax.Array
     c: jax.Array
@@ -89,6 +100,9 @@ class State(NamedTuple):
     iterations: jax.Array
     converged: jax.Array
     fista: jax.Array
+    hist_x: jax.Array
+    hist_g: jax.Array
+    n_hist: jax.Array
 
 
 # -- the difference operators along time ------------------------------------------------------
@@ -255,33 +269,85 @@ def camera_step(problem: Problem, atoms: Atoms, R, c, w: Weights, n_newton: int 
 
 
 # -- the loop ---------------------------------------------------------------------------------
-def init(problem: Problem, atoms: Atoms, R0, c0, w: Weights) -> State:
+def init(problem: Problem, atoms: Atoms, R0, c0, w: Weights, memory: int = 0) -> State:
     """Start state at cameras ``R0`` ``(F, 2, 3)`` and codes ``c0`` ``(F, K + Kv)`` (typically
-    ``lift``'s per-frame solution)."""
+    ``lift``'s per-frame solution), with an Anderson history of ``memory`` (static) sweeps
+    (0: plain block-coordinate sweeps)."""
     f = objective(problem, atoms, R0, c0, w)
     zero = jnp.zeros((), jnp.int32)
-    return State(R0, c0, f, jnp.asarray(jnp.inf, f.dtype), zero, jnp.zeros((), bool), zero)
+    n = R0.shape[0] * (6 + c0.shape[1]) if memory > 0 else 0
+    hist = jnp.zeros((n, memory + 1), f.dtype)
+    return State(R0, c0, f, jnp.asarray(jnp.inf, f.dtype), zero, jnp.zeros((), bool), zero,
+                 hist, hist, zero)
+
+
+def _flatten(R, c):
+    """``(F (6 + K + Kv),)``: every frame's camera and codes in one vector."""
+    return jnp.concatenate([R.reshape(R.shape[0], 6), c], axis=1).reshape(-1)
+
+
+def _nearest_cameras(A):
+    """The nearest ``(F, 2, 3)`` cameras (orthonormal rows) to ``A`` ``(F, 2, 3)``: the polar
+    factor ``(A A^T)^(-1/2) A``, with the ``2 x 2`` square root in closed form (``sqrt(M) = (M +
+    sqrt(det M) I) / sqrt(tr M + 2 sqrt(det M))``), so no per-frame LAPACK call. Rank-deficient
+    rows give non-finite cameras, which the caller treats as no proposal."""
+    M = jnp.einsum("fij,fkj->fik", A, A)
+    s = jnp.sqrt(jnp.maximum(M[:, 0, 0] * M[:, 1, 1] - M[:, 0, 1] * M[:, 1, 0], 0.0))
+    t = jnp.sqrt(M[:, 0, 0] + M[:, 1, 1] + 2.0 * s)
+    a, b, d = (M[:, 0, 0] + s) / t, M[:, 0, 1] / t, (M[:, 1, 1] + s) / t   # sqrt(M), symmetric
+    det = a * d - b * b
+    inv = jnp.stack([jnp.stack([d, -b], -1), jnp.stack([-b, a], -1)], -2) / det[:, None, None]
+    return jnp.einsum("fij,fjk->fik", inv, A)
+
+
+def _proposal(state: State):
+    """``(R, c, proposed)``: the Anderson point of the history, or the current state when there
+    is none (too short a history, or a non-finite proposal)."""
+    if state.hist_x.shape[-1] < 2:
+        return state.R, state.c, jnp.zeros((), bool)
+    x, ok = anderson.mix(state.hist_x, state.hist_g, state.n_hist)
+    F = state.R.shape[0]
+    x = x.reshape(F, -1)
+    R = _nearest_cameras(x[:, :6].reshape(F, 2, 3))
+    ok = ok & jnp.all(jnp.isfinite(R))
+    return (jnp.where(ok, R, state.R), jnp.where(ok, x[:, 6:], state.c), ok)
 
 
 def step(state: State, problem: Problem, atoms: Atoms, w: Weights, budget: Budget,
          n_newton: int = 4) -> State:
-    """One block sweep (codes, then cameras) and the stopping test (relative change of the
-    joint objective below ``tol``)."""
-    c, its = codes_step(problem, atoms, state.R, state.c, w, budget)
-    R = camera_step(problem, atoms, state.R, c, w, n_newton)
+    """One block sweep (codes, then cameras), from the Anderson proposal when the state has a
+    history (see the module docstring), and the stopping test (relative change of the joint
+    objective below ``tol``, plain sweeps only)."""
+    R0, c0, proposed = _proposal(state)
+    c, its = codes_step(problem, atoms, R0, c0, w, budget)
+    R = camera_step(problem, atoms, R0, c, w, n_newton)
     f = objective(problem, atoms, R, c, w)
     tiny = jnp.finfo(f.dtype).tiny
-    conv = jnp.abs(state.objective - f) <= budget.tol * jnp.maximum(jnp.abs(f), tiny)
-    return State(R, c, f, state.objective, state.iterations + 1, conv, state.fista + its)
+    small = jnp.abs(state.objective - f) <= budget.tol * jnp.maximum(jnp.abs(f), tiny)
+    # a proposal must gain more than the tolerance: a tie would stop the loop without saying
+    # whether plain sweeps still make progress
+    accept = ~proposed | ((f <= state.objective) & ~small)
+    new = State(R, c, f, state.objective, state.iterations + 1, accept & small,
+                state.fista + its, state.hist_x, state.hist_g, state.n_hist)
+    if state.hist_x.shape[-1] < 2:
+        return new
+    push = lambda h, v: jnp.concatenate([h[:, 1:], v[:, None]], axis=1)
+    new = new._replace(hist_x=push(state.hist_x, _flatten(R0, c0)),
+                       hist_g=push(state.hist_g, _flatten(R, c)),
+                       n_hist=jnp.minimum(state.n_hist + 1, state.hist_x.shape[-1]))
+    rejected = state._replace(iterations=state.iterations + 1, fista=state.fista + its,
+                              n_hist=jnp.minimum(state.n_hist, 1))
+    return jax.tree.map(lambda a, b: jnp.where(accept, a, b), new, rejected)
 
 
 def solve(problem: Problem, atoms: Atoms, R0, c0, w: Weights, budget: Budget,
-          n_newton: int = 4) -> State:
+          n_newton: int = 4, memory: int = 0) -> State:
     """Block sweeps from ``(R0, c0)`` until the objective's relative change is below ``tol``,
-    ``max_iter`` sweeps, or a non-finite objective. Returns the final :class:`State`."""
+    ``max_iter`` sweeps, or a non-finite objective; Anderson mixing over ``memory`` (static)
+    sweeps when ``memory > 0``. Returns the final :class:`State`."""
 
     def cond(s):
         return (s.iterations < budget.max_iter) & ~s.converged & jnp.isfinite(s.objective)
 
     return jax.lax.while_loop(cond, lambda s: step(s, problem, atoms, w, budget, n_newton),
-                              init(problem, atoms, R0, c0, w))
+                              init(problem, atoms, R0, c0, w, memory))
