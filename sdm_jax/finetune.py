@@ -31,7 +31,7 @@ import numpy as np
 
 from sdm_jax._checks import positive_int
 from sdm_jax.dictionary import Dictionary, resolve_hyperparameters
-from sdm_jax.protocols import PROTOCOLS, ProtocolSet, build_protocol
+from sdm_jax.protocols import PROTOCOLS, ProtocolSet, build_protocol, build_virtual
 from sdm_jax.recipes import FINETUNE_RECIPES
 from sdm_jax.skeletons import convert
 
@@ -41,9 +41,15 @@ TEST_SUBJECTS = {"h36m": ("S9", "S11"),
                  "humaneva": ("Validate/S1", "Validate/S2", "Validate/S3"),
                  "cmu": ("test",)}
 SCHEDULES = ("constant", "cosine")
+#: Where training 2D comes from: random virtual cameras (3D mocap alone, the paper's setting) or
+#: the dataset's own cameras (Human3.6M's calibration: paired 2D-3D supervision).
+CAMERA_MODES = ("virtual", "dataset")
+#: build_virtual options ``build_options`` may hold in virtual mode.
+_VIRTUAL_OPTIONS = ("actions", "stride", "allow_pickle", "views_per_pose", "elevation_deg",
+                    "roll_deg", "noise_std")
 STARTS = ("true", "identity")
 RECIPE_KEYS = ("train_subjects", "train_frames", "steps", "batch_size", "learning_rate",
-               "schedule", "seed")
+               "schedule", "seed", "cameras")
 _NAMES = {"h36m": "Human3.6M", "humaneva": "HumanEva-I", "cmu": "CMU"}
 
 
@@ -101,9 +107,22 @@ def evenly(ps: ProtocolSet, n: int | None) -> ProtocolSet:
     return ps.take(np.unique(np.linspace(0, ps.num_frames - 1, int(n)).round().astype(int)))
 
 
+def camera_mode(protocol: str, cameras) -> tuple[str, object]:
+    """``(mode, cameras.h5 or None)`` of a ``cameras`` argument: ``"virtual"``, ``"dataset"``,
+    ``None`` (dataset) or a Human3.6M ``cameras.h5`` path (dataset, that file)."""
+    if cameras is None or (isinstance(cameras, str) and cameras == "dataset"):
+        return "dataset", None
+    if isinstance(cameras, str) and cameras == "virtual":
+        return "virtual", None
+    if protocol != "h36m":
+        raise ValueError(f"cameras must be one of {CAMERA_MODES} for {protocol} (a cameras.h5 "
+                         f"file applies to h36m only), got {cameras!r}")
+    return "dataset", cameras
+
+
 def training_frames(protocol: str, data, subjects, *, cameras=None, max_frames: int | None = None,
-                    build_options: dict | None = None,
-                    allow_test_subjects: bool = False) -> ProtocolSet:
+                    build_options: dict | None = None, allow_test_subjects: bool = False,
+                    seed: int = 0) -> ProtocolSet:
     """2D/3D frames of some subjects of a protocol (every camera), refusing its test subjects.
 
     Args:
@@ -111,10 +130,17 @@ def training_frames(protocol: str, data, subjects, *, cameras=None, max_frames: 
       data: the protocol's 3D file (``positions_3d_10hz.npz``, ``data_3d_humaneva15.npz``, CMU
         ``positions_3d.npz``), or a :class:`~sdm_jax.protocols.ProtocolSet` to select from.
       subjects: H3.6M / HumanEva subjects (``"S8"``, ``"Train/S1"``), CMU splits (``"train"``).
-      cameras: Human3.6M ``cameras.h5`` (default: next to ``data``).
+      cameras: ``"virtual"`` (the 3D seen by random cameras,
+        :func:`~sdm_jax.protocols.build_virtual`, seeded by ``seed``; no calibration used),
+        ``"dataset"`` or ``None`` (the protocol's own 2D), or a Human3.6M ``cameras.h5``
+        (dataset; default the one next to ``data``).
       max_frames: then at most this many frames, evenly spaced.
       build_options: more keyword arguments of :func:`sdm_jax.protocols.build_protocol`
-        (``views``, ``actions``, ``data2d``, ``camera``, ``allow_pickle``, ``stride``, ...).
+        (``views``, ``actions``, ``data2d``, ``camera``, ``allow_pickle``, ``stride``, ...) or,
+        in virtual mode, of :func:`~sdm_jax.protocols.build_virtual` (``views_per_pose``,
+        ``elevation_deg``, ``roll_deg``, ``noise_std``, ``actions``, ``stride``,
+        ``allow_pickle``).
+      seed: the virtual cameras' seed.
     Returns:
       :class:`~sdm_jax.protocols.ProtocolSet`: ``x2d (F, 2, P)`` (pixels; mm for CMU),
       ``gt3d (F, 3, P)`` camera-frame mm, root-centred, and per-frame sequence keys.
@@ -122,6 +148,21 @@ def training_frames(protocol: str, data, subjects, *, cameras=None, max_frames: 
     if protocol not in PROTOCOLS:
         raise ValueError(f"unknown protocol {protocol!r}; choose one of {PROTOCOLS}")
     subjects = check_subjects(protocol, subjects, "these frames", allow_test_subjects)
+    mode, h5 = camera_mode(protocol, cameras)
+    if mode == "virtual":
+        if isinstance(data, ProtocolSet):
+            raise ValueError("virtual cameras need the 3D file, not a ProtocolSet (whose 2D is "
+                             "already made)")
+        opts = dict(build_options or {})
+        bad = sorted(set(opts) - set(_VIRTUAL_OPTIONS))
+        if bad:
+            raise ValueError(f"{bad} do not apply to virtual cameras (options: "
+                             f"{list(_VIRTUAL_OPTIONS)})")
+        if protocol == "cmu":
+            opts.pop("allow_pickle", None)
+        return evenly(build_virtual(protocol, data, subjects=subjects, seed=int(seed), **opts),
+                      max_frames)
+    cameras = h5
     if isinstance(data, ProtocolSet):
         if data.name != protocol:
             raise ValueError(f"data is a {data.name!r} ProtocolSet, not {protocol!r}")
@@ -284,8 +325,13 @@ def finetune(dictionary: Dictionary, data, *, protocol: str | None = None, camer
         :class:`~sdm_jax.protocols.ProtocolSet` of 2D/3D training frames (then ``protocol`` is
         its ``name``).
       protocol: ``"h36m"``, ``"humaneva"`` or ``"cmu"`` (required with a file).
-      cameras: Human3.6M ``cameras.h5`` (default: next to ``data``); the 2D of every training
-        frame is its 3D projected into each of the subject's cameras.
+      cameras: where the training 2D comes from: ``"virtual"`` (every training pose seen by
+        ``views_per_pose`` random orthographic cameras, :func:`~sdm_jax.protocols.build_virtual`,
+        drawn with ``seed``: 3D mocap alone, no calibration), ``"dataset"`` (the protocol's own
+        2D: Human3.6M's four calibrated cameras, HumanEva's C1, CMU's orbit), or a Human3.6M
+        ``cameras.h5`` (dataset, that file; default the one next to ``data``). Default: the
+        recipe's (:data:`~sdm_jax.recipes.FINETUNE_RECIPES`). Validation frames come the same
+        way.
       subjects: training subjects (CMU: splits); default those of a ProtocolSet, else the
         recipe's (H3.6M S1 S5 S6 S7 S8, HumanEva Train/S1-S3, CMU train). The test subjects
         (:data:`TEST_SUBJECTS`: S9, S11; Validate/S1-S3; test) are refused unless
@@ -328,7 +374,9 @@ def finetune(dictionary: Dictionary, data, *, protocol: str | None = None, camer
         raise ValueError(f"protocol is required with a data file; one of {PROTOCOLS}")
     rec = finetune_recipe(protocol)
     given = {"train_frames": train_frames, "steps": steps, "batch_size": batch_size,
-             "learning_rate": learning_rate, "schedule": schedule, "seed": seed}
+             "learning_rate": learning_rate, "schedule": schedule, "seed": seed,
+             "cameras": None if cameras is None else (
+                 cameras if isinstance(cameras, str) and cameras in CAMERA_MODES else "dataset")}
     rec.update({k: v for k, v in given.items() if v is not None})
     for k in ("train_frames", "steps", "batch_size"):
         positive_int(rec[k], k)
@@ -373,8 +421,14 @@ def finetune(dictionary: Dictionary, data, *, protocol: str | None = None, camer
         vs = sorted({subject_of(protocol, k) for k in validation.keys})
         check_subjects(protocol, vs, "validation", allow_test_subjects)
 
-    kw = {"cameras": cameras, "build_options": build_options,
-          "allow_test_subjects": allow_test_subjects}
+    if isinstance(data, ProtocolSet) and cameras is None:
+        rec["cameras"] = "dataset"          # its 2D is made already
+    if rec["cameras"] == "virtual" and isinstance(data, ProtocolSet):
+        raise ValueError("cameras='virtual' needs the 3D file, not a ProtocolSet; pass "
+                         "cameras='dataset' to train on the ProtocolSet's 2D")
+    mode, h5 = camera_mode(protocol, cameras if cameras is not None else rec["cameras"])
+    kw = {"cameras": mode if h5 is None else h5, "build_options": build_options,
+          "allow_test_subjects": allow_test_subjects, "seed": int(rec["seed"])}
     held = []
     if validation is None:
         train, val, desc = training_frames(protocol, data, train_subjects, **kw), None, "none"
@@ -387,7 +441,8 @@ def finetune(dictionary: Dictionary, data, *, protocol: str | None = None, camer
         desc = f"{validation.num_frames} given frames of {' '.join(vs)}"
     elif val_subjects is not None:
         train = training_frames(protocol, data, train_subjects, **kw)
-        val = training_frames(protocol, data, val_subjects, max_frames=val_frames, **kw)
+        val = training_frames(protocol, data, val_subjects, max_frames=val_frames,
+                              **{**kw, "seed": kw["seed"] + 1})
         desc = f"held-out subjects {' '.join(val_subjects)}, {val.num_frames} evenly spaced frames"
     else:
         pool = training_frames(protocol, data, train_subjects, **kw)
@@ -426,6 +481,10 @@ def finetune(dictionary: Dictionary, data, *, protocol: str | None = None, camer
               "start": "true camera (training only)" if start == "true" else "identity"}
     if isinstance(data, str | Path):
         record["data"] = Path(data).name
+    if rec["cameras"] == "virtual":
+        record["virtual_cameras"] = {k: train.settings[k] for k in
+                                     ("views_per_pose", "elevation_deg", "roll_deg",
+                                      "noise_std_mm", "seed")}
     tuned = res.layer.to_dictionary(skeleton=dictionary.skeleton,
                                     metadata={**dictionary.metadata, "fine_tuned": record})
     how = "learned" if train_hyper else "kept"

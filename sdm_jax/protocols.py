@@ -11,6 +11,10 @@
 * **CMU** (:func:`build_cmu`): the ``test/`` split, ``cmu15``; 2D from an orthographic camera
   circling the subject (frame ``i`` of a sequence of ``N`` at azimuth ``360 i / N`` degrees),
   optional Gaussian 2D noise; ground truth = the camera-frame 3D, root-centred.
+* **Virtual cameras** (:func:`build_virtual`): any of the three datasets' 3D poses seen by
+  random orthographic cameras (azimuth over the full circle, elevation and roll from stated
+  ranges); no dataset calibration is used. Training 2D from 3D mocap alone, and test views a
+  model was never trained with.
 
 :func:`evaluate` lifts the 2D with :func:`sdm_jax.lift.lift`, root-centres prediction and ground
 truth at the pelvis, and reports PA-MPJPE, N-MPJPE and MPJPE in mm, per action and per joint.
@@ -31,7 +35,12 @@ from sdm_jax import metrics
 from sdm_jax.data import cmu as cmu_data
 from sdm_jax.data import h36m as h36m_data
 from sdm_jax.data import humaneva as he_data
-from sdm_jax.data.projection import add_noise_2d, fit_camera_dlt, orbit_orthographic
+from sdm_jax.data.projection import (
+    add_noise_2d,
+    fit_camera_dlt,
+    orbit_orthographic,
+    random_rotations,
+)
 from sdm_jax.dictionary import DEFAULT_INIT, resolve_hyperparameters
 from sdm_jax.skeletons import convert, get_skeleton
 
@@ -247,6 +256,88 @@ def build_cmu(data, *, split: str = "test", actions=None, stride: int = 1,
                 "elevation_deg": float(elevation_deg), "sequences": len(seqs),
                 "camera": "orthographic, azimuth 360*i/N per sequence"}
     return _assemble("cmu", "cmu15", parts, settings, max_frames)
+
+
+# -- virtual cameras ----------------------------------------------------------------------------
+#: The ranges :func:`build_virtual` draws its cameras' elevation and roll from (degrees).
+VIRTUAL_ELEVATION_DEG = (-15.0, 30.0)
+VIRTUAL_ROLL_DEG = (-10.0, 10.0)
+_SKELETONS = {"h36m": "h36m17", "humaneva": "humaneva15", "cmu": "cmu15"}
+_DEFAULT_SUBJECTS = {"h36m": ("S9", "S11"),
+                     "humaneva": ("Validate/S1", "Validate/S2", "Validate/S3"), "cmu": ("test",)}
+
+
+def _sequences(name, data, subjects, actions, allow_pickle):
+    if name == "h36m":
+        seqs = h36m_data.load_sequences(data, subjects=list(subjects), actions=actions,
+                                        allow_pickle=allow_pickle)
+    elif name == "humaneva":
+        seqs = he_data.load_sequences(data, subjects=list(subjects), actions=actions,
+                                      allow_pickle=allow_pickle)
+    else:
+        seqs = [q for split in subjects
+                for q in cmu_data.load_sequences(data, split=split, actions=actions)]
+    if not seqs:
+        raise ValueError(f"{data}: no {name} sequences of {list(subjects)}"
+                         + (f" with actions {list(actions)}" if actions else ""))
+    return seqs
+
+
+def build_virtual(name: str, data, *, subjects=None, actions=None, views_per_pose: int = 4,
+                  seed: int = 0, elevation_deg=VIRTUAL_ELEVATION_DEG,
+                  roll_deg=VIRTUAL_ROLL_DEG, noise_std: float = 0.0, stride: int = 1,
+                  max_frames: int | None = None, allow_pickle: bool = False) -> ProtocolSet:
+    """A dataset's 3D poses seen by random orthographic cameras (no calibration used).
+
+    Every pose is seen ``views_per_pose`` times, each time by its own camera
+    (:func:`~sdm_jax.data.projection.random_rotations`: azimuth uniform over 360 degrees,
+    elevation and roll uniform over the given ranges).
+
+    Args:
+      name: ``"h36m"``, ``"humaneva"`` or ``"cmu"`` (the 3D file's dataset).
+      data: its 3D file (``positions_3d_10hz.npz``, ``data_3d_humaneva15.npz`` with
+        ``allow_pickle=True``, CMU ``positions_3d.npz``).
+      subjects: subjects (CMU: splits); default the protocol's test subjects.
+      actions: merged action names to keep; default all.
+      noise_std: std of Gaussian 2D noise in mm (the 2D unit here).
+      stride: keep every ``stride``-th frame of each sequence; max_frames: then at most this
+        many frames, evenly spaced.
+    Returns:
+      :class:`ProtocolSet` named ``name``: ``x2d (F, 2, P)`` orthographic mm, ``gt3d`` the
+      camera-frame mm, root-centred, ``mm_per_unit`` 1, ``views`` ``"virtual"``.
+    """
+    if name not in _SKELETONS:
+        raise ValueError(f"unknown protocol {name!r}; choose one of {PROTOCOLS}")
+    if isinstance(views_per_pose, bool) or int(views_per_pose) != views_per_pose or \
+            int(views_per_pose) < 1:
+        raise ValueError(f"views_per_pose must be a positive integer, got {views_per_pose!r}")
+    subjects = _DEFAULT_SUBJECTS[name] if subjects is None else (
+        [subjects] if isinstance(subjects, str) else list(subjects))
+    st = _stride(stride)
+    seqs = _sequences(name, data, subjects, actions, allow_pickle)
+    n_poses = sum(q.positions[::st].shape[0] for q in seqs)
+    Q = random_rotations(n_poses * int(views_per_pose), seed, elevation_deg=elevation_deg,
+                         roll_deg=roll_deg).reshape(int(views_per_pose), n_poses, 3, 3)
+    parts, at = [], 0
+    for i, seq in enumerate(seqs):
+        X = _root_centre(seq.positions[::st] * 1000.0)
+        n = X.shape[0]
+        for v in range(int(views_per_pose)):
+            cam = np.einsum("fij,fjp->fip", Q[v, at:at + n], X)
+            x2d = cam[:, :2].copy()
+            if noise_std:
+                x2d = add_noise_2d(x2d, noise_std, seed=seed + 7919 * (i * views_per_pose + v))
+            parts.append({"x2d": x2d, "gt3d": cam, "mm": np.ones(n),
+                          "action": _labels(n, seq.action), "key": _labels(n, seq.key),
+                          "view": _labels(n, "virtual")})
+        at += n
+    settings = {"protocol": name, "data": str(data), "subjects": [str(x) for x in subjects],
+                "actions": sorted({q.action for q in seqs}), "stride": st,
+                "max_frames": max_frames, "sequences": len(seqs),
+                "camera": "virtual orthographic", "views_per_pose": int(views_per_pose),
+                "seed": int(seed), "elevation_deg": [float(v) for v in elevation_deg],
+                "roll_deg": [float(v) for v in roll_deg], "noise_std_mm": float(noise_std)}
+    return _assemble(name, _SKELETONS[name], parts, settings, max_frames)
 
 
 def build_protocol(name: str, data, **kwargs) -> ProtocolSet:

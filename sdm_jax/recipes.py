@@ -58,7 +58,8 @@ TUNED_SR = {"h36m": 0.3, "humaneva": 0.1, "cmu": 0.1}
 #: h36m_gap.md section 8); HumanEva and CMU reuse its optimiser settings, not tuned for them.
 FINETUNE_RECIPES = {
     p: {"train_subjects": list(TRAINING_SETS[p]["subjects"]), "train_frames": 25000,
-        "steps": 1500, "batch_size": 32, "learning_rate": 1e-3, "schedule": "cosine", "seed": 0}
+        "steps": 1500, "batch_size": 32, "learning_rate": 1e-3, "schedule": "cosine", "seed": 0,
+        "cameras": "dataset"}
     for p in PROTOCOLS}
 
 

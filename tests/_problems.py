@@ -63,3 +63,25 @@ def synthetic_frames(seed=0, K=8, Kv=3, P=9, F=8, noise=0.02):
         gt.append(Rotation.random(random_state=seed * 100 + f).as_matrix() @ Y)
     gt = np.stack(gt)
     return gt[:, :2] + noise * rng.standard_normal((F, 2, P)), gt, Bu, Bv
+
+
+def write_tiny_cmu(path, frames: int = 16):
+    """A CMU-layout ``positions_3d.npz`` at ``path`` (38 joints, metres, z up) made from the
+    shipped example: three short train sequences and a test sequence of NaN that must never be
+    read. Returns ``path``."""
+    from importlib import resources
+
+    from sdm_jax.data.cmu import CMU15_INDICES, NUM_JOINTS
+
+    ref = resources.files("sdm_jax") / "assets" / "example_cmu_walking.npz"
+    with resources.as_file(ref) as p, np.load(p) as f:
+        gt = f["pose3d_camera_m"][:frames].astype(np.float64)                  # (F, 3, 15) m
+    world = np.swapaxes(gt, 1, 2)[:, :, [0, 2, 1]] * [1, 1, -1]               # (F, 15, 3)
+    full = np.repeat(world[:, :1], NUM_JOINTS, axis=1)
+    full[:, list(CMU15_INDICES)] = world
+    rng = np.random.default_rng(0)
+    seqs = {f"train/walking/{k}": full[::s] + rng.normal(0, 0.01, full[::s].shape)
+            for k, s in (("a", 1), ("b", -1), ("c", 1))}
+    seqs["test/walking/d"] = full * np.nan
+    np.savez(path, **{k: v.astype(np.float32) for k, v in seqs.items()})
+    return path

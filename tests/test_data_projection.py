@@ -60,6 +60,32 @@ def test_orbit_rotations_geometry():
         pj.orbit_rotations(3, azimuth_deg=[0.0, 1.0])
 
 
+def test_random_rotations_cover_the_circle_within_the_stated_ranges():
+    Q = pj.random_rotations(4000, seed=3, elevation_deg=(-15.0, 30.0), roll_deg=(-10.0, 10.0))
+    np.testing.assert_allclose(Q @ Q.transpose(0, 2, 1), np.broadcast_to(np.eye(3), Q.shape),
+                               atol=1e-12)
+    np.testing.assert_allclose(np.linalg.det(Q), 1.0)
+    # the depth axis points from the camera centre (ce ca, ce sa, se) to the subject
+    el = np.degrees(np.arcsin(-Q[:, 2, 2]))
+    az = np.degrees(np.arctan2(-Q[:, 2, 1], -Q[:, 2, 0])) % 360
+    assert -15.0 <= el.min() < -14.0 and 29.0 < el.max() <= 30.0
+    assert np.histogram(az, bins=8, range=(0, 360))[0].min() > 400       # about 500 per bin
+    # roll: the angle of the world-up direction in the image, about -y
+    up = Q[:, :2, 2]
+    roll = np.degrees(np.arctan2(-up[:, 0], -up[:, 1]))
+    assert -10.0 <= roll.min() < -9.5 and 9.5 < roll.max() <= 10.0
+    # roll 0 and one elevation are orbit_rotations' cameras
+    flat = pj.random_rotations(5, seed=1, elevation_deg=(20.0, 20.0), roll_deg=(0.0, 0.0))
+    az = np.degrees(np.arctan2(-flat[:, 2, 1], -flat[:, 2, 0]))
+    np.testing.assert_allclose(flat, pj.orbit_rotations(azimuth_deg=az, elevation_deg=20.0),
+                               atol=1e-12)
+    np.testing.assert_array_equal(pj.random_rotations(3, seed=7), pj.random_rotations(3, seed=7))
+    with pytest.raises(ValueError, match="elevation_deg must be a range"):
+        pj.random_rotations(3, elevation_deg=(30.0, -15.0))
+    with pytest.raises(ValueError, match="roll_deg must be a range"):
+        pj.random_rotations(3, roll_deg=(0.0, np.nan))
+
+
 def test_orbit_orthographic_outputs():
     rng = np.random.default_rng(2)
     X = rng.normal(size=(12, 3, 15)) + np.array([5.0, -3.0, 1.0])[:, None]

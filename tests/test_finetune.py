@@ -18,7 +18,8 @@ from sdm_jax.finetune import (
     subject_of,
     true_cameras,
 )
-from sdm_jax.protocols import ProtocolSet
+from sdm_jax.protocols import ProtocolSet, build_virtual
+from tests._problems import write_tiny_cmu
 
 
 def _tiny_dictionary(K=6):
@@ -182,6 +183,44 @@ def test_output_records_settings_and_the_solver_weights(recorder):
     assert callable(call["learning_rate"])
     assert call["learning_rate"](0) == pytest.approx(r["learning_rate"])
     assert call["validation"] is None
+
+
+def test_virtual_cameras_train_on_3d_alone(recorder, tmp_path):
+    """cameras='virtual': the training and validation 2D are the poses seen by random cameras
+    (the 2D is the orthographic projection of the camera-frame truth), recorded in the output;
+    a ProtocolSet (2D made already) or a cameras.h5 outside h36m is refused."""
+    path = write_tiny_cmu(tmp_path / "positions_3d.npz")
+    d = _tiny_dictionary()
+    out, rep = finetune(d, path, protocol="cmu", cameras="virtual", validation=0.34, steps=2,
+                        progress=False)
+    call = recorder.calls[0]
+    X, G, R0 = call["x2d"], call["gt3d"], call["R0"]
+    pool = build_virtual("cmu", path, subjects=["train"], seed=0)
+    # one of the three 16-frame sequences held out; every pose of the rest, four views each
+    assert rep.train_frames == X.shape[0] == 4 * 2 * 16 and rep.val_frames == 4 * 16
+    np.testing.assert_allclose(X, G[:, :2], rtol=1e-6)
+    kept = ~np.isin(pool.keys, rep.validation_sequences)
+    np.testing.assert_allclose(G, pool.gt3d[kept], rtol=1e-6)
+    vx, vg, _ = call["validation"]
+    np.testing.assert_allclose(vx, vg[:, :2], rtol=1e-6)
+    np.testing.assert_allclose(np.einsum("fij,fkj->fik", R0, R0),
+                               np.tile(np.eye(2), (X.shape[0], 1, 1)), atol=1e-5)
+    ft = out.metadata["fine_tuned"]
+    assert ft["cameras"] == "virtual" == rep.settings["cameras"]
+    assert ft["virtual_cameras"] == {"views_per_pose": 4, "elevation_deg": [-15.0, 30.0],
+                                     "roll_deg": [-10.0, 10.0], "noise_std_mm": 0.0, "seed": 0}
+    # the dataset's own 2D (CMU: the orbit) is another set of frames
+    _, rep2 = finetune(d, path, protocol="cmu", cameras="dataset", validation=0.34, steps=2,
+                       progress=False)
+    assert rep2.train_frames == 2 * 16 and rep2.settings["cameras"] == "dataset"
+    with pytest.raises(ValueError, match="needs the 3D file"):
+        finetune(d, _frames(H36M), cameras="virtual", steps=1, progress=False)
+    with pytest.raises(ValueError, match="applies to h36m only"):
+        finetune(d, path, protocol="cmu", cameras=tmp_path / "cameras.h5", steps=1,
+                 progress=False)
+    with pytest.raises(ValueError, match=r"\['views'\] do not apply to virtual cameras"):
+        finetune(d, path, protocol="cmu", cameras="virtual", build_options={"views": [1]},
+                 steps=1, progress=False)
 
 
 def test_true_cameras_recover_planted_rotations():

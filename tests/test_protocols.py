@@ -6,6 +6,7 @@ import pytest
 from sdm_jax import protocols as P
 from sdm_jax.dictionary import Dictionary
 from sdm_jax.skeletons import get_skeleton
+from tests._problems import write_tiny_cmu
 
 # by module path: the package re-exports the function lift, which shadows the submodule
 lift_module = pytest.importorskip("sdm_jax.lift")
@@ -56,6 +57,48 @@ def test_cmu_set(data):
     np.testing.assert_array_equal(noisy.gt3d, clean.gt3d)
     sub = P.build_cmu(data / "cmu/positions_3d.npz", max_frames=100)
     assert sub.num_frames == 100 and set(sub.actions) == set(ps.actions)
+
+
+def test_virtual_views_of_a_3d_file(tmp_path):
+    """Random orthographic cameras on CMU-layout 3D: the 2D is the camera-frame 3D's first two
+    rows, each pose seen by views_per_pose cameras, seeded, and the test split's NaN frames
+    (never asked for) are never read."""
+    from sdm_jax.data import cmu
+
+    path = write_tiny_cmu(tmp_path / "positions_3d.npz")
+    seqs = cmu.load_sequences(path, split="train")
+    ps = P.build_virtual("cmu", path, subjects=["train"], views_per_pose=3, seed=4)
+    n = sum(q.positions.shape[0] for q in seqs)
+    assert ps.num_frames == 3 * n and ps.skeleton == "cmu15" and set(ps.views) == {"virtual"}
+    np.testing.assert_allclose(ps.x2d, ps.gt3d[:, :2])
+    np.testing.assert_allclose(ps.gt3d[:, :, 0], 0.0, atol=1e-9)           # root-centred
+    np.testing.assert_array_equal(ps.mm_per_unit, 1.0)
+    assert np.isfinite(ps.gt3d).all()
+    # each frame is a rotation of its world pose (mm): same bone lengths, another camera
+    world = (seqs[0].positions - seqs[0].positions[:, :, :1]) * 1000.0         # float32 file
+    T = world.shape[0]
+    for v in range(3):
+        cam = ps.gt3d[v * T:(v + 1) * T]
+        np.testing.assert_allclose(np.linalg.norm(cam, axis=1), np.linalg.norm(world, axis=1),
+                                   rtol=1e-6)
+    first = ps.gt3d[[0, T, 2 * T]]
+    assert np.abs(first[0] - first[1]).max() > 10 and np.abs(first[1] - first[2]).max() > 10
+    assert list(ps.keys[:T]) == [seqs[0].key] * T
+    again = P.build_virtual("cmu", path, subjects="train", views_per_pose=3, seed=4)
+    np.testing.assert_array_equal(again.x2d, ps.x2d)
+    other = P.build_virtual("cmu", path, subjects="train", views_per_pose=3, seed=5)
+    assert np.abs(other.x2d - ps.x2d).max() > 10
+    noisy = P.build_virtual("cmu", path, subjects="train", seed=4, noise_std=5.0,
+                            max_frames=20)
+    assert noisy.num_frames == 20 and noisy.settings["noise_std_mm"] == 5.0
+    assert 3.0 < np.std(noisy.x2d - noisy.gt3d[:, :2]) < 7.0
+    for bad, match in (({"views_per_pose": 0}, "views_per_pose"),
+                       ({"elevation_deg": (10, -10)}, "elevation_deg"),
+                       ({"subjects": ["nope"]}, "no sequences in split 'nope'")):
+        with pytest.raises(ValueError, match=match):
+            P.build_virtual("cmu", path, **{"subjects": ["train"], **bad})
+    with pytest.raises(ValueError, match="unknown protocol"):
+        P.build_virtual("mpii", path)
 
 
 def test_h36m_set(data):

@@ -12,7 +12,7 @@ import argparse
 import json
 from pathlib import Path
 
-from sdm_jax.finetune import STARTS, TEST_SUBJECTS
+from sdm_jax.finetune import CAMERA_MODES, STARTS, TEST_SUBJECTS
 from sdm_jax.recipes import FINETUNE_RECIPES, PROTOCOLS
 
 # flag -> recipe key
@@ -44,14 +44,23 @@ def parse_validation(words):
     return list(words)
 
 
+def _cameras(value: str):
+    """``--cameras``: the words ``virtual`` / ``dataset``, else a cameras.h5 path."""
+    return value if value in CAMERA_MODES else Path(value)
+
+
 def add_data_flags(p, *, subjects_help: str) -> None:
     """The protocol and data flags shared by ``sdm finetune`` and ``sdm tune``."""
     p.add_argument("--protocol", required=True, choices=PROTOCOLS)
     p.add_argument("--data", required=True, type=Path,
                    help="the protocol's 3D file: h36m positions_3d_10hz.npz (or VideoPose3D / "
                         "h5 layout), humaneva data_3d_humaneva15.npz, cmu positions_3d.npz")
-    p.add_argument("--cameras", type=Path, default=None,
-                   help="h36m: cameras.h5 (default: next to --data)")
+    p.add_argument("--cameras", type=_cameras, default=None, metavar="virtual|dataset|H5",
+                   help="where the 2D comes from: 'virtual' (the 3D seen by random orthographic "
+                        "cameras: azimuth over 360 degrees, elevation -15..30, roll -10..10; no "
+                        "calibration used), 'dataset' (h36m: the four cameras of cameras.h5 "
+                        "next to --data; humaneva: C1; cmu: the orbit), or an h36m cameras.h5 "
+                        "(default: the recipe's, dataset)")
     p.add_argument("--views", nargs="+", default=None,
                    help="h36m: cameras to project into, 1..4 or ids (default all four)")
     p.add_argument("--data2d", type=Path, default=None,
@@ -69,6 +78,13 @@ def add_data_flags(p, *, subjects_help: str) -> None:
 def build_options(args) -> dict:
     """The protocol builder's options from the data flags (only those that apply)."""
     opts = {}
+    if args.cameras == "virtual":
+        given = [f for f, v in (("--views", args.views), ("--data2d", args.data2d),
+                                ("--camera", args.camera)) if v is not None]
+        if given:
+            raise ValueError(f"{' and '.join(given)} select dataset cameras: not with "
+                             "--cameras virtual")
+        return {"allow_pickle": args.allow_pickle} if args.protocol != "cmu" else {}
     if args.protocol == "h36m":
         if args.views is not None:
             opts["views"] = args.views
@@ -83,8 +99,8 @@ def build_options(args) -> dict:
         raise ValueError("--data2d and --camera apply to humaneva only")
     if args.protocol != "cmu":
         opts["allow_pickle"] = args.allow_pickle
-    if args.cameras is not None and args.protocol != "h36m":
-        raise ValueError("--cameras applies to h36m only")
+    if isinstance(args.cameras, Path) and args.protocol != "h36m":
+        raise ValueError("--cameras FILE (a cameras.h5) applies to h36m only")
     return opts
 
 
@@ -96,10 +112,12 @@ def register(subparsers) -> argparse.ArgumentParser:
                          "training subjects (Adam on PA-MPJPE, implicit gradients)",
         description="Fine-tune an SDM dictionary through the solver: Adam on the PA-MPJPE of "
                     "the lifted training frames, differentiated implicitly. The 2D of the "
-                    "training subjects is the protocol's (h36m: their 3D projected into the four "
-                    "cameras of cameras.h5; humaneva: the file's 2D of camera C1; cmu: an "
-                    "orthographic camera circling each sequence), each frame started from its "
-                    "true camera; a validation split of whole sequences picks the checkpoint. "
+                    "training subjects is their 3D seen by random virtual cameras (--cameras "
+                    "virtual: 3D mocap alone) or the protocol's own (--cameras dataset; h36m: "
+                    "the four cameras of cameras.h5; humaneva: the file's 2D of camera C1; cmu: "
+                    "an orthographic camera circling each sequence), each frame started from "
+                    "its true camera; a validation split of whole sequences picks the "
+                    "checkpoint. "
                     "The output records its alpha/beta (sdm eval --dictionary OUT needs no "
                     "solver flags). Training settings default to the protocol's recipe "
                     "(sdm_jax.recipes.FINETUNE_RECIPES; for h36m the paper reproduction's).")

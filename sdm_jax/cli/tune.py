@@ -96,7 +96,7 @@ def register(subparsers) -> argparse.ArgumentParser:
 def run(args) -> int:
     from sdm_jax.dictionary import Dictionary, resolve_hyperparameters
     from sdm_jax.finetune import check_subjects, to_dictionary_skeleton, training_frames
-    from sdm_jax.protocols import build_protocol
+    from sdm_jax.protocols import build_protocol, build_virtual
     from sdm_jax.tune import GRID_ALPHAS, GRID_BETAS, evaluate, grid_search, tune_gradient
 
     for flag in ("val_frames", "steps"):
@@ -156,9 +156,14 @@ def run(args) -> int:
         print(f"grid:     alpha={gr.alpha:.4g} beta={gr.beta:.4g}; validation PA-MPJPE "
               f"{gr.loss:.2f} mm by lift; {gr.solver_calls} solver calls, {gr.wall_s:.0f} s")
     if args.test_frames:
-        test = build_protocol(args.protocol, args.data, max_frames=args.test_frames,
-                              **({"cameras": args.cameras} if args.protocol == "h36m" else {}),
-                              **opts)
+        if args.cameras == "virtual":   # the test subjects from other random cameras
+            test = build_virtual(args.protocol, args.data, max_frames=args.test_frames,
+                                 seed=1, **opts)
+        else:
+            test = build_protocol(args.protocol, args.data, max_frames=args.test_frames,
+                                  **({"cameras": None if args.cameras == "dataset" else
+                                      args.cameras} if args.protocol == "h36m" else {}),
+                                  **opts)
         xt, gt = to_dictionary_skeleton(test, d)
         out["test"] = {"frames": test.num_frames, "note": "report only, never used for the choice",
                        **{k: evaluate(xt, gt, d, a, b) for k, (a, b) in

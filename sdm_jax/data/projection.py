@@ -91,7 +91,8 @@ def orbit_rotations(n_frames: int | None = None, azimuth_deg=None, *, elevation_
     Frame ``i`` of ``n_frames`` is seen from azimuth ``360 * i / n_frames`` degrees unless
     ``azimuth_deg`` gives the angles. At azimuth ``a`` the camera sits at direction
     ``(cos a, sin a, 0)`` from the subject, looking at it, with image y pointing down (world -z)
-    at zero elevation. A positive elevation raises the camera (looks down on the subject).
+    at zero elevation. A positive elevation raises the camera (looks down on the subject);
+    ``elevation_deg`` is one angle or one per frame.
 
     Returns:
       ``(F, 3, 3)`` rotations whose rows are the camera x (right), y (down), z (depth) axes in
@@ -105,11 +106,11 @@ def orbit_rotations(n_frames: int | None = None, azimuth_deg=None, *, elevation_
         az = np.deg2rad(as_array(azimuth_deg, "azimuth_deg", ndim=(0, 1)).reshape(-1))
         if n_frames is not None and az.size != int(n_frames):
             raise ValueError(f"azimuth_deg has {az.size} entries for {n_frames} frames")
-    el = np.deg2rad(float(elevation_deg))
+    el = np.broadcast_to(np.deg2rad(np.asarray(elevation_deg, np.float64)), az.shape)
     ca, sa, ce, se = np.cos(az), np.sin(az), np.cos(el), np.sin(el)
     zero = np.zeros_like(az)
     # Camera centre direction from the subject: (ce ca, ce sa, se); depth axis points back at it.
-    z_ax = -np.stack([ce * ca, ce * sa, np.full_like(az, se)], axis=-1)
+    z_ax = -np.stack([ce * ca, ce * sa, se], axis=-1)
     x_ax = np.stack([-sa, ca, zero], axis=-1)
     y_ax = np.cross(z_ax, x_ax)
     return np.stack([x_ax, y_ax, z_ax], axis=-2)
@@ -137,6 +138,29 @@ def orbit_orthographic(poses, azimuth_deg=None, *, elevation_deg: float = 0.0, r
         X = X - X[:, :, int(root):int(root) + 1]
     cam = np.einsum("fij,fjp->fip", Q, X)
     return cam[:, :2].copy(), cam, Q
+
+
+def random_rotations(n: int, seed: int = 0, *, elevation_deg=(-15.0, 30.0),
+                     roll_deg=(-10.0, 10.0)) -> np.ndarray:
+    """``(n, 3, 3)`` random camera rotations around a subject standing on the z-up floor.
+
+    Azimuth uniform over the full circle, elevation and roll (a rotation of the image about the
+    optical axis) uniform over the given ``(low, high)`` ranges in degrees; the rows are the
+    camera axes in world coordinates, as :func:`orbit_rotations` (whose cameras are these with
+    roll 0).
+    """
+    for name, r in (("elevation_deg", elevation_deg), ("roll_deg", roll_deg)):
+        lo, hi = (float(v) for v in r)
+        if not (np.isfinite(lo) and np.isfinite(hi) and lo <= hi):
+            raise ValueError(f"{name} must be a range (low, high) with low <= high, got {r!r}")
+    rng = np.random.default_rng(seed)
+    az = rng.uniform(0.0, 360.0, n)
+    el = rng.uniform(*elevation_deg, n)
+    ro = np.deg2rad(rng.uniform(*roll_deg, n))
+    c, s = np.cos(ro), np.sin(ro)
+    roll = np.zeros((n, 3, 3))
+    roll[:, 0, 0], roll[:, 0, 1], roll[:, 1, 0], roll[:, 1, 1], roll[:, 2, 2] = c, -s, s, c, 1.0
+    return roll @ orbit_rotations(n, az, elevation_deg=el)
 
 
 def add_noise_2d(x2d, std: float, seed: int = 0):

@@ -12,25 +12,15 @@ import pytest
 from sdm_jax import Dictionary
 from sdm_jax.cli import main
 from sdm_jax.cli.finetune import parse_validation
-from sdm_jax.data.cmu import CMU15_INDICES, NUM_JOINTS
 from sdm_jax.recipes import FINETUNE_RECIPES
+from tests._problems import write_tiny_cmu
 
 
 @pytest.fixture(scope="module")
-def tiny_cmu(tmp_path_factory, example):
-    """A CMU-layout ``positions_3d.npz`` (38 joints, metres, z up): three short train sequences
-    made from the shipped example, and a test sequence of NaN that must never be read."""
-    _, gt = example
-    world = np.swapaxes(gt / 1000.0, 1, 2)[:, :, [0, 2, 1]] * [1, 1, -1]     # (F, 15, 3)
-    full = np.repeat(world[:, :1], NUM_JOINTS, axis=1)
-    full[:, list(CMU15_INDICES)] = world
-    rng = np.random.default_rng(0)
-    seqs = {f"train/walking/{k}": full[::s] + rng.normal(0, 0.01, full[::s].shape)
-            for k, s in (("a", 1), ("b", -1), ("c", 1))}
-    seqs["test/walking/d"] = full * np.nan
-    path = tmp_path_factory.mktemp("cmu") / "positions_3d.npz"
-    np.savez(path, **{k: v.astype(np.float32) for k, v in seqs.items()})
-    return path
+def tiny_cmu(tmp_path_factory):
+    """A CMU-layout ``positions_3d.npz``: three short train sequences made from the shipped
+    example, and a test sequence of NaN that must never be read."""
+    return write_tiny_cmu(tmp_path_factory.mktemp("cmu") / "positions_3d.npz")
 
 
 @pytest.fixture(scope="module")
@@ -70,6 +60,41 @@ def test_test_subjects_are_refused(sdm, tiny_cmu, tiny_dictionary, tmp_path, cap
     assert not out.exists()
 
 
+def test_virtual_cameras_reach_the_training_loop(tiny_cmu, tiny_dictionary, tmp_path,
+                                                monkeypatch, capsys):
+    """``--cameras virtual`` end to end with the training loop replaced by a recorder: the 2D
+    handed to it is the virtual cameras' orthographic projection, and the written dictionary
+    records the mode; ``--cameras virtual --views 1`` and ``--cameras FILE`` off h36m refused."""
+    from sdm_jax import nn
+
+    calls = []
+
+    def record(layer, x2d, gt3d, **kw):
+        calls.append((x2d, gt3d))
+        return nn.FitResult(layer=layer, losses=[1.0] * kw["steps"], wall_s=0.0, validation=[],
+                            best_step=kw["steps"])
+
+    monkeypatch.setattr(nn, "fit", record)
+    out = tmp_path / "ft.npz"
+    args = ["finetune", "--protocol", "cmu", "--data", str(tiny_cmu), "--dictionary",
+            str(tiny_dictionary), "--out", str(out), "--steps", "2", "--validation", "none",
+            "--quiet"]
+    assert main(args + ["--cameras", "virtual"]) == 0
+    x2d, gt3d = calls[0]
+    assert x2d.shape == (4 * 3 * 16, 2, 15)                  # 3 sequences, 4 views per pose
+    np.testing.assert_allclose(x2d, gt3d[:, :2], rtol=1e-6)
+    assert "trained on 192 frames of train" in capsys.readouterr().out
+    ft = Dictionary.load(out).metadata["fine_tuned"]
+    assert ft["cameras"] == "virtual" and ft["virtual_cameras"]["views_per_pose"] == 4
+    assert main(args) == 0 and calls[1][0].shape == (3 * 16, 2, 15)   # the recipe's: dataset
+    assert Dictionary.load(out).metadata["fine_tuned"]["cameras"] == "dataset"
+    capsys.readouterr()
+    assert main(args + ["--protocol", "h36m", "--cameras", "virtual", "--views", "1"]) == 2
+    assert "--views select dataset cameras: not with --cameras virtual" in capsys.readouterr().err
+    assert main(args + ["--cameras", str(tmp_path / "cameras.h5")]) == 2
+    assert "--cameras FILE (a cameras.h5) applies to h36m only" in capsys.readouterr().err
+
+
 def test_validation_words():
     assert parse_validation(None) == 0.1 and parse_validation(["0.2"]) == 0.2
     assert parse_validation(["none"]) is None and parse_validation(["S8"]) == ["S8"]
@@ -77,13 +102,14 @@ def test_validation_words():
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("cameras", ["dataset", "virtual"])
 def test_a_short_run_writes_a_dictionary_recording_alpha_beta(sdm, tiny_cmu, tiny_dictionary,
-                                                              tmp_path):
+                                                              tmp_path, cameras):
     out = tmp_path / "ft.npz"
     text = sdm("finetune", "--protocol", "cmu", "--data", tiny_cmu, "--dictionary",
                tiny_dictionary, "--out", out, "--steps", 2, "--batch-size", 4,
                "--train-frames", 24, "--val-frames", 8, "--eval-every", 1, "--alpha", 0.05,
-               "--lr", 0.02, "--schedule", "constant", "--quiet").stdout
+               "--lr", 0.02, "--schedule", "constant", "--cameras", cameras, "--quiet").stdout
     assert "trained on 24 frames of train; 2 steps" in text
     d = Dictionary.load(out)
     start = Dictionary.load(tiny_dictionary)
@@ -94,8 +120,10 @@ def test_a_short_run_writes_a_dictionary_recording_alpha_beta(sdm, tiny_cmu, tin
     assert solver["source"].startswith("sdm finetune: cmu, 2 steps on 24 frames of train")
     ft = d.metadata["fine_tuned"]
     assert ft["steps"] == 2 and ft["learning_rate"] == 0.02 and ft["schedule"] == "constant"
+    assert ft["cameras"] == cameras
     rep = json.loads(out.with_suffix(".json").read_text())
-    # one of the three sequences held out (0.1 of 3 rounds up to 1), 8 of its 16 frames
+    # one of the three sequences held out (0.1 of 3 rounds up to 1), 8 of its frames (16 poses,
+    # each seen by 4 cameras in virtual mode)
     assert len(rep["validation_sequences"]) == 1 and rep["val_frames"] == 8
     steps, losses = zip(*rep["checkpoints"])
     assert steps == (0, 1, 2) and rep["best_step"] == steps[int(np.argmin(losses))]
