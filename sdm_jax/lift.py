@@ -637,8 +637,12 @@ CAMERA_WEIGHT = 1.0
 #: Block sweeps (codes, then cameras) of the joint solve, FISTA iterations per sweep, and the
 #: relative objective tolerance (docs/temporal.md: accuracy against this budget).
 SEQUENCE_SWEEPS = 20
-SEQUENCE_INNER = 20
+SEQUENCE_INNER = 40
 SEQUENCE_TOL = 1e-5
+#: The per-frame start's relative tolerance when ``smoothness > 0`` (``lift``'s is 1e-6): the
+#: joint solve refines the start anyway, and a looser start halves its cost at no loss of
+#: accuracy (docs/temporal.md).
+SEQUENCE_START_TOL = 1e-4
 #: Sweeps of Anderson history in the joint solve (0: plain sweeps; docs/temporal.md).
 SEQUENCE_ANDERSON = 5
 
@@ -685,7 +689,7 @@ def _split_sequences(x2d, weights):
 def lift_sequence(x2d, dictionary: Dictionary, *, smoothness: float = DEFAULT_SMOOTHNESS,
                   weights=None, fps: float | None = None, sweeps: int = SEQUENCE_SWEEPS,
                   sweep_inner: int = SEQUENCE_INNER, sweep_tol: float = SEQUENCE_TOL,
-                  **lift_options):
+                  start_tol: float = SEQUENCE_START_TOL, **lift_options):
     """Lift video: every frame of a sequence jointly, with a temporal prior (docs/temporal.md).
 
     Minimises the SDM objective of all frames plus ``lam/2 ||D2(pose)||^2 + mu/2 ||D2(R)||^2``
@@ -705,6 +709,8 @@ def lift_sequence(x2d, dictionary: Dictionary, *, smoothness: float = DEFAULT_SM
       fps: the frame rate of the input, or None.
       sweeps, sweep_inner, sweep_tol: joint block sweeps at most, FISTA iterations per sweep
         at most, and the sweeps' relative objective tolerance (all traced: no new program).
+      start_tol: ``lift``'s ``tol`` for the per-frame start when ``smoothness > 0`` and neither
+        ``tol`` nor ``options`` is given (default :data:`SEQUENCE_START_TOL`).
       lift_options: keywords of :func:`lift` (``alpha``, ``beta``, ``method`` ``"sdm"`` or
         ``"sr"``, ``init``, ``options``, ``progress``, any :class:`LiftOptions` field), used for
         the per-frame start (``inner_tol`` also for the joint FISTA).
@@ -723,6 +729,7 @@ def lift_sequence(x2d, dictionary: Dictionary, *, smoothness: float = DEFAULT_SM
     sweeps = positive_int(sweeps, "sweeps")
     sweep_inner = positive_int(sweep_inner, "sweep_inner")
     sweep_tol = nonneg_scalar(sweep_tol, "sweep_tol")
+    start_tol = nonneg_scalar(start_tol, "start_tol")
     checked = [validate_inputs(s, dictionary, w)[:2] for s, w in zip(seqs, ws)]
     lengths = [X.shape[0] for X, _ in checked]
     X = np.concatenate([X for X, _ in checked])
@@ -731,7 +738,10 @@ def lift_sequence(x2d, dictionary: Dictionary, *, smoothness: float = DEFAULT_SM
     if smoothness > 0 and method not in ("sdm", "sr"):
         raise ValueError(f"lift_sequence solves the SDM or SR objective (method 'sdm' or 'sr'), "
                          f"got method={method!r}")
-    start = lift(X, dictionary, weights=w, **lift_options)
+    start_options = dict(lift_options)
+    if smoothness > 0 and "tol" not in lift_options and "options" not in lift_options:
+        start_options["tol"] = start_tol
+    start = lift(X, dictionary, weights=w, **start_options)
     if smoothness > 0:
         start = _refine_sequences(start, X, w, lengths, dictionary, smoothness, fps,
                                   (sweeps, sweep_inner, sweep_tol), lift_options)

@@ -87,6 +87,30 @@ def test_list_of_sequences(dictionary, clip, per_frame):
     assert np.all(np.isfinite(out[0].pose3d))
 
 
+def test_the_start_is_lift_at_start_tol_unless_told(dictionary, clip, monkeypatch):
+    """smoothness > 0: the per-frame start runs at ``start_tol`` (the joint solve refines it);
+    a ``tol`` or ``options`` of the caller's, or smoothness 0, leave lift's own."""
+    import sys
+
+    from sdm_jax.lift import SEQUENCE_START_TOL
+
+    module = sys.modules["sdm_jax.lift"]    # the package re-exports the function lift
+    seen = []
+    real = module.lift
+
+    def spy(*args, **kw):
+        seen.append(kw.get("tol", "default"))
+        return real(*args, **kw)
+
+    monkeypatch.setattr(module, "lift", spy)
+    x, w, _ = clip
+    lift_sequence(x, dictionary, weights=w, sweeps=1)
+    lift_sequence(x, dictionary, weights=w, sweeps=1, start_tol=1e-3)
+    lift_sequence(x, dictionary, weights=w, sweeps=1, tol=1e-5)
+    lift_sequence(x, dictionary, weights=w, smoothness=0.0)
+    assert seen == [SEQUENCE_START_TOL, 1e-3, 1e-5, "default"] and SEQUENCE_START_TOL == 1e-4
+
+
 @pytest.mark.parametrize("kwargs, match", [
     ({"x2d": np.ones((2, 15))}, r"shape \(T, 2, P\)"),
     ({"x2d": np.ones((4, 15, 2))}, r"looks like \(F, P, 2\)"),
@@ -97,6 +121,7 @@ def test_list_of_sequences(dictionary, clip, per_frame):
     ({"x2d": []}, "empty list"),
     ({"method": "convex"}, "method 'sdm' or 'sr'"),
     ({"sweeps": 0}, "sweeps must be a positive integer"),
+    ({"start_tol": -1.0}, "start_tol must be a finite number >= 0"),
 ])
 def test_bad_input(dictionary, kwargs, match):
     kwargs = dict(kwargs)

@@ -257,15 +257,14 @@ def camera_step(problem: Problem, atoms: Atoms, R, c, w: Weights, n_newton: int 
     link = problem.link
     lp = jnp.pad(link, (1, 1))
     diag = lp[:-2] + 4.0 * lp[1:-1] + lp[2:]                  # (D2^T D2)_tt
-    colour = jnp.arange(R.shape[0]) % 3
     step = jax.vmap(lambda C, N, R: rotation_step(C, N, R, n_newton=n_newton))
-
-    def sweep(k, R):
+    # one colour at a time, each step on that colour's frames only (static strided slices)
+    for k in range(3):
         b = second_difference_adjoint(second_difference(R, link)) - diag[:, None, None] * R
-        R_new = step(C, N - w.mu * jnp.swapaxes(b, 1, 2), R)
-        return jnp.where((colour == k)[:, None, None], R_new, R)
-
-    return jax.lax.fori_loop(0, 3, sweep, R)
+        sel = slice(k, None, 3)
+        Nk = N[sel] - w.mu * jnp.swapaxes(b[sel], 1, 2)
+        R = R.at[sel].set(step(C[sel], Nk, R[sel]))
+    return R
 
 
 # -- the loop ---------------------------------------------------------------------------------
