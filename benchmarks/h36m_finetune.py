@@ -62,6 +62,15 @@ def main(argv=None) -> int:
     ap.add_argument("--eval-every", type=int, default=100,
                     help="steps between checkpoint evaluations (with --select-frames)")
     ap.add_argument("--seed", type=int, default=0, help="minibatch order")
+    ap.add_argument("--cameras", choices=("dataset", "virtual"), default="dataset",
+                    help="training 2D: the four studio cameras (paired 2D-3D, the test "
+                         "cameras) or random virtual cameras on the 3D alone (sdm finetune "
+                         "--cameras virtual)")
+    ap.add_argument("--stem", default=None,
+                    help="results file name (default h36m_finetune, _virtual with virtual "
+                         "cameras, _quick with --quick)")
+    ap.add_argument("--virtual-test-seed", type=int, default=12345,
+                    help="seed of the virtual cameras the S9 test poses are also seen from")
     ap.add_argument("--train-subjects", nargs="+", default=["S1", "S5", "S6", "S7"],
                     help="training subjects; adding S8 (the usual fifth training subject) "
                          "leaves no held-out validation subject, so use it only to retrain "
@@ -92,6 +101,7 @@ def main(argv=None) -> int:
 
     from benchmarks import reproduce as rep
     from sdm_jax.finetune import check_subjects, finetune
+    from sdm_jax.protocols import build_virtual
 
     check_subjects("h36m", args.train_subjects, "fine-tuning")   # S9, S11: before learning
     t0 = time.perf_counter()
@@ -122,6 +132,11 @@ def main(argv=None) -> int:
         pick = np.random.default_rng(2).choice(rest, size=min(args.select_frames, rest.size),
                                                replace=False)
         select = s8.take(np.sort(pick))     # true-camera starts come with it (finetune)
+    # cameras no model was trained with: the same S9 poses, each seen by a random camera
+    # (azimuth over 360 degrees, elevation -15..30, roll -10..10; its own seed)
+    vtest = build_virtual("h36m", args.data_root / s["train_file"], subjects=["S9"],
+                          views_per_pose=1, seed=args.virtual_test_seed,
+                          max_frames=test.num_frames)
     _log(f"validation {val.num_frames} (S8), checkpoint selection "
          f"{0 if select is None else select.num_frames} (S8), test {test.num_frames} (S9)")
 
@@ -131,7 +146,7 @@ def main(argv=None) -> int:
         validation=select, train_frames=args.train_frames, steps=args.steps,
         batch_size=args.batch_size, learning_rate=args.learning_rate, schedule=args.schedule,
         seed=args.seed, alpha=args.alpha, beta=args.beta, train_hyper=args.train_hyper,
-        eval_every=args.eval_every)
+        eval_every=args.eval_every, cameras=args.cameras)
     n_train = res.train_frames
     fit_s = time.perf_counter() - t
     _log(f"fit: {n_train} frames of {' '.join(args.train_subjects)}, {args.steps} steps in "
@@ -162,11 +177,22 @@ def main(argv=None) -> int:
             _log(f"  {name:30s} {label:22s} PA {avg['pa_mpjpe_mm']:.1f}  N "
                  f"{avg['n_mpjpe_mm']:.1f} (action averages; frame mean PA "
                  f"{r['pa_mpjpe_mm']:.1f})")
+        for label, init in (("virtual cameras: Ours+refined", "convex"),
+                            ("virtual cameras: Ours multistart", "multistart")):
+            r, _ = rep.run(vtest, d, "sdm", a, b, init)
+            avg = r["action_average"]
+            rows[name][label] = {"pa_mpjpe_mm": avg["pa_mpjpe_mm"], "n_mpjpe_mm": avg["n_mpjpe_mm"],
+                                 "frame_mean_pa_mpjpe_mm": r["pa_mpjpe_mm"]}
+            _log(f"  {name:30s} {label:34s} PA {avg['pa_mpjpe_mm']:.1f}  N "
+                 f"{avg['n_mpjpe_mm']:.1f}")
         rows[name]["dictionary_3d_fit_mm"] = rep.dictionary_floor(test, d, learn)
 
     out = {
         "setup": {"quick": bool(args.quick), "K": K,
-                  "train": " ".join(args.train_subjects) + ", all cameras",
+                  "train": " ".join(args.train_subjects) + (
+                      ", all cameras" if args.cameras == "dataset" else
+                      ", 4 random virtual cameras per pose"),
+                  "cameras": args.cameras, "virtual_test_seed": args.virtual_test_seed,
                   "train_frames": n_train,
                   "test": "the reproduction's H3.6M test set", "test_frames": test.num_frames,
                   "val_frames": val.num_frames,
@@ -184,7 +210,8 @@ def main(argv=None) -> int:
         "wall_s": time.perf_counter() - t0,
     }
     args.out.mkdir(parents=True, exist_ok=True)
-    stem = "h36m_finetune_quick" if args.quick else "h36m_finetune"
+    stem = args.stem or ("h36m_finetune" + ("_virtual" if args.cameras == "virtual" else "")
+                         + ("_quick" if args.quick else ""))
     (args.out / f"{stem}.json").write_text(json.dumps(out, indent=1))
     (args.out / f"{stem}.md").write_text(markdown(out, " ".join(sys.argv)))
     plot(out, args.out / f"{stem}.png")
@@ -212,10 +239,16 @@ def markdown(out, command) -> str:
              "reproduce_h36m.md. The paper's \"Ours\" is its identity start; ours from the "
              "identity is not comparable (h36m_gap.md), so multistart stands beside it. The first "
              "column is rerun here (one core, one scheduler thread), so float32 rounding can move "
-             "it by about 0.5 mm from reproduce_h36m.md."), "",
+             "it by about 0.5 mm from reproduce_h36m.md. The \"virtual cameras\" rows lift "
+             "the same number of S9 poses, each seen by a random orthographic camera (azimuth "
+             "0-360, elevation -15..30, roll -10..10 degrees; seed "
+             f"{st.get('virtual_test_seed')}), cameras neither dictionary was trained with."), "",
              "| method | " + " | ".join(f"{n} PA / N" for n in names) + " | paper PA / N |",
              "|---|" + "---|" * (len(names) + 1)]
-    for label in ("Ours+refined", "Ours multistart", "from the true camera"):
+    for label in ("Ours+refined", "Ours multistart", "from the true camera",
+                  "virtual cameras: Ours+refined", "virtual cameras: Ours multistart"):
+        if label not in rows[names[0]]:
+            continue
         cells = [f"{rows[n][label]['pa_mpjpe_mm']:.1f} / {rows[n][label]['n_mpjpe_mm']:.1f}"
                  for n in names]
         paper = PAPER.get(label)

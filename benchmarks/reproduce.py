@@ -192,7 +192,9 @@ def learn_or_load(protocol, D, info, skeleton, desc, *, method, K, Kv, learn, ca
 # validation split. Its one home is sdm_jax.recipes.FINETUNE_RECIPES (sdm finetune's defaults).
 from sdm_jax.recipes import FINETUNE_RECIPES
 
-FINETUNE = {"h36m": dict(FINETUNE_RECIPES["h36m"])}
+# The reproduction's fine-tuned rows use the dataset's cameras (paired 2D-3D of the training
+# subjects), whatever the recipe's default: its results and cache keys stay those of that setting.
+FINETUNE = {"h36m": {k: v for k, v in FINETUNE_RECIPES["h36m"].items() if k != "cameras"}}
 FINETUNE_QUICK = {"train_frames": 32, "steps": 2, "batch_size": 8}
 FT_ROWS = (("Ours, mean start", "mean"), ("Ours multistart", "multistart"),
            ("Ours+refined", "convex"), ("from the true camera", None))
@@ -220,7 +222,7 @@ def finetune(protocol, dic, data_root, *, alpha, beta, train_subjects, train_fra
         subjects=list(train_subjects), validation=validation, train_frames=train_frames,
         steps=steps, batch_size=batch_size, learning_rate=learning_rate, schedule=schedule,
         seed=seed, alpha=alpha, beta=beta, train_hyper=train_hyper, eval_every=eval_every,
-        progress=progress)
+        progress=progress, cameras="dataset")
     return tuned, report, report.train_frames
 
 

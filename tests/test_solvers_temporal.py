@@ -156,9 +156,9 @@ def test_camera_step_decreases_and_is_per_frame_without_coupling():
     assert np.abs(odd(40.0) - base(40.0)).max() > 1e-3
 
 
-@jax.jit
-def _solve(problem, atoms, R0, c0, w, budget):
-    return T.solve(problem, atoms, R0, c0, w, budget)
+@partial(jax.jit, static_argnames="memory")
+def _solve(problem, atoms, R0, c0, w, budget, memory=0):
+    return T.solve(problem, atoms, R0, c0, w, budget, memory=memory)
 
 
 def test_solve_lowers_the_joint_objective():
@@ -185,14 +185,12 @@ def test_nearest_cameras_is_the_polar_factor():
     np.testing.assert_allclose(got, U @ Vt, atol=1e-5)
 
 
-@partial(jax.jit, static_argnames="memory")
-def _step_objectives(problem, atoms, R0, c0, w, budget, memory):
-    """The joint objective after each of ``budget.max_iter`` sweeps (no stopping), ``(n,)``."""
-    def body(s, _):
-        s = T.step(s, problem, atoms, w, budget)
-        return s, s.objective
-    state = T.init(problem, atoms, R0, c0, w, memory)
-    return jax.lax.scan(body, state, None, length=40)[1]
+def _objectives(problem, atoms, R0, c0, w, memory, n=40):
+    """The joint objective after each of ``n`` sweeps (tol 0: no early stop), ``(n,)``: the
+    solve with ``max_iter = k`` (traced, one program) is the run's first ``k`` sweeps."""
+    budget = lambda k: T.Budget(jnp.int32(k), jnp.float32(0.0), jnp.int32(5), jnp.float32(0.0))
+    return np.array([float(_solve(problem, atoms, R0, c0, w, budget(k), memory=memory).objective)
+                     for k in range(1, n + 1)])
 
 
 def test_anderson_sweeps_never_increase_the_objective_and_beat_plain_sweeps():
@@ -202,9 +200,8 @@ def test_anderson_sweeps_never_increase_the_objective_and_beat_plain_sweeps():
     atoms, problem = as_jax(Bu, Bv, X, w, ratio)
     wts = weights(0.05, 1.0, 3.0, 10.0)
     R0, c0 = jnp.asarray(R, jnp.float32), jnp.asarray(0.1 * c, jnp.float32)
-    budget = T.Budget(jnp.int32(40), jnp.float32(0.0), jnp.int32(5), jnp.float32(0.0))
-    plain = np.asarray(_step_objectives(problem, atoms, R0, c0, wts, budget, 0))
-    mixed = np.asarray(_step_objectives(problem, atoms, R0, c0, wts, budget, 5))
+    plain = _objectives(problem, atoms, R0, c0, wts, 0)
+    mixed = _objectives(problem, atoms, R0, c0, wts, 5)
     for f in (plain, mixed):
         assert np.all(np.diff(f) <= 1e-6 * np.abs(f[1:]))
     assert mixed[-1] < 0.95 * plain[-1]
