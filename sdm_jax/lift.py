@@ -622,9 +622,8 @@ def lift_parallel(x2d, dictionary, *, n_workers: int | None = None, weights=None
 
 # -- sequences: the temporal SDM --------------------------------------------------------------
 #: Default weight of :func:`lift_sequence`'s temporal prior (second differences of the pose and
-#: camera, per frame at :data:`REFERENCE_FPS`): between the values the benchmark picks on
-#: training sequences (0.3 for CMU at 0-5 px noise, 3 at 10 px and for Human3.6M;
-#: docs/temporal.md). The ``sdm lift --temporal`` default reads it from here.
+#: camera, per frame at :data:`REFERENCE_FPS`): the value the benchmark chooses on CMU training
+#: sequences (docs/temporal.md). The ``sdm lift --temporal`` default reads it from here.
 DEFAULT_SMOOTHNESS = 1.0
 #: The frame rate ``smoothness`` refers to when ``fps`` is given: the prior's weight is
 #: ``smoothness * (fps / REFERENCE_FPS) ** 4``: a motion's second differences per frame shrink
