@@ -56,10 +56,12 @@ TUNED_SR = {"h36m": 0.3, "humaneva": 0.1, "cmu": 0.1}
 #: solver, ``train_frames`` evenly spaced 2D/3D frames of ``train_subjects`` (CMU: splits). The
 #: Human3.6M recipe is the reproduction's, chosen with S8 held out (benchmarks/h36m_finetune.py,
 #: h36m_gap.md section 8); HumanEva and CMU reuse its optimiser settings, not tuned for them.
+#: ``cameras``: training 2D from random virtual cameras on the 3D alone (the paper's data regime;
+#: docs/accuracy-gap.md section 5 compares it with the dataset's own cameras).
 FINETUNE_RECIPES = {
     p: {"train_subjects": list(TRAINING_SETS[p]["subjects"]), "train_frames": 25000,
         "steps": 1500, "batch_size": 32, "learning_rate": 1e-3, "schedule": "cosine", "seed": 0,
-        "cameras": "dataset"}
+        "cameras": "virtual"}
     for p in PROTOCOLS}
 
 

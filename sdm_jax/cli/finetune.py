@@ -60,7 +60,7 @@ def add_data_flags(p, *, subjects_help: str) -> None:
                         "cameras: azimuth over 360 degrees, elevation -15..30, roll -10..10; no "
                         "calibration used), 'dataset' (h36m: the four cameras of cameras.h5 "
                         "next to --data; humaneva: C1; cmu: the orbit), or an h36m cameras.h5 "
-                        "(default: the recipe's, dataset)")
+                        "(default: the recipe's, virtual)")
     p.add_argument("--views", nargs="+", default=None,
                    help="h36m: cameras to project into, 1..4 or ids (default all four)")
     p.add_argument("--data2d", type=Path, default=None,

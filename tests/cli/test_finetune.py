@@ -62,9 +62,9 @@ def test_test_subjects_are_refused(sdm, tiny_cmu, tiny_dictionary, tmp_path, cap
 
 def test_virtual_cameras_reach_the_training_loop(tiny_cmu, tiny_dictionary, tmp_path,
                                                 monkeypatch, capsys):
-    """``--cameras virtual`` end to end with the training loop replaced by a recorder: the 2D
-    handed to it is the virtual cameras' orthographic projection, and the written dictionary
-    records the mode; ``--cameras virtual --views 1`` and ``--cameras FILE`` off h36m refused."""
+    """``--cameras virtual`` (the default) end to end with the training loop replaced by a
+    recorder: the 2D handed to it is the virtual cameras' orthographic projection, and the
+    written dictionary records the mode; ``--cameras virtual --views 1`` and ``--cameras FILE`` off h36m refused."""
     from sdm_jax import nn
 
     calls = []
@@ -79,14 +79,15 @@ def test_virtual_cameras_reach_the_training_loop(tiny_cmu, tiny_dictionary, tmp_
     args = ["finetune", "--protocol", "cmu", "--data", str(tiny_cmu), "--dictionary",
             str(tiny_dictionary), "--out", str(out), "--steps", "2", "--validation", "none",
             "--quiet"]
-    assert main(args + ["--cameras", "virtual"]) == 0
+    assert main(args) == 0                                   # the recipe's: virtual
     x2d, gt3d = calls[0]
     assert x2d.shape == (4 * 3 * 16, 2, 15)                  # 3 sequences, 4 views per pose
     np.testing.assert_allclose(x2d, gt3d[:, :2], rtol=1e-6)
     assert "trained on 192 frames of train" in capsys.readouterr().out
     ft = Dictionary.load(out).metadata["fine_tuned"]
     assert ft["cameras"] == "virtual" and ft["virtual_cameras"]["views_per_pose"] == 4
-    assert main(args) == 0 and calls[1][0].shape == (3 * 16, 2, 15)   # the recipe's: dataset
+    assert FINETUNE_RECIPES["cmu"]["cameras"] == "virtual"
+    assert main(args + ["--cameras", "dataset"]) == 0 and calls[1][0].shape == (3 * 16, 2, 15)
     assert Dictionary.load(out).metadata["fine_tuned"]["cameras"] == "dataset"
     capsys.readouterr()
     assert main(args + ["--protocol", "h36m", "--cameras", "virtual", "--views", "1"]) == 2
