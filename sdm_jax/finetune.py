@@ -3,10 +3,12 @@
 The paper learns its dictionaries from 3D poses alone (:mod:`sdm_jax.learn`); nothing in that
 objective rewards what lifting 2D needs. :func:`finetune` continues from such a dictionary with
 Adam on the PA-MPJPE of the lifted training frames, differentiated through the solver by implicit
-differentiation (:func:`sdm_jax.nn.fit`): 2D/3D pairs come from projecting the training subjects'
-3D poses with the protocol's cameras (:mod:`sdm_jax.protocols`), every frame starts from its true
-camera (a training-time choice: the gradient is that of the solution in the right basin), a
-validation split of whole sequences picks the checkpoint, and the test subjects are refused.
+differentiation (:func:`sdm_jax.nn.fit`): 2D/3D pairs come from the training subjects' 3D poses
+seen by random virtual cameras (``cameras="virtual"``, the default: 3D mocap alone) or projected
+with the protocol's own cameras (``"dataset"``; :mod:`sdm_jax.protocols`), every frame starts
+from its true camera (a training-time choice: the gradient is that of the solution in the right
+basin), a validation split of whole sequences picks the checkpoint, and the test subjects are
+refused.
 
     from sdm_jax import Dictionary
     from sdm_jax.finetune import finetune
