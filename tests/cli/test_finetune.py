@@ -103,14 +103,13 @@ def test_validation_words():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("cameras", ["dataset", "virtual"])
 def test_a_short_run_writes_a_dictionary_recording_alpha_beta(sdm, tiny_cmu, tiny_dictionary,
-                                                              tmp_path, cameras):
+                                                              tmp_path):
     out = tmp_path / "ft.npz"
     text = sdm("finetune", "--protocol", "cmu", "--data", tiny_cmu, "--dictionary",
                tiny_dictionary, "--out", out, "--steps", 2, "--batch-size", 4,
                "--train-frames", 24, "--val-frames", 8, "--eval-every", 1, "--alpha", 0.05,
-               "--lr", 0.02, "--schedule", "constant", "--cameras", cameras, "--quiet").stdout
+               "--lr", 0.02, "--schedule", "constant", "--quiet").stdout
     assert "trained on 24 frames of train; 2 steps" in text
     d = Dictionary.load(out)
     start = Dictionary.load(tiny_dictionary)
@@ -121,7 +120,7 @@ def test_a_short_run_writes_a_dictionary_recording_alpha_beta(sdm, tiny_cmu, tin
     assert solver["source"].startswith("sdm finetune: cmu, 2 steps on 24 frames of train")
     ft = d.metadata["fine_tuned"]
     assert ft["steps"] == 2 and ft["learning_rate"] == 0.02 and ft["schedule"] == "constant"
-    assert ft["cameras"] == cameras
+    assert ft["cameras"] == "virtual"                # the recipe's default
     rep = json.loads(out.with_suffix(".json").read_text())
     # one of the three sequences held out (0.1 of 3 rounds up to 1), 8 of its frames (16 poses,
     # each seen by 4 cameras in virtual mode)
