@@ -716,7 +716,9 @@ def lift_sequence(x2d, dictionary: Dictionary, *, smoothness: float = DEFAULT_SM
     Returns:
       a :class:`LiftResult` per sequence (a list for a list). ``objective`` is each frame's own
       SDM objective (without the prior); ``iterations`` and ``converged`` are the joint
-      solve's, the same for every frame (for ``smoothness = 0``: ``lift``'s).
+      solve's, the same for every frame (for ``smoothness = 0``: ``lift``'s). ``result`` is
+      ``nonfinite`` when a sweep broke down (a very stiff prior in float32 can overflow): the
+      poses are then the last finite sweep's.
     Raises:
       ValueError: bad shapes, NaN/inf, negative smoothness, bad fps (before anything is traced).
     """
@@ -809,7 +811,7 @@ def _refine_sequences(start: LiftResult, X, w, lengths, d, smoothness, fps, budg
     Y = np.asarray(temporal._shapes(jnp.asarray(c), atoms))
     Q = np.asarray(jax.vmap(complete_rotation)(jnp.asarray(R)))
     obj = np.asarray(per_frame)[:F]
-    finite = bool(np.isfinite(np.asarray(st.objective)))
+    finite = bool(np.isfinite(np.asarray(st.objective))) and not bool(st.broke_down)
     conv = np.full(F, bool(st.converged))
     code = np.full(F, alt.RESULTS.successful if conv[0] else (
         alt.RESULTS.max_steps_reached if finite else alt.RESULTS.nonfinite))

@@ -176,6 +176,30 @@ def test_solve_lowers_the_joint_objective():
     assert 1 <= int(st.iterations) <= 5
 
 
+@pytest.mark.parametrize("memory", [0, 3])
+def test_a_non_finite_sweep_is_never_kept_and_stops_the_loop(monkeypatch, memory):
+    """A sweep whose objective overflows (a very stiff prior in float32 did) leaves the last
+    finite state, marked ``broke_down``, and ends the loop instead of returning NaN poses."""
+    Bu, Bv, X, w, ratio, R, c = random_problem(4)
+    atoms, problem = as_jax(Bu, Bv, X, w, ratio)
+    wts = weights(0.1, 1.0, 3.0, 10.0)
+    R0, c0 = jnp.asarray(R, jnp.float32), jnp.asarray(0.1 * c, jnp.float32)
+    budget = T.Budget(jnp.int32(5), jnp.float32(1e-7), jnp.int32(20), jnp.float32(1e-7))
+    real, calls = T.objective, []
+
+    def overflowing(*args):      # the start is finite, every sweep after it is not
+        calls.append(1)
+        return real(*args) if len(calls) == 1 else jnp.float32(jnp.inf)
+
+    monkeypatch.setattr(T, "objective", overflowing)
+    st = jax.jit(partial(T.solve, memory=memory))(problem, atoms, R0, c0, wts, budget)
+    assert bool(st.broke_down) and not bool(st.converged)
+    assert int(st.iterations) == 1
+    np.testing.assert_array_equal(np.asarray(st.R), np.asarray(R0))
+    np.testing.assert_array_equal(np.asarray(st.c), np.asarray(c0))
+    assert float(st.objective) == pytest.approx(float(real(problem, atoms, R0, c0, wts)))
+
+
 def test_nearest_cameras_is_the_polar_factor():
     """Against the SVD polar factor ``U V^T`` in float64 NumPy."""
     rng = np.random.default_rng(5)

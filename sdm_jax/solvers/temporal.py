@@ -91,7 +91,8 @@ class State(NamedTuple):
     (rejected Anderson proposals included); converged ``()`` bool; fista ``()`` int32 FISTA
     iterations so far; hist_x, hist_g ``(F (6 + K + Kv), m + 1)`` the Anderson history, the
     flattened ``[R | c]`` each sweep started from and the one it reached (oldest first; ``(0,
-    1)`` without mixing); n_hist ``()`` int32 valid history columns."""
+    1)`` without mixing); n_hist ``()`` int32 valid history columns; broke_down ``()`` bool: a
+    plain sweep reached a non-finite objective (the state is then the last finite one)."""
 
     R: jax.Array
     c: jax.Array
@@ -103,6 +104,7 @@ class State(NamedTuple):
     hist_x: jax.Array
     hist_g: jax.Array
     n_hist: jax.Array
+    broke_down: jax.Array
 
 
 # -- the difference operators along time ------------------------------------------------------
@@ -276,8 +278,8 @@ def init(problem: Problem, atoms: Atoms, R0, c0, w: Weights, memory: int = 0) ->
     zero = jnp.zeros((), jnp.int32)
     n = R0.shape[0] * (6 + c0.shape[1]) if memory > 0 else 0
     hist = jnp.zeros((n, memory + 1), f.dtype)
-    return State(R0, c0, f, jnp.asarray(jnp.inf, f.dtype), zero, jnp.zeros((), bool), zero,
-                 hist, hist, zero)
+    no = jnp.zeros((), bool)
+    return State(R0, c0, f, jnp.asarray(jnp.inf, f.dtype), zero, no, zero, hist, hist, zero, no)
 
 
 def _flatten(R, c):
@@ -324,29 +326,33 @@ def step(state: State, problem: Problem, atoms: Atoms, w: Weights, budget: Budge
     tiny = jnp.finfo(f.dtype).tiny
     small = jnp.abs(state.objective - f) <= budget.tol * jnp.maximum(jnp.abs(f), tiny)
     # a proposal must gain more than the tolerance: a tie would stop the loop without saying
-    # whether plain sweeps still make progress
-    accept = ~proposed | ((f <= state.objective) & ~small)
+    # whether plain sweeps still make progress. A non-finite sweep is never kept (very stiff
+    # priors in float32 can overflow); after a plain one the loop stops at the last finite state
+    finite = jnp.isfinite(f)
+    accept = finite & (~proposed | ((f <= state.objective) & ~small))
     new = State(R, c, f, state.objective, state.iterations + 1, accept & small,
-                state.fista + its, state.hist_x, state.hist_g, state.n_hist)
-    if state.hist_x.shape[-1] < 2:
-        return new
-    push = lambda h, v: jnp.concatenate([h[:, 1:], v[:, None]], axis=1)
-    new = new._replace(hist_x=push(state.hist_x, _flatten(R0, c0)),
-                       hist_g=push(state.hist_g, _flatten(R, c)),
-                       n_hist=jnp.minimum(state.n_hist + 1, state.hist_x.shape[-1]))
+                state.fista + its, state.hist_x, state.hist_g, state.n_hist, state.broke_down)
+    if state.hist_x.shape[-1] >= 2:
+        push = lambda h, v: jnp.concatenate([h[:, 1:], v[:, None]], axis=1)
+        new = new._replace(hist_x=push(state.hist_x, _flatten(R0, c0)),
+                           hist_g=push(state.hist_g, _flatten(R, c)),
+                           n_hist=jnp.minimum(state.n_hist + 1, state.hist_x.shape[-1]))
     rejected = state._replace(iterations=state.iterations + 1, fista=state.fista + its,
-                              n_hist=jnp.minimum(state.n_hist, 1))
+                              n_hist=jnp.minimum(state.n_hist, 1),
+                              broke_down=state.broke_down | (~proposed & ~finite))
     return jax.tree.map(lambda a, b: jnp.where(accept, a, b), new, rejected)
 
 
 def solve(problem: Problem, atoms: Atoms, R0, c0, w: Weights, budget: Budget,
           n_newton: int = 4, memory: int = 0) -> State:
     """Block sweeps from ``(R0, c0)`` until the objective's relative change is below ``tol``,
-    ``max_iter`` sweeps, or a non-finite objective; Anderson mixing over ``memory`` (static)
+    ``max_iter`` sweeps, or a non-finite objective (at the start, or after a plain sweep:
+    ``broke_down``, the last finite state returned); Anderson mixing over ``memory`` (static)
     sweeps when ``memory > 0``. Returns the final :class:`State`."""
 
     def cond(s):
-        return (s.iterations < budget.max_iter) & ~s.converged & jnp.isfinite(s.objective)
+        return ((s.iterations < budget.max_iter) & ~s.converged & jnp.isfinite(s.objective)
+                & ~s.broke_down)
 
     return jax.lax.while_loop(cond, lambda s: step(s, problem, atoms, w, budget, n_newton),
                               init(problem, atoms, R0, c0, w, memory))
