@@ -46,7 +46,7 @@ sys.path.insert(0, str(REPO))
 PX_PER_MM = 0.4
 CENTRE_PX = 500.0
 NOISES = (0.0, 5.0, 10.0)
-SMOOTHNESS_GRID = (0.3, 1.0, 3.0, 10.0)
+SMOOTHNESS_GRID = (0.3, 1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0)
 ONE_EURO_GRID = [(mc, b) for mc in (0.3, 1.0, 3.0, 10.0) for b in (0.0, 0.003, 0.03)]
 SAVGOL_GRID = [(wl, po) for wl in (9, 17, 33, 65) for po in (2, 3)]
 
