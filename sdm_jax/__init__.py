@@ -13,6 +13,7 @@ except PackageNotFoundError:  # running from a source tree that was not installe
 
 from sdm_jax import data, io, metrics
 from sdm_jax.adjoint import Implicit, Unrolled
+from sdm_jax.augment import definition_map, jitter_definitions, random_definition_maps
 from sdm_jax.dictionary import DEFAULT_ALPHA, DEFAULT_BETA, DEFAULT_INIT, Dictionary
 from sdm_jax.implicit import DiffSolution, solve_differentiable
 from sdm_jax.learn import (
@@ -66,11 +67,13 @@ __all__ = [
     "convex_init",
     "convex_relaxation",
     "data",
+    "definition_map",
     "encode",
     "evaluate",
     "from_coco17",
     "get_skeleton",
     "io",
+    "jitter_definitions",
     "learn_dictionary",
     "lift",
     "lift_parallel",
@@ -85,6 +88,7 @@ __all__ = [
     "pmp",
     "prepare_training_poses",
     "prox_spectral_norm",
+    "random_definition_maps",
     "reconstruction_error",
     "sdm_objective",
     "shape_camera",

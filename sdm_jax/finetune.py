@@ -48,7 +48,7 @@ SCHEDULES = ("constant", "cosine")
 CAMERA_MODES = ("virtual", "dataset")
 #: build_virtual options ``build_options`` may hold in virtual mode.
 _VIRTUAL_OPTIONS = ("actions", "stride", "allow_pickle", "views_per_pose", "elevation_deg",
-                    "roll_deg", "noise_std")
+                    "roll_deg", "noise_std", "jitter_definitions")
 STARTS = ("true", "identity")
 RECIPE_KEYS = ("train_subjects", "train_frames", "steps", "batch_size", "learning_rate",
                "schedule", "seed", "cameras")
@@ -140,8 +140,8 @@ def training_frames(protocol: str, data, subjects, *, cameras=None, max_frames: 
       build_options: more keyword arguments of :func:`sdm_jax.protocols.build_protocol`
         (``views``, ``actions``, ``data2d``, ``camera``, ``allow_pickle``, ``stride``, ...) or,
         in virtual mode, of :func:`~sdm_jax.protocols.build_virtual` (``views_per_pose``,
-        ``elevation_deg``, ``roll_deg``, ``noise_std``, ``actions``, ``stride``,
-        ``allow_pickle``).
+        ``elevation_deg``, ``roll_deg``, ``noise_std``, ``jitter_definitions``, ``actions``,
+        ``stride``, ``allow_pickle``).
       seed: the virtual cameras' seed.
     Returns:
       :class:`~sdm_jax.protocols.ProtocolSet`: ``x2d (F, 2, P)`` (pixels; mm for CMU),
@@ -486,7 +486,7 @@ def finetune(dictionary: Dictionary, data, *, protocol: str | None = None, camer
     if rec["cameras"] == "virtual":
         record["virtual_cameras"] = {k: train.settings[k] for k in
                                      ("views_per_pose", "elevation_deg", "roll_deg",
-                                      "noise_std_mm", "seed")}
+                                      "noise_std_mm", "seed", "jitter_definitions")}
     tuned = res.layer.to_dictionary(skeleton=dictionary.skeleton,
                                     metadata={**dictionary.metadata, "fine_tuned": record})
     how = "learned" if train_hyper else "kept"

@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from sdm_jax import metrics
+from sdm_jax.augment import random_definition_maps
 from sdm_jax.data import cmu as cmu_data
 from sdm_jax.data import h36m as h36m_data
 from sdm_jax.data import humaneva as he_data
@@ -286,7 +287,8 @@ def _sequences(name, data, subjects, actions, allow_pickle):
 def build_virtual(name: str, data, *, subjects=None, actions=None, views_per_pose: int = 4,
                   seed: int = 0, elevation_deg=VIRTUAL_ELEVATION_DEG,
                   roll_deg=VIRTUAL_ROLL_DEG, noise_std: float = 0.0, stride: int = 1,
-                  max_frames: int | None = None, allow_pickle: bool = False) -> ProtocolSet:
+                  max_frames: int | None = None, allow_pickle: bool = False,
+                  jitter_definitions: bool = False) -> ProtocolSet:
     """A dataset's 3D poses seen by random orthographic cameras (no calibration used).
 
     Every pose is seen ``views_per_pose`` times, each time by its own camera
@@ -302,6 +304,9 @@ def build_virtual(name: str, data, *, subjects=None, actions=None, views_per_pos
       noise_std: std of Gaussian 2D noise in mm (the 2D unit here).
       stride: keep every ``stride``-th frame of each sequence; max_frames: then at most this
         many frames, evenly spaced.
+      jitter_definitions: each view also moves the joints to a random joint definition
+        (:func:`sdm_jax.augment.random_definition_maps`; ``cmu15`` and ``humaneva15`` only), in
+        its 2D and its 3D alike.
     Returns:
       :class:`ProtocolSet` named ``name``: ``x2d (F, 2, P)`` orthographic mm, ``gt3d`` the
       camera-frame mm, root-centred, ``mm_per_unit`` 1, ``views`` ``"virtual"``.
@@ -318,12 +323,17 @@ def build_virtual(name: str, data, *, subjects=None, actions=None, views_per_pos
     n_poses = sum(q.positions[::st].shape[0] for q in seqs)
     Q = random_rotations(n_poses * int(views_per_pose), seed, elevation_deg=elevation_deg,
                          roll_deg=roll_deg).reshape(int(views_per_pose), n_poses, 3, 3)
+    if jitter_definitions:
+        M = random_definition_maps(n_poses * int(views_per_pose), skeleton=_SKELETONS[name],
+                                   seed=np.random.default_rng([int(seed), 1])
+                                   ).reshape(int(views_per_pose), n_poses, *(2 * [get_skeleton(_SKELETONS[name]).num_joints]))
     parts, at = [], 0
     for i, seq in enumerate(seqs):
-        X = _root_centre(seq.positions[::st] * 1000.0)
+        X = seq.positions[::st] * 1000.0
         n = X.shape[0]
         for v in range(int(views_per_pose)):
-            cam = np.einsum("fij,fjp->fip", Q[v, at:at + n], X)
+            Xv = np.einsum("fjp,fcp->fcj", M[v, at:at + n], X) if jitter_definitions else X
+            cam = np.einsum("fij,fjp->fip", Q[v, at:at + n], _root_centre(Xv))
             x2d = cam[:, :2].copy()
             if noise_std:
                 x2d = add_noise_2d(x2d, noise_std, seed=seed + 7919 * (i * views_per_pose + v))
@@ -336,7 +346,8 @@ def build_virtual(name: str, data, *, subjects=None, actions=None, views_per_pos
                 "max_frames": max_frames, "sequences": len(seqs),
                 "camera": "virtual orthographic", "views_per_pose": int(views_per_pose),
                 "seed": int(seed), "elevation_deg": [float(v) for v in elevation_deg],
-                "roll_deg": [float(v) for v in roll_deg], "noise_std_mm": float(noise_std)}
+                "roll_deg": [float(v) for v in roll_deg], "noise_std_mm": float(noise_std),
+                "jitter_definitions": bool(jitter_definitions)}
     return _assemble(name, _SKELETONS[name], parts, settings, max_frames)
 
 

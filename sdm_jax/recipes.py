@@ -24,6 +24,11 @@ PROTOCOLS = ("h36m", "humaneva", "cmu")
 LEARN_DEFAULTS = {"gamma": 0.01, "eta": 1.0, "steps": 300, "batch_size": 512, "seed": 0,
                   "learning_rate": 1e-2}
 
+#: ``sdm learn``'s data augmentation: copies of each training pose under random joint
+#: definitions (:func:`sdm_jax.augment.jitter_definitions`); 0 keeps the dataset's own
+#: convention only, as the paper does.
+DEFINITION_COPIES = 0
+
 #: Training data of each protocol: joint set, training subjects (CMU: splits), subsampling.
 TRAINING_SETS = {
     "h36m": {"skeleton": "h36m17", "subjects": ("S1", "S5", "S6", "S7", "S8"), "every": 1},
@@ -35,15 +40,16 @@ TRAINING_SETS = {
 
 #: ``sdm learn``'s defaults: :data:`LEARN_DEFAULTS` with the protocol's K and overrides, plus
 #: ``method``, ``Kv`` (``None`` = ``K``) and the training set.
+_LEARN_BASE = {**LEARN_DEFAULTS, "definition_copies": DEFINITION_COPIES}
 LEARN_RECIPES = {
-    "h36m": {**LEARN_DEFAULTS, "K": 258, "Kv": None, "method": "sdm",
+    "h36m": {**_LEARN_BASE, "K": 258, "Kv": None, "method": "sdm",
              # gamma 0.01 gives ~32-100 active atoms per unit-RMS pose, a model so expressive
              # that lifting is ambiguous; 0.1 gives ~4 and lifts better (h36m_gap.md). Adam above
              # ~3e-3 makes the objective rise at this gamma.
              "gamma": 0.1, "learning_rate": 3e-3, **TRAINING_SETS["h36m"]},
-    "humaneva": {**LEARN_DEFAULTS, "K": 168, "Kv": None, "method": "sdm",
+    "humaneva": {**_LEARN_BASE, "K": 168, "Kv": None, "method": "sdm",
                  **TRAINING_SETS["humaneva"]},
-    "cmu": {**LEARN_DEFAULTS, "K": 158, "Kv": None, "method": "sdm", **TRAINING_SETS["cmu"]},
+    "cmu": {**_LEARN_BASE, "K": 158, "Kv": None, "method": "sdm", **TRAINING_SETS["cmu"]},
 }
 
 #: ``(alpha, beta)`` chosen by the reproduction on each protocol's validation frames for the

@@ -61,6 +61,11 @@ def add_data_flags(p, *, subjects_help: str) -> None:
                         "calibration used), 'dataset' (h36m: the four cameras of cameras.h5 "
                         "next to --data; humaneva: C1; cmu: the orbit), or an h36m cameras.h5 "
                         "(default: the recipe's, virtual)")
+    p.add_argument("--jitter-definitions", action="store_true",
+                   help="virtual cameras only: every training view also moves the joints to a "
+                        "random joint definition (pelvis height, hip and shoulder width, bone "
+                        "proportions; sdm_jax.augment), in its 2D and 3D alike; cmu and "
+                        "humaneva only")
     p.add_argument("--views", nargs="+", default=None,
                    help="h36m: cameras to project into, 1..4 or ids (default all four)")
     p.add_argument("--data2d", type=Path, default=None,
@@ -78,13 +83,19 @@ def add_data_flags(p, *, subjects_help: str) -> None:
 def build_options(args) -> dict:
     """The protocol builder's options from the data flags (only those that apply)."""
     opts = {}
-    if args.cameras == "virtual":
+    cameras = FINETUNE_RECIPES[args.protocol]["cameras"] if args.cameras is None else args.cameras
+    if cameras == "virtual":
         given = [f for f, v in (("--views", args.views), ("--data2d", args.data2d),
                                 ("--camera", args.camera)) if v is not None]
         if given:
             raise ValueError(f"{' and '.join(given)} select dataset cameras: not with "
                              "--cameras virtual")
-        return {"allow_pickle": args.allow_pickle} if args.protocol != "cmu" else {}
+        opts = {"allow_pickle": args.allow_pickle} if args.protocol != "cmu" else {}
+        if args.jitter_definitions:
+            opts["jitter_definitions"] = True
+        return opts
+    if args.jitter_definitions:
+        raise ValueError("--jitter-definitions needs --cameras virtual")
     if args.protocol == "h36m":
         if args.views is not None:
             opts["views"] = args.views

@@ -14,7 +14,7 @@ from sdm_jax.recipes import LEARN_RECIPES, PROTOCOLS, TUNED, TUNED_SR
 # flag -> recipe key
 _FLAGS = {"K": "K", "Kv": "Kv", "gamma": "gamma", "eta": "eta", "method": "method",
           "steps": "steps", "batch_size": "batch_size", "lr": "learning_rate", "seed": "seed",
-          "every": "every"}
+          "every": "every", "jitter_definitions": "definition_copies"}
 
 
 def _per_protocol(key: str) -> str:
@@ -59,6 +59,12 @@ def register(subparsers) -> argparse.ArgumentParser:
                    help=f"peak Adam step (default: {_per_protocol('learning_rate')})")
     p.add_argument("--seed", type=int, default=None,
                    help=f"seed of the initial atoms and batches (default: {_per_protocol('seed')})")
+    p.add_argument("--jitter-definitions", type=int, default=None, metavar="COPIES",
+                   help="add COPIES copies of every training pose with its joints moved to "
+                        "random joint definitions (pelvis height, hip and shoulder width, bone "
+                        "proportions; sdm_jax.augment.DEFINITION_RANGES), so the atoms also "
+                        "fit other datasets' conventions; cmu15 and humaneva15 only (default: "
+                        f"{_per_protocol('definition_copies')})")
     p.add_argument("--allow-pickle", action="store_true",
                    help="allow reading pickled inputs (the HumanEva 3D file); trusted files only")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -81,6 +87,7 @@ def settings(args) -> dict:
 
 
 def run(args) -> int:
+    from sdm_jax.augment import jitter_definitions
     from sdm_jax.learn import learn_dictionary, prepare_training_poses
     from sdm_jax.recipes import load_training_poses, tuned_hyperparameters
 
@@ -88,6 +95,11 @@ def run(args) -> int:
     poses, skeleton, desc = load_training_poses(args.protocol, args.data,
                                                 subjects=r["subjects"], every=r["every"],
                                                 allow_pickle=args.allow_pickle)
+    if r["definition_copies"]:
+        poses = jitter_definitions(poses, skeleton=skeleton, copies=r["definition_copies"],
+                                   seed=r["seed"])
+        desc += (f"; plus {r['definition_copies']} copies under random joint definitions "
+                 f"(sdm_jax.augment), {len(poses)} poses")
     print(f"sdm learn: {desc}")
     D, info = prepare_training_poses(poses, skeleton=skeleton)
     dic, hist = learn_dictionary(

@@ -96,6 +96,40 @@ def test_virtual_cameras_reach_the_training_loop(tiny_cmu, tiny_dictionary, tmp_
     assert "--cameras FILE (a cameras.h5) applies to h36m only" in capsys.readouterr().err
 
 
+def test_jittered_definitions_reach_the_training_loop(tiny_cmu, tiny_dictionary, tmp_path,
+                                                     monkeypatch, capsys):
+    """``--jitter-definitions``: every virtual view of a pose has its own joint definition (the
+    hip width differs between the views of one pose, in 3D and 2D alike); refused with dataset
+    cameras."""
+    from sdm_jax import nn
+
+    calls = []
+
+    def record(layer, x2d, gt3d, **kw):
+        calls.append((x2d, gt3d))
+        return nn.FitResult(layer=layer, losses=[1.0] * kw["steps"], wall_s=0.0, validation=[],
+                            best_step=kw["steps"])
+
+    monkeypatch.setattr(nn, "fit", record)
+    out = tmp_path / "ft.npz"
+    args = ["finetune", "--protocol", "cmu", "--data", str(tiny_cmu), "--dictionary",
+            str(tiny_dictionary), "--out", str(out), "--steps", "2", "--validation", "none",
+            "--quiet"]
+    assert main(args) == 0 and main(args + ["--jitter-definitions"]) == 0
+    # (sequences, views, frames): the frames come sequence by sequence, view by view
+    hip_width = [np.linalg.norm(g[:, :, 1] - g[:, :, 4], axis=1).reshape(3, 4, 16)
+                 for _, g in calls]                          # cmu15 RHip, LHip
+    assert np.ptp(hip_width[0], axis=1).max() < 1e-3         # the same body in every view
+    spread = np.ptp(hip_width[1], axis=1) / hip_width[0][:, 0]
+    assert np.median(spread) > 0.1
+    np.testing.assert_allclose(calls[1][0], calls[1][1][:, :2], rtol=1e-6)
+    assert Dictionary.load(out).metadata["fine_tuned"]["virtual_cameras"][
+        "jitter_definitions"] is True
+    capsys.readouterr()
+    assert main(args + ["--cameras", "dataset", "--jitter-definitions"]) == 2
+    assert "--jitter-definitions needs --cameras virtual" in capsys.readouterr().err
+
+
 def test_validation_words():
     assert parse_validation(None) == 0.1 and parse_validation(["0.2"]) == 0.2
     assert parse_validation(["none"]) is None and parse_validation(["S8"]) == ["S8"]

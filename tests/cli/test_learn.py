@@ -74,3 +74,18 @@ def test_learn_bad_data(tmp_path, capsys):
     assert main(["learn", "--protocol", "cmu", "--data", str(tmp_path / "none.npz"), "--out",
                  str(tmp_path / "d.npz")]) == 2
     assert "sdm learn: error: cmu data file not found" in capsys.readouterr().err
+
+
+def test_learn_with_jittered_joint_definitions(sdm, tiny_cmu, tmp_path, example):
+    out = tmp_path / "j.npz"
+    text = sdm("learn", "--protocol", "cmu", "--data", tiny_cmu, "--every", 1, "--K", 8,
+               "--steps", 5, "--batch-size", 16, "--jitter-definitions", 2, "--out", out,
+               "--quiet").stdout
+    F = example[0].shape[0]
+    assert (f"{2 * F} poses, skeleton cmu15; plus 2 copies under random joint definitions (sdm_jax.augment), "
+            f"{6 * F} poses") in text
+    meta = Dictionary.load(out).metadata
+    assert meta["recipe"]["definition_copies"] == 2
+    assert meta["normalisation"]["num_poses"] == 6 * F
+    assert 0 < meta["final_objective"] < 1.0
+    assert LEARN_RECIPES["cmu"]["definition_copies"] == 0
