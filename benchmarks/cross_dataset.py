@@ -20,8 +20,8 @@ ground-truth 2D of
 * test sets: 2,000 frames of the CMU test split and of Human3.6M S9, all 2,509 HumanEva-I
   Validate frames (camera C1).
 
-Writes ``cross_dataset.json``, ``cross_dataset.md`` and ``cross_dataset.png``. About 15 minutes on
-2 CPU cores.
+Writes ``cross_dataset.json``, ``cross_dataset.md`` and ``cross_dataset.png``. About 8 minutes on
+2 CPU cores (3 when the learned dictionaries are already in ``--work``).
 """
 
 from __future__ import annotations
@@ -86,7 +86,7 @@ def plot(report: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     names = list(report["dictionaries"])
-    tests = [s for s, v in report["sets"].items() if v["split"] == "test"]
+    tests = [s for s, v in report["sets"].items() if v["role"] == "test"]
     fig, ax = plt.subplots(figsize=(8, 3.8))
     w = 0.8 / len(names)
     for i, n in enumerate(names):
@@ -105,7 +105,7 @@ def table(report: dict) -> str:
     names = list(report["dictionaries"])
     lines = []
     for split in ("validation", "test"):
-        cols = [s for s, v in report["sets"].items() if v["split"] == split]
+        cols = [s for s, v in report["sets"].items() if v["role"] == split]
         lines += [f"**{split}** (PA-MPJPE, action average, mm; pelvis PA error in brackets)", "",
                   "| dictionary | alpha | beta | " + " | ".join(cols) + " | mean |",
                   "|---|---|---|" + "---|" * (len(cols) + 1)]
@@ -117,7 +117,17 @@ def table(report: dict) -> str:
             lines.append(f"| {n} | {hp['alpha']:g} | {hp['beta']:g} | " + " | ".join(cells)
                          + f" | {np.mean(vals):.1f} |")
         lines.append("")
-    return "\n".join(lines)
+    lines += ["**dictionaries**", ""]
+    for n, hp in report["dictionaries"].items():
+        what = f"K = Kv = {hp['K']}; learned on {hp['training_set']}"
+        ft = hp["fine_tuned"]
+        if ft:
+            vc = ft.get("virtual_cameras") or {}
+            what += (f"; then `sdm finetune --protocol {ft['protocol']}` ({ft['cameras']} "
+                     f"cameras, {ft['steps']} steps, {ft['train_frames']} frames"
+                     + (", --jitter-definitions" if vc.get("jitter_definitions") else "") + ")")
+        lines.append(f"* `{n}`: {what}.")
+    return "\n".join(lines) + "\n"
 
 
 def main(argv=None) -> int:
@@ -148,14 +158,19 @@ def main(argv=None) -> int:
               "sets": {}, "dictionaries": {}, "results": {}}
     all_sets = sets(args.data_root)
     for s, (split, protocol, opts) in all_sets.items():
-        report["sets"][s] = {"split": split, "protocol": protocol,
+        report["sets"][s] = {"role": split, "protocol": protocol,
                              **{k: (str(v) if isinstance(v, Path) else v)
                                 for k, v in opts.items()}}
     for name, path in paths.items():
         d = Dictionary.load(path)
-        report["dictionaries"][name] = {"path": str(path), "K": d.K, "Kv": d.Kv,
-                                        **{k: d.hyperparameters[k] for k in ("alpha", "beta")},
-                                        "training_set": d.metadata.get("training_set")}
+        ft = d.metadata.get("fine_tuned")
+        report["dictionaries"][name] = {
+            "path": str(path), "K": d.K, "Kv": d.Kv,
+            **{k: d.hyperparameters[k] for k in ("alpha", "beta")},
+            "training_set": d.metadata.get("training_set"),
+            "fine_tuned": None if ft is None else {
+                k: ft.get(k) for k in ("protocol", "cameras", "steps", "train_frames",
+                                       "virtual_cameras")}}
         report["results"][name] = {}
         for s, (_, protocol, opts) in all_sets.items():
             r = evaluate(protocol, d, **opts)
