@@ -324,9 +324,10 @@ def build_virtual(name: str, data, *, subjects=None, actions=None, views_per_pos
     Q = random_rotations(n_poses * int(views_per_pose), seed, elevation_deg=elevation_deg,
                          roll_deg=roll_deg).reshape(int(views_per_pose), n_poses, 3, 3)
     if jitter_definitions:
+        P = get_skeleton(_SKELETONS[name]).num_joints
         M = random_definition_maps(n_poses * int(views_per_pose), skeleton=_SKELETONS[name],
-                                   seed=np.random.default_rng([int(seed), 1])
-                                   ).reshape(int(views_per_pose), n_poses, *(2 * [get_skeleton(_SKELETONS[name]).num_joints]))
+                                   seed=np.random.default_rng([int(seed), 1]))
+        M = M.reshape(int(views_per_pose), n_poses, P, P)
     parts, at = [], 0
     for i, seq in enumerate(seqs):
         X = seq.positions[::st] * 1000.0
