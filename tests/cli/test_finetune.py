@@ -60,11 +60,9 @@ def test_test_subjects_are_refused(sdm, tiny_cmu, tiny_dictionary, tmp_path, cap
     assert not out.exists()
 
 
-def test_virtual_cameras_reach_the_training_loop(tiny_cmu, tiny_dictionary, tmp_path,
-                                                monkeypatch, capsys):
-    """``--cameras virtual`` (the default) end to end with the training loop replaced by a
-    recorder: the 2D handed to it is the virtual cameras' orthographic projection, and the
-    written dictionary records the mode; ``--cameras virtual --views 1`` and ``--cameras FILE`` off h36m refused."""
+@pytest.fixture
+def recorded_fit(monkeypatch):
+    """``nn.fit`` replaced by a recorder: the list of ``(x2d, gt3d)`` it was handed."""
     from sdm_jax import nn
 
     calls = []
@@ -75,10 +73,23 @@ def test_virtual_cameras_reach_the_training_loop(tiny_cmu, tiny_dictionary, tmp_
                             best_step=kw["steps"])
 
     monkeypatch.setattr(nn, "fit", record)
-    out = tmp_path / "ft.npz"
-    args = ["finetune", "--protocol", "cmu", "--data", str(tiny_cmu), "--dictionary",
-            str(tiny_dictionary), "--out", str(out), "--steps", "2", "--validation", "none",
+    return calls
+
+
+def _short_args(data, dictionary, out):
+    return ["finetune", "--protocol", "cmu", "--data", str(data), "--dictionary",
+            str(dictionary), "--out", str(out), "--steps", "2", "--validation", "none",
             "--quiet"]
+
+
+def test_virtual_cameras_reach_the_training_loop(tiny_cmu, tiny_dictionary, tmp_path,
+                                                recorded_fit, capsys):
+    """``--cameras virtual`` (the default) end to end with the training loop replaced by a
+    recorder: the 2D handed to it is the virtual cameras' orthographic projection, and the
+    written dictionary records the mode; ``--cameras virtual --views 1`` and ``--cameras FILE`` off h36m refused."""
+    calls = recorded_fit
+    out = tmp_path / "ft.npz"
+    args = _short_args(tiny_cmu, tiny_dictionary, out)
     assert main(args) == 0                                   # the recipe's: virtual
     x2d, gt3d = calls[0]
     assert x2d.shape == (4 * 3 * 16, 2, 15)                  # 3 sequences, 4 views per pose
@@ -97,24 +108,13 @@ def test_virtual_cameras_reach_the_training_loop(tiny_cmu, tiny_dictionary, tmp_
 
 
 def test_jittered_definitions_reach_the_training_loop(tiny_cmu, tiny_dictionary, tmp_path,
-                                                     monkeypatch, capsys):
+                                                     recorded_fit, capsys):
     """``--jitter-definitions``: every virtual view of a pose has its own joint definition (the
     hip width differs between the views of one pose, in 3D and 2D alike); refused with dataset
     cameras."""
-    from sdm_jax import nn
-
-    calls = []
-
-    def record(layer, x2d, gt3d, **kw):
-        calls.append((x2d, gt3d))
-        return nn.FitResult(layer=layer, losses=[1.0] * kw["steps"], wall_s=0.0, validation=[],
-                            best_step=kw["steps"])
-
-    monkeypatch.setattr(nn, "fit", record)
+    calls = recorded_fit
     out = tmp_path / "ft.npz"
-    args = ["finetune", "--protocol", "cmu", "--data", str(tiny_cmu), "--dictionary",
-            str(tiny_dictionary), "--out", str(out), "--steps", "2", "--validation", "none",
-            "--quiet"]
+    args = _short_args(tiny_cmu, tiny_dictionary, out)
     assert main(args) == 0 and main(args + ["--jitter-definitions"]) == 0
     # (sequences, views, frames): the frames come sequence by sequence, view by view
     hip_width = [np.linalg.norm(g[:, :, 1] - g[:, :, 4], axis=1).reshape(3, 4, 16)
