@@ -343,24 +343,23 @@ def tune(val, dics, grid, log):
     out = {"sdm": [], "sr": [], "convex": []}
     for a in grid["alpha"]:
         for b in grid["beta"]:
-            r_auto, _ = run(val, dics["sdm"], "sdm", a, b, "auto")
+            r_id, _ = run(val, dics["sdm"], "sdm", a, b, "identity")
             r_ms, _ = run(val, dics["sdm"], "sdm", a, b, "multistart",
                           lift_options={"n_starts": 4})  # = N_STARTS by default
-            out["sdm"].append({"alpha": a, "beta": b, "mean_start_pa": r_auto["pa_mpjpe_mm"],
+            out["sdm"].append({"alpha": a, "beta": b, "identity_pa": r_id["pa_mpjpe_mm"],
                                "multistart4_pa": r_ms["pa_mpjpe_mm"]})
-            log(f"  tune sdm alpha={a} beta={b}: mean-shape start "
-                f"{r_auto['pa_mpjpe_mm']:.1f}, multistart(4) {r_ms['pa_mpjpe_mm']:.1f} mm")
+            log(f"  tune sdm alpha={a} beta={b}: identity {r_id['pa_mpjpe_mm']:.1f}, "
+                f"multistart(4) {r_ms['pa_mpjpe_mm']:.1f} mm")
     for a in grid["sr_alpha"]:
         r, _ = run(val, dics["sr"], "sr", a, 0.0)
         out["sr"].append({"alpha": a, "pa": r["pa_mpjpe_mm"]})
     for lam in grid["convex_lam"]:
         r, _ = run(val, dics["sr"], "convex", lam, 0.0)
         out["convex"].append({"lam": lam, "pa": r["pa_mpjpe_mm"]})
-    # The SDM pair is chosen by the mean of the two starts' errors: one pair serves every SDM row.
-    # Not the identity start's: which basin it lands in changes with float32 rounding (its
-    # HumanEva validation error moved 85 -> 94 mm between two versions of the solver), and
-    # with it the chosen pair.
-    best = min(out["sdm"], key=lambda p: p["mean_start_pa"] + p["multistart4_pa"])
+    # The SDM pair is chosen by the mean of the two inits' errors: one pair serves every SDM row.
+    # The identity term is fragile (which basin it lands in changes with float32 rounding), so
+    # close pairs can swap between versions of the solver; docs/results.md has the measurements.
+    best = min(out["sdm"], key=lambda p: p["identity_pa"] + p["multistart4_pa"])
     chosen = {"alpha": best["alpha"], "beta": best["beta"],
               "sr_alpha": min(out["sr"], key=lambda p: p["pa"])["alpha"],
               "convex_lam": min(out["convex"], key=lambda p: p["pa"])["lam"]}
@@ -550,7 +549,7 @@ def run_protocol(protocol, args) -> dict:
         "learning": learn,
         "tuned_hyperparameters": tuned,
         "tuning": {"grid": grid, "validation": val.settings, "points": tune_points,
-                   "rule": "SDM: min over the grid of mean-shape start + multistart(4 starts) PA-MPJPE; "
+                   "rule": "SDM: min over the grid of identity + multistart(4 starts) PA-MPJPE; "
                            "SR alpha and convex lambda: min PA-MPJPE"},
         "test_set": test.settings,
         "subsampling": {"test": test_kw, "validation_frames": val.num_frames,
