@@ -208,7 +208,8 @@ def test_virtual_cameras_train_on_3d_alone(recorder, tmp_path):
     ft = out.metadata["fine_tuned"]
     assert ft["cameras"] == "virtual" == rep.settings["cameras"]
     assert ft["virtual_cameras"] == {"views_per_pose": 4, "elevation_deg": [-15.0, 30.0],
-                                     "roll_deg": [-10.0, 10.0], "noise_std_mm": 0.0, "seed": 0}
+                                     "roll_deg": [-10.0, 10.0], "noise_std_mm": 0.0, "seed": 0,
+                                     "jitter_definitions": False}
     # the dataset's own 2D (CMU: the orbit) is another set of frames
     _, rep2 = finetune(d, path, protocol="cmu", cameras="dataset", validation=0.34, steps=2,
                        progress=False)
