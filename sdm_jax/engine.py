@@ -20,6 +20,7 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 
 def bucket(n: int, batch_size: int, smallest: int = 16) -> int:
@@ -32,6 +33,30 @@ def bucket(n: int, batch_size: int, smallest: int = 16) -> int:
     while b < n and b < batch_size:
         b *= 4
     return min(b, batch_size) if n > smallest else b
+
+
+def multiple(n: int, k: int) -> int:
+    """``n`` rounded up to a multiple of ``k``."""
+    return -(-n // k) * k
+
+
+def resolve_mesh(mesh) -> Mesh | None:
+    """``None``, a :class:`jax.sharding.Mesh`, or ``"all"``: a one-axis ``("frames",)`` mesh of
+    ``jax.devices()`` (every device of every process)."""
+    if mesh is None or isinstance(mesh, Mesh):
+        return mesh
+    if isinstance(mesh, str) and mesh == "all":
+        return Mesh(np.asarray(jax.devices()), ("frames",))
+    raise ValueError(f"mesh must be a jax.sharding.Mesh, 'all' or None, got {mesh!r}")
+
+
+def placer(mesh: Mesh | None) -> Callable:
+    """``a -> jax.Array``: onto the default device (``mesh=None``), or split along its leading
+    (frame) axis over every device of ``mesh`` (all its axes, flattened)."""
+    if mesh is None:
+        return jnp.asarray
+    sharding = NamedSharding(mesh, PartitionSpec(tuple(mesh.axis_names)))
+    return lambda a: jax.device_put(a, sharding)
 
 
 def usable_cores() -> int:
@@ -52,17 +77,19 @@ def _pad_rows(a: np.ndarray, n: int) -> np.ndarray:
     return a if a.shape[0] >= n else np.concatenate([a, np.repeat(a[:1], n - a.shape[0], 0)])
 
 
-def map_chunks(fn: Callable, arrays, chunk: int):
+def map_chunks(fn: Callable, arrays, chunk: int, mesh: Mesh | None = None):
     """``fn`` (a jitted batched function) over ``arrays`` (tuple of ``(F, ...)`` NumPy arrays) in
     chunks of a fixed size ``bucket(F, chunk, 64)`` (the last padded), so repeated calls reuse
-    one compiled program. Returns ``fn``'s output pytree as NumPy arrays with leading axis F."""
+    one compiled program; with a ``mesh`` each chunk is split over its devices. Returns
+    ``fn``'s output pytree as NumPy arrays with leading axis F."""
     F = arrays[0].shape[0]
-    B = bucket(F, chunk, smallest=64)
+    put = placer(mesh)
+    B = multiple(bucket(F, chunk, smallest=64), 1 if mesh is None else mesh.devices.size)
     outs = []
     for i in range(0, F, B):
         part = [a[i:i + B] for a in arrays]
         n = part[0].shape[0]
-        out = jax.device_get(fn(*(jnp.asarray(_pad_rows(p, B)) for p in part)))
+        out = jax.device_get(fn(*(put(_pad_rows(p, B)) for p in part)))
         outs.append(jax.tree.map(lambda a, n=n: np.asarray(a)[:n], out))
     return jax.tree.map(lambda *a: np.concatenate(a), *outs)
 
@@ -115,8 +142,8 @@ def _set_rows(tree, idx, rows):
 
 
 def run(block: Callable, start: Callable, inputs: tuple, *, batch_size: int,
-        threads: int = 1, progress: bool = False, bar=None, stats: dict | None = None,
-        desc: str = "solve"):
+        threads: int = 1, mesh: Mesh | None = None, progress: bool = False, bar=None,
+        stats: dict | None = None, desc: str = "solve"):
     """Run an iterative solver over every frame with slot refilling.
 
     A finished frame's slot is handed to the next waiting frame, and the batch shrinks once the
@@ -133,14 +160,20 @@ def run(block: Callable, start: Callable, inputs: tuple, *, batch_size: int,
       start: ``idx (n,) -> state`` NumPy pytree of the start states of frames ``idx``.
       inputs: tuple of NumPy arrays ``(F, ...)``, the per-frame data ``block`` reads.
       batch_size: slots per thread (at most); threads: engine threads (at most one per 16
-        frames); progress: show a tqdm bar (or advance ``bar``, an open one, by frames).
+        frames); mesh: a :class:`jax.sharding.Mesh` of this process's devices, over which every
+        batch is split along its slot axis (one thread then drives them all, and batch sizes
+        are rounded up to a multiple of its device count); progress: show a tqdm bar (or
+        advance ``bar``, an open one, by frames).
       stats: if a dict, receives ``slot_blocks`` (blocks times slots run, padding included),
         ``blocks`` and ``threads``.
     Returns:
       the final state pytree, NumPy arrays with leading axis ``F`` in input order.
     """
     F = inputs[0].shape[0]
-    threads = max(1, min(int(threads), -(-F // 16)))
+    # a mesh: one program over all its devices, which XLA runs in parallel (no host threads)
+    n_dev = 1 if mesh is None else mesh.devices.size
+    threads = 1 if mesh is not None else max(1, min(int(threads), -(-F // 16)))
+    put = placer(mesh)
     queue = _Queue(F)
     own_bar = progress and bar is None
     if own_bar:
@@ -151,7 +184,7 @@ def run(block: Callable, start: Callable, inputs: tuple, *, batch_size: int,
     lock = threading.Lock()
     # the first thread compiles the batch program alone; the others would compile it again
     compiled = threading.Event()
-    B0 = bucket(-(-F // threads), batch_size)
+    B0 = multiple(bucket(-(-F // threads), batch_size), n_dev)
 
     def work(first):
         B = B0
@@ -168,8 +201,7 @@ def run(block: Callable, start: Callable, inputs: tuple, *, batch_size: int,
         if not first:
             compiled.wait()
         while not errors:  # another thread failed: stop, the caller re-raises its error
-            new, done = jax.device_get(block(jax.tree.map(jnp.asarray, state),
-                                             *map(jnp.asarray, xs)))
+            new, done = jax.device_get(block(jax.tree.map(put, state), *map(put, xs)))
             state = jax.tree.map(np.array, new)
             compiled.set()
             finished = np.flatnonzero(np.asarray(done) & (slot >= 0))
@@ -198,7 +230,7 @@ def run(block: Callable, start: Callable, inputs: tuple, *, batch_size: int,
             if live.size == 0:
                 break
             if waiting == 0:  # the queue is drained: shrink the batch
-                nb = max(bucket(live.size, batch_size), floor)
+                nb = multiple(max(bucket(live.size, batch_size), floor), n_dev)
                 if nb < B:
                     keep = np.concatenate([live, np.flatnonzero(slot < 0)[: nb - live.size]])
                     slot, state = slot[keep], _rows(state, keep)

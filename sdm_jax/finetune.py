@@ -314,7 +314,7 @@ def finetune(dictionary: Dictionary, data, *, protocol: str | None = None, camer
              learning_rate: float | None = None, schedule: str | None = None,
              seed: int | None = None, alpha: float | None = None, beta: float | None = None,
              train_hyper: bool = False, start: str = "true", allow_test_subjects: bool = False,
-             build_options: dict | None = None,
+             build_options: dict | None = None, mesh=None,
              progress: bool = True) -> tuple[Dictionary, FinetuneReport]:
     """Fine-tune an SDM dictionary through the solver on a protocol's training subjects.
 
@@ -355,6 +355,8 @@ def finetune(dictionary: Dictionary, data, *, protocol: str | None = None, camer
       start: ``"true"`` (every frame starts from its true camera, :func:`true_cameras`; needs
         the dictionary's recorded mean shape) or ``"identity"``.
       build_options: more keyword arguments of :func:`sdm_jax.protocols.build_protocol`.
+      mesh: data parallelism over a :class:`jax.sharding.Mesh` (or ``"all"``), as in
+        :func:`sdm_jax.nn.fit`.
       progress: tqdm bar over the steps.
     Returns:
       ``(Dictionary, FinetuneReport)``: the fine-tuned atoms (same shapes and dtype) with the
@@ -470,7 +472,7 @@ def finetune(dictionary: Dictionary, data, *, protocol: str | None = None, camer
                                         init="identity" if start == "identity" else "auto")
     res = nn.fit(layer, X, G, steps=rec["steps"], learning_rate=lr, batch_size=rec["batch_size"],
                  train_hyper=train_hyper, R0=R0, progress=progress, seed=rec["seed"],
-                 validation=vtuple, eval_every=eval_every)
+                 validation=vtuple, eval_every=eval_every, mesh=mesh)
     alpha_ft, beta_ft = ((float(res.layer.alpha), float(res.layer.beta)) if train_hyper
                          else (float(alpha0), float(beta0)))
     settings = {**{k: rec[k] for k in RECIPE_KEYS if k != "train_subjects"},

@@ -41,6 +41,7 @@ import optax
 
 from sdm_jax._checks import as_array, nonneg_scalar, positive_int
 from sdm_jax.dictionary import Dictionary
+from sdm_jax.engine import resolve_mesh
 from sdm_jax.solvers.sparse import fista
 from sdm_jax.train import ADAM, epoch_batches, optimize
 
@@ -368,6 +369,8 @@ class LearnOptions(NamedTuple):
     progress: bool = True
     skeleton: str = "unknown"
     metadata: dict | None = None
+    # where the steps run
+    mesh: object = None
 
 
 def _options(options, overrides) -> LearnOptions:
@@ -406,7 +409,8 @@ def _checked_options(o: LearnOptions, N: int) -> LearnOptions:
                       batch_size=min(positive_int(o.batch_size, "batch_size"), N),
                       eval_every=positive_int(eval_every, "eval_every"),
                       eval_size=positive_int(o.eval_size, "eval_size"),
-                      code_iter=positive_int(o.code_iter, "code_iter"))
+                      code_iter=positive_int(o.code_iter, "code_iter"),
+                      mesh=resolve_mesh(o.mesh))
 
 
 def _init_atoms(D, n, rng):
@@ -584,6 +588,10 @@ def learn_dictionary(D, options: LearnOptions | None = None, **overrides):
       skeleton: joint-set name stored in the dictionary ("unknown").
       metadata: extra JSON-serialisable metadata (e.g. ``{"normalisation": info,
         "training_set": "..."}``), merged into what is recorded.
+      mesh: ``None`` or a :class:`jax.sharding.Mesh` (or ``"all"``: every device): data
+        parallelism, each step's minibatch split over its devices (``batch_size`` a multiple of
+        their number) and the gradients summed across them (:mod:`sdm_jax.train`); the same
+        dictionary as on one device, to float rounding.
 
     Returns:
       ``(Dictionary, history)``. ``history`` holds ``step``, ``objective`` and ``rms`` (per-pose
@@ -608,6 +616,7 @@ def learn_dictionary(D, options: LearnOptions | None = None, **overrides):
                             for i in epoch_batches(N, o.batch_size, rng)),
                    carry=jnp.zeros((N, o.K), jnp.float32), projection=_project_params,
                    validate=monitor, validate_every=o.eval_every, select="last",
+                   mesh=o.mesh, split=(False, True, False),
                    progress=o.progress, desc=f"learn {o.method} K={o.K}")
     history = {"step": [s for s, _ in res.validation],
                "objective": [v for _, v in res.validation], "rms": monitor.rms,

@@ -11,7 +11,10 @@ from __future__ import annotations
 import dataclasses
 import multiprocessing as mp
 import os
+import queue
+import socket
 import tempfile
+import time
 from collections.abc import Iterable, Iterator
 from functools import partial
 from typing import NamedTuple
@@ -19,6 +22,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.experimental import multihost_utils
+from jax.sharding import Mesh
 
 from sdm_jax import engine
 from sdm_jax._checks import as_array, check_cameras, nonneg_scalar, positive_int
@@ -81,6 +86,13 @@ class LiftOptions:
       batches refill sooner, 4096 on accelerators); block: outer iterations between refills.
     n_starts: cameras tried by ``init="multistart"``; n_bases: atoms chosen by ``"pmp"``.
     threads: engine threads (default: one per usable core on CPU, 1 on accelerators).
+    mesh: ``None`` (the default device, engine threads), a :class:`jax.sharding.Mesh` or
+      ``"all"`` (``jax.devices()``: every device of every process): frames are split over its
+      devices, one program driving them all. A mesh over several processes (after
+      ``jax.distributed.initialize``; every process calls ``lift`` with the same inputs) gives
+      each process a contiguous share of the frames (``np.array_split``) to lift on its own
+      devices; gather: then every process gets every frame's result (``True``) or only its
+      share (``False``).
     """
 
     max_iter: int = 1000
@@ -97,6 +109,8 @@ class LiftOptions:
     n_starts: int = 8
     n_bases: int = 10
     threads: int | None = None
+    mesh: object = None
+    gather: bool = True
 
     def checked(self) -> LiftOptions:
         """A copy with every field validated and the ``None`` defaults resolved."""
@@ -119,7 +133,8 @@ class LiftOptions:
                      else positive_int(self.threads, "threads")),
             working_set=(None if self.working_set is None
                          else _nonneg_int(self.working_set, "working_set")),
-            anderson=_nonneg_int(self.anderson, "anderson"), dtype=_resolve_dtype(self.dtype))
+            anderson=_nonneg_int(self.anderson, "anderson"), dtype=_resolve_dtype(self.dtype),
+            mesh=engine.resolve_mesh(self.mesh), gather=bool(self.gather))
 
     def config(self) -> alt.Config:
         return alt.Config(max_iter=int(self.max_iter), tol=float(self.tol),
@@ -140,6 +155,10 @@ def _refuse_tracers(*args):
             "sdm_jax.lift cannot be traced by jax.grad, jax.jit or jax.vmap (it validates and "
             "schedules frames in NumPy). For a differentiable solve use "
             "sdm_jax.solve_differentiable (one frame; vmap it) or the layer sdm_jax.SDMLayer.")
+
+
+def _mesh_processes(mesh: Mesh) -> list[int]:
+    return sorted({dev.process_index for dev in mesh.devices.flat})
 
 
 def _nonneg_int(value, name: str) -> int:
@@ -317,15 +336,17 @@ def needs_lapack(atoms: alt.Atoms, beta, config: alt.Config) -> bool:
 
 
 def solve_frames(Xn, w, atoms: alt.Atoms, alpha, beta, config: alt.Config, *, dtype,
-                 batch_size: int, block: int, threads: int = 1, start=None,
-                 progress: bool = False, bar=None, stats: dict | None = None) -> alt.State:
+                 batch_size: int, block: int, threads: int = 1, mesh: Mesh | None = None,
+                 start=None, progress: bool = False, bar=None,
+                 stats: dict | None = None) -> alt.State:
     """Algorithm 1 on every frame through the engine (slot refilling, threads).
 
     Args:
       Xn: ``(F, 2, P)`` normalised 2D joints; w: ``(F, P)`` weights (all ones selects the
         unit-weight kernel, which never forms ``S``); atoms: :class:`~alt.Atoms`; alpha, beta:
         ``()``; config: :class:`~alt.Config`; batch_size, block, threads: engine settings
-        (one thread whenever :func:`needs_lapack`).
+        (one thread whenever :func:`needs_lapack`); mesh: this process's devices to split
+        every batch over (:func:`sdm_jax.engine.run`).
       start: optional per-frame start ``(R0 (F,2,3), cu0 (F,K), cv0 (F,Kv))`` (NumPy); the
         identity start of :func:`alt.init` otherwise.
       stats: if a dict, receives ``slot_iterations`` (outer iterations executed, padding and
@@ -351,8 +372,8 @@ def solve_frames(Xn, w, atoms: alt.Atoms, alpha, beta, config: alt.Config, *, dt
 
     own = {}
     out = engine.run(run, starts, (np.asarray(Xn, dtype), np.asarray(w, dtype)),
-                     batch_size=batch_size, threads=threads, progress=progress, bar=bar,
-                     stats=own, desc="lift")
+                     batch_size=batch_size, threads=threads, mesh=mesh, progress=progress,
+                     bar=bar, stats=own, desc="lift")
     if stats is not None:
         stats.update(slot_iterations=own["slot_blocks"] * block,
                      frame_iterations=int(out.iterations.sum()), blocks=own["blocks"],
@@ -380,7 +401,7 @@ def _lift_baseline(method, Xn, w, d, alpha, scale, centre, opts: LiftOptions) ->
     arrays = (Xn.astype(dtype), w.astype(dtype))
     if method == "convex":
         fn = lambda X, wi: _convex_frames(X, wi, d.Bu, jnp.asarray(alpha, dtype), opts.max_iter)
-        r = engine.map_chunks(fn, arrays, opts.batch_size)
+        r = engine.map_chunks(fn, arrays, opts.batch_size, opts.mesh)
         Y, Q, R, coef = r.Y, r.rotation, r.R, r.coef_signed
         obj, its, conv = r.objective, r.iterations, r.converged
         cam_scale = np.ones(F, dtype)
@@ -391,7 +412,7 @@ def _lift_baseline(method, Xn, w, d, alpha, scale, centre, opts: LiftOptions) ->
         m = mean_shape(d)
         mean = None if m is None else jnp.asarray(m, dtype)
         fn = lambda X, wi: _pmp_frames(X, wi, d.Bu, mean, parents, opts.n_bases)
-        r = engine.map_chunks(fn, arrays, opts.batch_size)
+        r = engine.map_chunks(fn, arrays, opts.batch_size, opts.mesh)
         Y, Q, R, coef = r.Y, r.rotation, r.R, r.coef
         obj, its = r.reprojection_error, np.asarray(r.n_selected)
         conv = np.ones(F, bool)
@@ -415,7 +436,8 @@ def _start(init, Xn, w, d, atoms, alpha, Ybar, opts: LiftOptions):
         return Xn, w, (mean_shape_cameras(Xn, w, Ybar, dtype=dtype), *zeros(F)), 1
     if init == "convex":
         fn = lambda X, wi: _convex_init_frames(X, wi, d.Bu, jnp.asarray(alpha, dtype))
-        R0, cu0 = engine.map_chunks(fn, (Xn.astype(dtype), w.astype(dtype)), opts.batch_size)
+        R0, cu0 = engine.map_chunks(fn, (Xn.astype(dtype), w.astype(dtype)), opts.batch_size,
+                                    opts.mesh)
         return Xn, w, (np.asarray(R0), np.asarray(cu0, dtype), zeros(F)[1]), 1
     n = opts.n_starts  # multistart: frame-major copies, one per yawed camera
     starts = yaw_starts(n, d.metadata.get("vertical_axis", 1))
@@ -499,6 +521,9 @@ def lift(x2d, dictionary: Dictionary, *, alpha: float | None = None, beta: float
         raise ValueError("method='sdm' needs a dictionary with a deformation part Bv; this one is "
                          "an SR dictionary (use method='sr')")
     init, Ybar = _plan_init(init, method, dictionary, X.shape[0])
+    if opts.mesh is not None and _mesh_processes(opts.mesh) != [jax.process_index()]:
+        return _lift_across_processes(X, w, dictionary, alpha, beta, method, init, opts,
+                                      progress)
     F, dtype = X.shape[0], opts.dtype
     if opts.normalize:
         Xn, centre, scale = _normalise(X, w)
@@ -512,7 +537,7 @@ def lift(x2d, dictionary: Dictionary, *, alpha: float | None = None, beta: float
     config = opts.config()
     st = solve_frames(Xj, wj, atoms, alpha, beta, config, dtype=dtype,
                       batch_size=opts.batch_size, block=opts.block, threads=opts.threads,
-                      start=start, progress=progress)
+                      mesh=opts.mesh, start=start, progress=progress)
     if n > 1:  # multistart: keep each frame's lowest objective
         best = st.objective.reshape(F, n).argmin(axis=1) + n * np.arange(F)
         st = alt.State(*[a[best] for a in st])
@@ -520,6 +545,33 @@ def lift(x2d, dictionary: Dictionary, *, alpha: float | None = None, beta: float
     Q = np.asarray(jax.vmap(complete_rotation)(sol.R))
     return _result(np.asarray(sol.Y), Q, st.R, st.cu, st.cv, st.objective, st.iterations,
                    st.converged, sol.result, scale, centre, dtype)
+
+
+def _lift_across_processes(X, w, dictionary, alpha, beta, method, init, opts: LiftOptions,
+                           progress) -> LiftResult:
+    """:func:`lift` over a mesh that spans processes: this process lifts its contiguous share
+    of the frames on its own devices of the mesh; the shares are then gathered (every process
+    must call this, with the same inputs)."""
+    procs, me = _mesh_processes(opts.mesh), jax.process_index()
+    if procs != list(range(jax.process_count())):
+        raise ValueError(f"a mesh over several processes must hold devices of every process "
+                         f"(0 .. {jax.process_count() - 1}); this one has processes {procs}")
+    parts = np.array_split(np.arange(X.shape[0]), len(procs))
+    mine = parts[me]
+    take = mine if mine.size else np.arange(1)   # fewer frames than processes: lift a stand-in
+    local = Mesh(np.asarray([d for d in opts.mesh.devices.flat if d.process_index == me]),
+                 ("frames",))
+    res = lift(X[take], dictionary, alpha=alpha, beta=beta, method=method,
+               init=init if isinstance(init, str) else init[take], weights=w[take],
+               options=dataclasses.replace(opts, mesh=local), progress=progress)
+    if not opts.gather:
+        return LiftResult(*[a[:mine.size] for a in res])
+    # every process sends equal shapes: its share padded to the largest
+    n = max(p.size for p in parts)
+    padded = tuple(np.concatenate([a, np.repeat(a[:1], n - a.shape[0], 0)]) for a in res)
+    every = multihost_utils.process_allgather(padded)      # each (processes, n, ...)
+    return LiftResult(*[np.concatenate([g[i, :p.size] for i, p in enumerate(parts)])
+                        for g in every])
 
 
 # -- streaming and worker processes -----------------------------------------------------------
@@ -557,67 +609,118 @@ def concat_results(results: Iterable[LiftResult]) -> LiftResult:
 _SINGLE_CORE_FLAGS = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 
 
-def _worker(args):
-    x2d, dict_path, kwargs, cache_dir, cpu = args
-    if cpu is not None:
-        # one core per worker: unpinned, single-threaded workers share cores part of the time
-        os.sched_setaffinity(0, {cpu})
-    kwargs = dict(kwargs)
-    kwargs.setdefault("threads", 1)  # this worker has one core
-    if str(kwargs.get("dtype")) == "float64":
-        jax.config.update("jax_enable_x64", True)  # this worker's own process
-    if cache_dir:  # the parent's persistent compilation cache: workers then skip compiling
-        jax.config.update("jax_compilation_cache_dir", cache_dir)
-    return tuple(lift(x2d, Dictionary.load(dict_path), **kwargs))
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
-def lift_parallel(x2d, dictionary, *, n_workers: int | None = None, weights=None,
+def _worker(rank, n, port, x2d, dict_path, kwargs, cache_dir, cpu, out):
+    """One process of :func:`lift_parallel`: joins the others through ``jax.distributed`` and
+    runs ``lift(mesh="all")``; rank 0 sends the gathered result back."""
+    try:
+        if cpu is not None:
+            # one core per worker: unpinned, single-threaded workers share cores part of the time
+            os.sched_setaffinity(0, {cpu})
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+        if str(kwargs.get("dtype")) == "float64":
+            jax.config.update("jax_enable_x64", True)   # this worker's own process
+        if cache_dir:  # the parent's persistent compilation cache: workers then skip compiling
+            jax.config.update("jax_compilation_cache_dir", cache_dir)
+        jax.distributed.initialize(f"127.0.0.1:{port}", num_processes=n, process_id=rank,
+                                   initialization_timeout=120)
+        res = lift(x2d, Dictionary.load(dict_path), mesh="all", **kwargs)
+        out.put((rank, True, tuple(res) if rank == 0 else None))
+        jax.distributed.shutdown()
+    except BaseException:  # noqa: BLE001 - reported to the parent, which raises it
+        import traceback
+
+        out.put((rank, False, traceback.format_exc()))
+
+
+def lift_parallel(x2d, dictionary, *, n_workers: int | None = None, timeout: float = 3600.0,
                   **lift_kwargs) -> LiftResult:
-    """:func:`lift` with the frames split into ``n_workers`` contiguous parts, each run by its
-    own process on one XLA CPU thread, pinned to its own core when there are enough (default:
-    one worker per core).
+    """:func:`lift` on ``n_workers`` local processes joined by ``jax.distributed`` (over the
+    loopback address, CPU collectives by gloo), each on one XLA CPU thread pinned to its own
+    core when there are enough (default: one process per core).
 
-    :func:`lift` itself uses every core through its engine threads, without the workers'
-    start-up cost; this is for workloads that must be isolated per process. Each frame's
-    iterates do not depend on the other frames, so the result equals one process's up to float
-    rounding of batched products. Each worker compiles its own programs unless JAX's persistent
-    compilation cache is configured in this process (``jax_compilation_cache_dir``; the ``sdm``
-    CLI sets one), which the workers then share.
+    Each process lifts its share of the frames, as every process of a multi-host job does with
+    ``lift(..., mesh="all")``; this function starts such a job on this machine. :func:`lift`
+    itself uses every core through its engine threads, without the processes' start-up cost
+    (several seconds: each imports JAX and loads or compiles its programs); this is for
+    workloads that must be isolated per process. A frame's iterates do not depend on the other
+    frames, so the result equals one process's up to float rounding of batched products. The
+    workers share this process's persistent compilation cache (``jax_compilation_cache_dir``;
+    the ``sdm`` CLI sets one) when it has one.
 
+    Args:
+      x2d, dictionary, lift_kwargs: as for :func:`lift` (``mesh`` and ``gather`` are set here).
+      n_workers: processes; timeout: seconds to wait for the result before the workers are
+        stopped and ``TimeoutError`` is raised.
     Returns:
       one :class:`LiftResult` for all frames, in input order.
+    Raises:
+      RuntimeError: a worker failed (its traceback is in the message) or died.
     """
     x = np.asarray(x2d)
     n_workers = engine.usable_cores() if n_workers is None else positive_int(n_workers,
                                                                              "n_workers")
     n_workers = min(n_workers, x.shape[0] if x.ndim == 3 else 1)
+    clash = sorted({"mesh", "gather"} & set(lift_kwargs))
+    if clash:
+        raise TypeError(f"lift_parallel sets {clash} itself")
     if n_workers == 1 or x.ndim != 3:
-        return lift(x, dictionary, weights=weights, **lift_kwargs)
-    parts = np.array_split(np.arange(x.shape[0]), n_workers)
+        return lift(x, dictionary, **lift_kwargs)
     cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
-    wts = None if weights is None else np.asarray(weights)
-    lift_kwargs = dict(lift_kwargs, progress=False)
+    kw = dict(lift_kwargs, progress=False, threads=1)  # each worker has one core
+    ctx = mp.get_context("spawn")
+    out = ctx.Queue()
+    port, cache = _free_port(), jax.config.jax_compilation_cache_dir
     with tempfile.TemporaryDirectory() as tmp:
-        path = dictionary.save(os.path.join(tmp, "dictionary.npz"))
-        jobs = []
-        for i, p in enumerate(parts):
-            kw = dict(lift_kwargs)
-            if wts is not None:
-                kw["weights"] = wts[p] if wts.ndim == 2 else wts
-            cpu = cpus[i] if len(cpus) >= n_workers else None
-            jobs.append((x[p], str(path), kw, jax.config.jax_compilation_cache_dir, cpu))
+        path = str(dictionary.save(os.path.join(tmp, "dictionary.npz")))
+        procs = [ctx.Process(target=_worker, daemon=True, args=(
+            i, n_workers, port, x, path, kw, cache,
+            cpus[i] if len(cpus) >= n_workers else None, out)) for i in range(n_workers)]
         old = os.environ.get("XLA_FLAGS")
         # children read XLA_FLAGS when they import jax; spawn gives each a fresh interpreter
         os.environ["XLA_FLAGS"] = ((old + " ") if old else "") + _SINGLE_CORE_FLAGS
         try:
-            with mp.get_context("spawn").Pool(n_workers) as pool:
-                outs = pool.map(_worker, jobs)
+            for p in procs:
+                p.start()
         finally:
             if old is None:
                 os.environ.pop("XLA_FLAGS", None)
             else:
                 os.environ["XLA_FLAGS"] = old
-    return LiftResult(*[np.concatenate(f) for f in zip(*outs)])
+        try:
+            return _collect(out, procs, timeout)
+        finally:
+            for p in procs:
+                if p.is_alive():
+                    p.terminate()
+                p.join(10)
+
+
+def _collect(out, procs, timeout) -> LiftResult:
+    """Wait for every worker's message; rank 0's holds the result. Never hangs on a worker that
+    died (a killed process sends nothing) or on a deadlocked job (``timeout``)."""
+    deadline, got = time.monotonic() + timeout, {}
+    while len(got) < len(procs):
+        try:
+            rank, ok, value = out.get(timeout=1.0)
+        except queue.Empty:
+            dead = [(i, p.exitcode) for i, p in enumerate(procs)
+                    if p.exitcode is not None and i not in got]
+            if dead:
+                raise RuntimeError(f"lift_parallel: worker {dead[0][0]} exited with code "
+                                   f"{dead[0][1]} without a result") from None
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"lift_parallel: no result after {timeout:g} s") from None
+            continue
+        if not ok:
+            raise RuntimeError(f"lift_parallel: worker {rank} failed:\n{value}")
+        got[rank] = value
+    return LiftResult(*got[0])
 
 
 # -- sequences: the temporal SDM --------------------------------------------------------------

@@ -26,6 +26,7 @@ import optax
 from sdm_jax._checks import as_array, positive_int
 from sdm_jax.camera import residual_operator
 from sdm_jax.dictionary import Dictionary, resolve_hyperparameters
+from sdm_jax.engine import resolve_mesh
 from sdm_jax.implicit import DiffSolution, solve_differentiable
 from sdm_jax.learn import project_atoms
 from sdm_jax.lift import mean_shape
@@ -212,7 +213,7 @@ def _pairs(x2d, gt3d, R0, what):
 def fit(layer: SDMLayer, x2d, gt3d, *, steps: int = 30,
         learning_rate: float | optax.Schedule = 1e-3, batch_size: int = 32,
         train_hyper: bool = True, seed: int = 0, progress: bool = True, R0=None,
-        validation: tuple | None = None, eval_every: int = 100) -> FitResult:
+        validation: tuple | None = None, eval_every: int = 100, mesh=None) -> FitResult:
     """Supervised fine-tuning with Adam: minibatches of ``(F, 2, P)`` / ``(F, 3, P)`` pairs.
 
     Args:
@@ -230,6 +231,9 @@ def fit(layer: SDMLayer, x2d, gt3d, *, steps: int = 30,
         above. Their mean PA-MPJPE is measured before the first step, every ``eval_every``
         steps and after the last, and the parameters of the lowest one are returned (early
         stopping by checkpoint selection, so a noisy late step cannot spoil the result).
+      mesh: ``None`` or a :class:`jax.sharding.Mesh` (``"all"``: every device): data
+        parallelism, each minibatch split over its devices (``batch_size`` a multiple of their
+        number) and the gradients summed across them (:mod:`sdm_jax.train`).
     Returns:
       :class:`FitResult`.
     """
@@ -265,7 +269,8 @@ def fit(layer: SDMLayer, x2d, gt3d, *, steps: int = 30,
     res = optimize(_fit_loss, layer, ADAM, int(steps), learning_rate=learning_rate,
                    batches=batches,
                    projection=SDMLayer.project, validate=validate, validate_every=int(eval_every),
-                   nonfinite="skip", progress=progress, desc="fit SDMLayer")
+                   nonfinite="skip", mesh=resolve_mesh(mesh), split=(True, True, True, False),
+                   progress=progress, desc="fit SDMLayer")
     return FitResult(layer=res.params, losses=res.history.tolist(), wall_s=res.wall_s,
                      validation=res.validation, best_step=res.best_step)
 

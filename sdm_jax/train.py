@@ -17,6 +17,11 @@ with the pieces a caller chooses:
   one compiled program serves every step size and schedule.
 - ``batches``: an iterable of pytrees of arrays, one per step (:func:`epoch_batches` and
   :func:`sampled_batches` give seeded index streams to build them from).
+- ``mesh``: data parallelism over a :class:`jax.sharding.Mesh` (devices of one or several
+  processes): each batch is split along its leading axis over the mesh's devices, the
+  parameters, optimiser state and carry are replicated, and XLA sums the per-device gradients
+  (an all-reduce) inside the one step program. The same global batch gives the same step as on
+  one device, to float rounding.
 - ``validate(params) -> float`` evaluated before the first step, every ``validate_every`` steps
   and after the last one; with ``select="validation"`` the parameters of the lowest value are
   returned (checkpoint selection).
@@ -38,9 +43,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 __all__ = ["ADAM", "SELECT", "TrainResult", "epoch_batches", "learning_rates", "make_step",
-           "optimize", "sampled_batches"]
+           "optimize", "place", "replicated", "sampled_batches"]
 
 SELECT = ("last", "validation", "loss")
 NONFINITE = ("apply", "skip", "stop")
@@ -118,7 +124,7 @@ def _all_finite(tree):
     return jnp.all(jnp.stack(leaves)) if leaves else jnp.asarray(True)
 
 
-def _build_step(loss_fn, optimizer, projection, nonfinite, record):
+def _build_step(loss_fn, optimizer, projection, nonfinite, record, mesh=None):
     def value(params, batch, carry):
         loss, aux, carry = loss_fn(params, batch, carry)
         return loss, (aux, carry)
@@ -141,17 +147,57 @@ def _build_step(loss_fn, optimizer, projection, nonfinite, record):
         rec = aux if record is None else record(params, grads, aux)
         return new, new_state, new_carry, loss, rec, finite
 
-    return jax.jit(step, donate_argnums=(2,))
+    if mesh is None:
+        return jax.jit(step, donate_argnums=(2,))
+    # every output replicated, so the next step sees the shardings this one was compiled for
+    return jax.jit(step, donate_argnums=(2,), out_shardings=replicated(mesh))
 
 
 @functools.lru_cache(maxsize=64)
-def _cached_step(loss_fn, optimizer, projection, nonfinite, record):
-    return _build_step(loss_fn, optimizer, projection, nonfinite, record)
+def _cached_step(loss_fn, optimizer, projection, nonfinite, record, mesh):
+    return _build_step(loss_fn, optimizer, projection, nonfinite, record, mesh)
+
+
+def replicated(mesh: Mesh) -> NamedSharding:
+    """The sharding that keeps a whole copy on every device of ``mesh``."""
+    return NamedSharding(mesh, PartitionSpec())
+
+
+def _global(a, sharding):
+    """``a`` (host or device array) as a ``jax.Array`` with ``sharding``, which may span
+    processes (every process passes the same ``a``, as with ``jax.distributed``)."""
+    if isinstance(a, jax.Array) and a.sharding == sharding:
+        return a
+    a = np.asarray(a)
+    return jax.make_array_from_callback(a.shape, sharding, lambda idx: a[idx])
+
+
+def place(tree, mesh: Mesh, split=True):
+    """``tree``'s array leaves on ``mesh``: split along their leading axis over every device
+    (``split`` true; a leaf's leading size must be a multiple of the device count) or
+    replicated. ``split`` is a bool or a pytree prefix of ``tree`` of bools (``(False, True)``:
+    replicate the first element, split the second); scalars are always replicated."""
+    n = mesh.devices.size
+    along = NamedSharding(mesh, PartitionSpec(tuple(mesh.axis_names)))
+
+    def put(a, s):
+        if not isinstance(a, np.ndarray | jax.Array):
+            return a          # Python numbers stay static constants of the program
+        if not (s and np.ndim(a) >= 1):
+            return _global(a, replicated(mesh))
+        if np.shape(a)[0] % n:
+            raise ValueError(f"a batch of {np.shape(a)[0]} cannot be split evenly over the "
+                             f"mesh's {n} devices: use a batch size divisible by {n}")
+        return _global(a, along)
+
+    if isinstance(split, bool):
+        return jax.tree.map(lambda a: put(a, split), tree)
+    return jax.tree.map(lambda s, sub: jax.tree.map(lambda a: put(a, s), sub), split, tree)
 
 
 def make_step(loss_fn: Callable, optimizer: optax.GradientTransformation,
               projection: Callable | None = None, nonfinite: str = "apply",
-              record: Callable | None = None):
+              record: Callable | None = None, mesh: Mesh | None = None):
     """The jit-compiled training step.
 
     Returns ``step(params, opt_state, carry, batch, lr=None) -> (params, opt_state, carry, loss,
@@ -161,7 +207,9 @@ def make_step(loss_fn: Callable, optimizer: optax.GradientTransformation,
     gradient entry was finite. ``nonfinite="skip"`` then keeps the incoming
     parameters and optimiser state; ``"apply"`` and ``"stop"`` return the update as computed
     (:func:`optimize` discards it for ``"stop"``). ``record(params, grads, aux)`` (default: the
-    ``aux``) is what the step reports besides the loss. ``carry``'s buffers are donated.
+    ``aux``) is what the step reports besides the loss. ``carry``'s buffers are donated. With a
+    ``mesh`` every output is replicated over it (the inputs' shardings come with them:
+    :func:`place`).
 
     Cached on its arguments: the same objects give the same jitted function, whose programs
     are compiled once per argument shapes and dtypes.
@@ -169,9 +217,9 @@ def make_step(loss_fn: Callable, optimizer: optax.GradientTransformation,
     if nonfinite not in NONFINITE:
         raise ValueError(f"nonfinite must be one of {NONFINITE}, got {nonfinite!r}")
     try:
-        return _cached_step(loss_fn, optimizer, projection, nonfinite, record)
+        return _cached_step(loss_fn, optimizer, projection, nonfinite, record, mesh)
     except TypeError:  # an unhashable argument: build it uncached
-        return _build_step(loss_fn, optimizer, projection, nonfinite, record)
+        return _build_step(loss_fn, optimizer, projection, nonfinite, record, mesh)
 
 
 def learning_rates(learning_rate: float | optax.Schedule, steps: int) -> np.ndarray:
@@ -210,8 +258,8 @@ def optimize(loss_fn: Callable, params, optimizer: optax.GradientTransformation,
              batches: Iterable | None = None, carry=None, projection: Callable | None = None,
              validate: Callable | None = None, validate_every: int | None = None,
              select: str | None = None, nonfinite: str = "apply",
-             record: Callable | None = None, progress: bool = False,
-             desc: str = "train") -> TrainResult:
+             record: Callable | None = None, mesh: Mesh | None = None, split=True,
+             progress: bool = False, desc: str = "train") -> TrainResult:
     """Run ``steps`` Optax updates of ``params`` and return the selected iterate.
 
     Args:
@@ -237,6 +285,9 @@ def optimize(loss_fn: Callable, params, optimizer: optax.GradientTransformation,
         (that update is dropped, the loop goes on) or ``"stop"`` (the loop ends there, the step's
         loss recorded and its update dropped).
       record: ``(params, grads, aux) -> pytree`` kept for every step (see :func:`make_step`).
+      mesh: data parallelism over these devices (module docstring); split: which batch
+        elements are split over them (:func:`place`; the rest, and ``params``, the optimiser
+        state and ``carry``, are replicated).
       progress: show a tqdm bar with the latest loss and validation value.
       desc: the bar's label.
 
@@ -255,10 +306,12 @@ def optimize(loss_fn: Callable, params, optimizer: optax.GradientTransformation,
     every = steps if validate_every is None else int(validate_every)
     if every < 1:
         raise ValueError(f"validate_every must be >= 1, got {validate_every}")
-    step_fn = make_step(loss_fn, optimizer, projection, nonfinite, record)
+    step_fn = make_step(loss_fn, optimizer, projection, nonfinite, record, mesh)
     rates = None if learning_rate is None else learning_rates(learning_rate, steps)
     batch_iter = iter(batches) if batches is not None else None
     opt_state = optimizer.init(params)
+    if mesh is not None:
+        params, opt_state, carry = place((params, opt_state, carry), mesh, split=False)
 
     t0 = time.perf_counter()
     validation: list = []
@@ -276,6 +329,8 @@ def optimize(loss_fn: Callable, params, optimizer: optax.GradientTransformation,
     losses, records, done = [], [], 0
     for k in range(1, steps + 1):
         batch = None if batch_iter is None else next(batch_iter)
+        if mesh is not None and batch is not None:
+            batch = place(batch, mesh, split)
         lr = None if rates is None else rates[k - 1]
         new, new_state, carry, loss, rec, finite = step_fn(params, opt_state, carry, batch, lr)
         losses.append(loss)

@@ -1,38 +1,117 @@
-"""Multi-core lifting: frames split over worker processes give the one-process result.
+"""Frames over several devices and processes give one device's result.
 
-float64. A frame's arithmetic depends on the batch shape only through the rounding of batched
-products (about 1e-16), which 60 alternations amplify to about 1e-9: the processes see fewer
-frames, so their batches shrink to the 16-frame bucket at other times. (In float32 a stop at tol
-1e-6 is within a few ulps and can move by an iteration with the batch size.)
+A mesh of two host devices in one process (``--xla_force_host_platform_device_count=2``), two
+processes joined by ``jax.distributed`` over the loopback address, and ``lift_parallel`` (which
+starts such processes itself): each lifts the frames of ``tests/_mesh_problem.py`` (float64)
+and learns a small dictionary data-parallel, and must agree with one device here. The device
+count is fixed when JAX starts, so the meshes live in subprocesses (``tests/_mesh_run.py``),
+each with a timeout: a job that hangs (the LAPACK-in-concurrent-programs deadlock of
+``benchmarks/lapack_threads_hang.py`` in another form) fails instead of stalling the suite.
 """
 
 from __future__ import annotations
 
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
 import jax
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
-from sdm_jax import Dictionary, lift
+from sdm_jax import learn_dictionary, lift
 from sdm_jax.lift import lift_parallel
+from tests._mesh_problem import FRAMES, learn_kwargs, lift_problem
+
+REPO = Path(__file__).resolve().parents[1]
+TIMEOUT_S = 600
 
 
-# slow: about 40 s, two spawned interpreters each importing jax and compiling lift
-@pytest.mark.slow
-def test_two_processes_equal_one():
-    d = Dictionary.default("sdm")
-    Bu = np.asarray(d.Bu, np.float64)
-    P = Bu.shape[2]
-    rng = np.random.default_rng(1)
-    F = 40
-    codes = rng.uniform(0, 1, (F, Bu.shape[0])) * (rng.uniform(size=(F, Bu.shape[0])) < 0.03)
-    Q = Rotation.random(F, random_state=1).as_matrix()
-    X = Q[:, :2] @ np.einsum("fk,kdp->fdp", codes, Bu) + 0.05 * rng.standard_normal((F, 2, P))
-    w = rng.uniform(0.5, 1.0, (F, P))
-    kw = {"max_iter": 60, "dtype": "float64", "weights": w}
+@pytest.fixture(scope="module")
+def one_device():
+    x2d, d, kw = lift_problem()
     with jax.enable_x64(True):
-        one = lift(X, d, **kw)
-    two = lift_parallel(X, d, n_workers=2, **kw)
-    np.testing.assert_array_equal(two.iterations, one.iterations)
-    np.testing.assert_allclose(two.objective, one.objective, rtol=1e-7)
-    np.testing.assert_allclose(two.pose3d, one.pose3d, rtol=1e-6, atol=1e-8)
+        res = lift(x2d, d, **kw)
+    poses, lkw = learn_kwargs()
+    learned, _ = learn_dictionary(poses, **lkw)
+    return res, learned
+
+
+def _env(**extra):
+    env = dict(os.environ, **extra)
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")])
+    return env
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _same_lift(iterations, objective, pose3d, res):
+    """The same frames in the same order, to float64 rounding: a sharded program rounds its
+    batched products differently, and a frame still creeping along a flat valley after its 60
+    iterations amplifies that (here one frame, to about 6e-5); most agree to about 1e-8."""
+    np.testing.assert_array_equal(iterations, res.iterations)
+    np.testing.assert_allclose(objective, res.objective, rtol=1e-7)
+    err = np.abs(pose3d - res.pose3d).max(axis=(1, 2))
+    assert np.median(err) < 1e-7 and err.max() < 1e-4, err
+
+
+def _agrees(out, one_device, devices, processes):
+    res, learned = one_device
+    assert int(out["devices"]) == devices and int(out["processes"]) == processes
+    # each process (or the one process) lifts its np.array_split share; gather=False keeps it
+    assert int(out["share_frames"]) == (FRAMES if processes == 1 else -(-FRAMES // processes))
+    _same_lift(out["lift_iterations"], out["lift_objective"], out["lift_pose3d"], res)
+    # float32 learning: the per-device partial sums of the gradient round differently
+    np.testing.assert_allclose(out["Bu"], learned.Bu, atol=2e-5)
+    np.testing.assert_allclose(out["Bv"], learned.Bv, atol=2e-5)
+
+
+# slow: each of these starts interpreters that import JAX and compile lift and a learning step
+@pytest.mark.slow
+def test_two_devices_equal_one(one_device, tmp_path):
+    out = tmp_path / "mesh.npz"
+    subprocess.run([sys.executable, "-m", "tests._mesh_run", "devices", str(out)], cwd=REPO,
+                   env=_env(XLA_FLAGS="--xla_force_host_platform_device_count=2"),
+                   timeout=TIMEOUT_S, check=True)
+    _agrees(np.load(out), one_device, devices=2, processes=1)
+
+
+@pytest.mark.slow
+def test_two_processes_joined_by_jax_distributed_equal_one(one_device, tmp_path):
+    out, port = tmp_path / "mesh.npz", _free_port()
+    procs = [subprocess.Popen([sys.executable, "-m", "tests._mesh_run", "process", str(out),
+                               str(rank), "2", str(port)], cwd=REPO, env=_env())
+             for rank in range(2)]
+    try:
+        codes = [p.wait(timeout=TIMEOUT_S) for p in procs]
+    finally:
+        for p in procs:
+            p.kill()
+    assert codes == [0, 0]
+    _agrees(np.load(out), one_device, devices=2, processes=2)
+
+
+@pytest.mark.slow
+def test_lift_parallel_equals_one_process(one_device):
+    x2d, d, kw = lift_problem()
+    two = lift_parallel(x2d, d, n_workers=2, timeout=TIMEOUT_S, **kw)
+    res = one_device[0]
+    _same_lift(two.iterations, two.objective, two.pose3d, res)
+
+
+def test_lift_parallel_refuses_its_own_settings():
+    x2d, d, kw = lift_problem()
+    with pytest.raises(TypeError, match="mesh"):
+        lift_parallel(x2d, d, n_workers=2, mesh="all")
+
+
+def test_mesh_argument_is_checked():
+    x2d, d, _ = lift_problem()
+    with pytest.raises(ValueError, match="mesh must be"):
+        lift(x2d, d, mesh="gpus")

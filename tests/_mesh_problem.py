@@ -1,0 +1,45 @@
+"""The problems tests/test_sharding.py solves on one device and on a mesh (tests/_mesh_run.py).
+
+float64: a frame's arithmetic depends on the batch only through the rounding of batched
+products (about 1e-16), which 60 alternations amplify to about 1e-9.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from sdm_jax import Dictionary
+
+#: frames lifted: not a multiple of the slot buckets, so padding slots are exercised
+FRAMES = 37
+
+
+def lift_problem():
+    """``(x2d (37, 2, 15), dictionary, lift keywords)``: views of sparse combinations of the
+    shipped atoms, with noise and per-joint weights."""
+    d = Dictionary.default("sdm")
+    Bu = np.asarray(d.Bu, np.float64)
+    P = Bu.shape[2]
+    rng = np.random.default_rng(1)
+    codes = rng.uniform(0, 1, (FRAMES, d.K)) * (rng.uniform(size=(FRAMES, d.K)) < 0.03)
+    Q = Rotation.random(FRAMES, random_state=1).as_matrix()
+    x2d = (Q[:, :2] @ np.einsum("fk,kdp->fdp", codes, Bu)
+           + 0.05 * rng.standard_normal((FRAMES, 2, P)))
+    w = rng.uniform(0.5, 1.0, (FRAMES, P))
+    # tol = 0: every frame runs all 60 iterations, so the meshes are compared on the same
+    # arithmetic (a stop at a relative change of 1e-6 can move by an iteration with rounding)
+    return x2d, d, {"max_iter": 60, "tol": 0.0, "dtype": "float64", "weights": w}
+
+
+def learn_kwargs():
+    """``(poses (64, 3, 15), learn_dictionary keywords)``: a short run on shipped atoms'
+    combinations, batches of 16 (split 8 + 8 over two devices)."""
+    d = Dictionary.default("sdm")
+    rng = np.random.default_rng(2)
+    B = np.asarray(d.Bu, np.float64)
+    poses = np.einsum("nk,kdp->ndp", rng.normal(size=(64, d.K)) * (rng.random((64, d.K)) < 0.05),
+                      B)
+    poses /= np.sqrt((poses ** 2).mean(axis=(1, 2)))[:, None, None]
+    return poses, {"K": 8, "Kv": 4, "steps": 6, "batch_size": 16, "eval_size": 16,
+                   "progress": False, "seed": 0}

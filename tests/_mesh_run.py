@@ -1,0 +1,43 @@
+"""Lift and learn on a device mesh, in a process of its own (run by tests/test_sharding.py).
+
+    XLA_FLAGS=--xla_force_host_platform_device_count=2 python -m tests._mesh_run devices OUT
+    python -m tests._mesh_run process OUT RANK N PORT      # one of N jax.distributed processes
+
+``devices``: this process's two host devices; ``process``: every process's devices, joined by
+``jax.distributed`` over the loopback address (CPU collectives by gloo). Both write (rank 0) an
+``.npz`` of the mesh results for the test to compare with one device's, computed there.
+The device count is fixed when JAX starts, so this cannot run inside the pytest process.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import jax
+
+MODE, OUT = sys.argv[1], sys.argv[2]
+if MODE == "process":
+    RANK, N, PORT = (int(a) for a in sys.argv[3:6])
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(f"127.0.0.1:{PORT}", num_processes=N, process_id=RANK,
+                               initialization_timeout=120)
+jax.config.update("jax_enable_x64", True)
+
+import numpy as np  # noqa: E402
+
+from tests._mesh_problem import learn_kwargs, lift_problem  # noqa: E402
+
+from sdm_jax import learn_dictionary, lift  # noqa: E402
+
+x2d, d, kw = lift_problem()
+res = lift(x2d, d, mesh="all", **kw)
+share = lift(x2d, d, mesh="all", gather=False, **kw)
+poses, lkw = learn_kwargs()
+learned, _ = learn_dictionary(poses, mesh="all", **lkw)
+if jax.process_index() == 0:
+    np.savez(OUT, devices=len(jax.devices()), processes=jax.process_count(),
+             share_frames=share.pose3d.shape[0], **{f"lift_{k}": v for k, v in
+                                                     res._asdict().items()},
+             Bu=np.asarray(learned.Bu), Bv=np.asarray(learned.Bv))
+if MODE == "process":
+    jax.distributed.shutdown()
