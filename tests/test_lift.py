@@ -210,6 +210,8 @@ def test_bad_arguments(problem):
             lift(X, d, dtype="float64")
 
 
+# slow: the beta = 0 (eigh metric) program at the shipped size, which no other test runs
+@pytest.mark.slow
 def test_no_nan_when_the_dense_part_explains_everything():
     # alpha = beta = 0: the ridge metric vanishes on the data's span, so the lasso Hessian is
     # rounding noise; from this frame's mean-shape camera 1 / L once blew the codes up to NaN

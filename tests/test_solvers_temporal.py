@@ -217,6 +217,8 @@ def _objectives(problem, atoms, R0, c0, w, memory, n=40):
                      for k in range(1, n + 1)])
 
 
+# slow: 40 recorded sweeps with and without mixing compile two programs of their own
+@pytest.mark.slow
 def test_anderson_sweeps_never_increase_the_objective_and_beat_plain_sweeps():
     """Safeguarded mixing: the objective is non-increasing sweep by sweep, and after 40 sweeps it
     is clearly below plain sweeps' (on this problem 11.3 against 13.4)."""

@@ -74,6 +74,8 @@ def _probe(displacements):
     return optax.GradientTransformation(lambda params: jnp.zeros((), jnp.int32), update)
 
 
+# slow: differentiates the validation loss through the solver (its own program, 30-50 s)
+@pytest.mark.slow
 def test_recorded_gradient_matches_finite_differences_of_recorded_losses():
     # tune_gradient's history holds the loss and its implicit gradient at every visited point;
     # visiting p0 and p0 +- h e_i checks the gradient against central differences (float64,
