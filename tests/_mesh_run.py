@@ -23,11 +23,10 @@ if MODE == "process":
                                initialization_timeout=120)
 jax.config.update("jax_enable_x64", True)
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from tests._mesh_problem import learn_kwargs, lift_problem  # noqa: E402
-
-from sdm_jax import learn_dictionary, lift  # noqa: E402
+from sdm_jax import learn_dictionary, lift
+from tests._mesh_problem import learn_kwargs, lift_problem
 
 x2d, d, kw = lift_problem()
 res = lift(x2d, d, mesh="all", **kw)

@@ -106,7 +106,7 @@ def test_lift_parallel_equals_one_process(one_device):
 
 
 def test_lift_parallel_refuses_its_own_settings():
-    x2d, d, kw = lift_problem()
+    x2d, d, _ = lift_problem()
     with pytest.raises(TypeError, match="mesh"):
         lift_parallel(x2d, d, n_workers=2, mesh="all")
 
