@@ -63,8 +63,8 @@ def case(n: int, mesh, d) -> dict:
 
 
 def markdown(doc: dict) -> str:
-    rows = ["| frames | batch | compile + first batch (s) | wall (s) | frames/s | PA-MPJPE (mm) "
-            "| outer iterations |", "|---|---|---|---|---|---|---|"]
+    rows = [("| frames | batch | compile + first batch (s) | wall (s) | frames/s | PA-MPJPE (mm) "
+             "| outer iterations |"), "|---|---|---|---|---|---|---|"]
     rows += [f"| {r['frames']:,} | {r['batch_size']} | {r['compile_s']} | {r['wall_s']} | "
              f"{r['frames_per_s']:,} | {r['pa_mpjpe_mm']} | {r['mean_iterations']} |"
              for r in doc["results"]]

@@ -18,17 +18,20 @@ import threading
 from collections.abc import Callable
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 
 def bucket(n: int, batch_size: int, smallest: int = 16) -> int:
-    """The slot count for ``n`` frames: ``smallest`` times a power of 4, at most ``batch_size``.
+    """The slot count for ``n`` frames: ``smallest`` times a power of 4, at most ``batch_size``;
+    1 for one frame.
 
     Batch sizes come from this small set so that few programs get compiled (each new shape
-    compiles a new one).
+    compiles a new one). One frame gets a program of its own: real-time use lifts one frame at
+    a time, and a batch of 16 slots costs 16 frames' work.
     """
+    if n == 1:
+        return 1
     b = smallest
     while b < n and b < batch_size:
         b *= 4
@@ -51,10 +54,11 @@ def resolve_mesh(mesh) -> Mesh | None:
 
 
 def placer(mesh: Mesh | None) -> Callable:
-    """``a -> jax.Array``: onto the default device (``mesh=None``), or split along its leading
-    (frame) axis over every device of ``mesh`` (all its axes, flattened)."""
+    """``a -> array`` for a jitted function's argument: as it is (``mesh=None``: jit puts it on
+    the default device), or split along its leading (frame) axis over every device of ``mesh``
+    (all its axes, flattened)."""
     if mesh is None:
-        return jnp.asarray
+        return lambda a: a   # jit takes NumPy arguments itself, faster than jnp.asarray
     sharding = NamedSharding(mesh, PartitionSpec(tuple(mesh.axis_names)))
     return lambda a: jax.device_put(a, sharding)
 

@@ -29,6 +29,7 @@ from sdm_jax import engine
 from sdm_jax._checks import as_array, check_cameras, nonneg_scalar, positive_int
 from sdm_jax.camera import complete_rotation, residual_operator
 from sdm_jax.dictionary import DEFAULT_INIT, Dictionary, resolve_hyperparameters
+from sdm_jax.programs import persistent
 from sdm_jax.skeletons import get_skeleton
 from sdm_jax.solvers import alternating as alt
 from sdm_jax.solvers import temporal
@@ -274,7 +275,7 @@ def mean_shape(dictionary: Dictionary) -> np.ndarray | None:
 
 
 # -- batched programs (module level, so every call with the same shapes reuses them) -----------
-@partial(jax.jit, static_argnames=("unit",))
+@persistent(static_argnames=("unit",))
 def _shape_cameras(X, w, Y, starts, unit):
     S = (lambda wi: None) if unit else residual_operator
     return jax.vmap(lambda x, wi: shape_camera(x, Y, S(wi), starts))(X, w)
@@ -318,13 +319,19 @@ def _pmp_frames(X, w, Bu, mean, parents, n_bases):
                                       weights=wi))(X, w)
 
 
-@partial(jax.jit, static_argnames=("n_steps", "unit"))
+@persistent(static_argnames=("n_steps", "unit"))
 def _sdm_block(state, X, w, atoms, alpha, beta, config, n_steps, unit):
     # unit weights: S is the centring operator, applied as a mean subtraction (S = None)
     S = None if unit else jax.vmap(residual_operator)(w)
     state = jax.vmap(alt.run_block, in_axes=(0, 0, None if unit else 0) + (None,) * 5)(
         state, X, S, atoms, alpha, beta, config, n_steps)
     return state, jax.vmap(lambda s: alt.terminate(s, config)[0])(state)
+
+
+@persistent
+def _finish(state, atoms, config):
+    sol = jax.vmap(lambda s: alt.postprocess(s, atoms, config))(state)
+    return sol.Y, sol.result, jax.vmap(complete_rotation)(sol.R)
 
 
 def needs_lapack(atoms: alt.Atoms, beta, config: alt.Config) -> bool:
@@ -541,10 +548,11 @@ def lift(x2d, dictionary: Dictionary, *, alpha: float | None = None, beta: float
     if n > 1:  # multistart: keep each frame's lowest objective
         best = st.objective.reshape(F, n).argmin(axis=1) + n * np.arange(F)
         st = alt.State(*[a[best] for a in st])
-    sol = jax.vmap(lambda s: alt.postprocess(s, atoms, config))(jax.tree.map(jnp.asarray, st))
-    Q = np.asarray(jax.vmap(complete_rotation)(sol.R))
-    return _result(np.asarray(sol.Y), Q, st.R, st.cu, st.cv, st.objective, st.iterations,
-                   st.converged, sol.result, scale, centre, dtype)
+    # in the engine's fixed chunk sizes: one program per bucket, not one per frame count
+    Y, code, Q = engine.map_chunks(lambda *leaves: _finish(alt.State(*leaves), atoms, config),
+                                   tuple(st), opts.batch_size)
+    return _result(Y, Q, st.R, st.cu, st.cv, st.objective, st.iterations, st.converged, code,
+                   scale, centre, dtype)
 
 
 def _lift_across_processes(X, w, dictionary, alpha, beta, method, init, opts: LiftOptions,

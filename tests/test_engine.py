@@ -276,9 +276,12 @@ def test_threads_must_be_a_positive_integer():
 
 
 def test_bucket_sizes_come_from_a_small_set():
-    assert [engine.bucket(n, 256) for n in (1, 16, 17, 64, 65, 300)] == [16, 16, 64, 64, 256, 256]
+    # one frame (real-time use) gets a program of its own; two frames share the 16-slot one
+    assert [engine.bucket(n, 256) for n in (1, 2, 16, 17, 64, 65, 300)] == [
+        1, 16, 16, 64, 64, 256, 256]
     assert engine.bucket(5000, 4096) == 4096
     assert engine.bucket(10, 1024, smallest=64) == 64
+    assert engine.multiple(16, 3) == 18 and engine.multiple(16, 2) == 16
 
 
 def test_map_chunks_pads_and_trims():

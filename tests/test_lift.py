@@ -30,6 +30,7 @@ def _dict(pr, dtype=None):
 
 
 def test_batch_equals_frame_by_frame(problem):
+    # a single frame runs in a one-slot program of its own (engine.bucket), the batch in 16
     with jax.enable_x64(True):
         d = _dict(problem)
         batch = lift(problem["X"], d, alpha=0.05, beta=0.5, dtype="float64", **TIGHT)

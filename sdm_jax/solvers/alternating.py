@@ -124,6 +124,10 @@ class State(NamedTuple):
     n_hist: jax.Array
 
 
+# lift's stored programs (sdm_jax.programs) return solver states
+jax.export.register_namedtuple_serialization(State, serialized_name="sdm_jax.alternating.State")
+
+
 class Solution(NamedTuple):
     """:func:`postprocess` output for one frame: R ``(2, 3)``, cu ``(K,)``, cv ``(Kv,)``, Y
     ``(3, P)`` the shape, objective ``()``, iterations ``()`` int32, result ``()`` int8

@@ -1,0 +1,104 @@
+"""Stored programs: traced once, loaded by later processes (here: fresh wrappers) untraced."""
+
+from __future__ import annotations
+
+import importlib.resources
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sdm_jax import programs
+
+
+class Pair(NamedTuple):   # an output type without a registered serialisation
+    a: jax.Array
+    b: jax.Array
+
+
+@pytest.fixture
+def cache_dir(tmp_path):
+    saved = jax.config.jax_compilation_cache_dir
+    jax.config.update("jax_compilation_cache_dir", str(tmp_path))
+    yield tmp_path / "sdm_jax_exports"
+    jax.config.update("jax_compilation_cache_dir", saved)
+
+
+def _counted():
+    traces = []
+
+    def f(x, y, n, flip):
+        traces.append(1)         # runs only while JAX traces f
+        out = x * n + y.sum()
+        return -out if flip else out
+
+    return f, traces
+
+
+def test_a_new_wrapper_loads_the_stored_program_without_tracing(cache_dir):
+    f, traces = _counted()
+    x, y = np.arange(4.0, dtype=np.float32), np.ones((2, 3), np.float32)
+    first = programs.Persistent(f, static_argnames=("n", "flip"))
+    a = first(x, y, 3, flip=True)                      # statics by position or keyword
+    assert len(traces) == 1 and len(list(cache_dir.glob("*.jaxexport"))) == 1
+    again = programs.Persistent(f, static_argnames=("n", "flip"))   # as a new process would
+    b = again(x, y, n=3, flip=True)
+    assert len(traces) == 1                            # loaded, not traced
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(b, -(x * 3 + 6.0))
+    again(x, y, 2, False)                              # another static value: another program
+    again(x[:2], y, 2, False)                          # another shape: another program
+    assert len(traces) == 3 and len(list(cache_dir.glob("*.jaxexport"))) == 3
+
+
+def test_a_changed_package_source_is_a_different_program(cache_dir, monkeypatch):
+    f, traces = _counted()
+    x, y = np.arange(4.0, dtype=np.float32), np.ones((2, 3), np.float32)
+    programs.Persistent(f, ("n", "flip"))(x, y, 3, False)
+    monkeypatch.setattr(programs, "_source_hash", lambda: "edited")
+    programs.Persistent(f, ("n", "flip"))(x, y, 3, False)
+    assert len(traces) == 2 and len(list(cache_dir.glob("*.jaxexport"))) == 2
+
+
+def test_without_a_cache_or_under_a_trace_it_is_plain_jit(cache_dir):
+    f, _ = _counted()
+    p = programs.Persistent(f, ("n", "flip"))
+    x, y = jnp.arange(3.0), jnp.ones(2)
+    g = jax.grad(lambda x: p(x, y, 2, False).sum())(x)
+    np.testing.assert_array_equal(g, 2.0 * np.ones(3))
+    assert not cache_dir.exists()
+    jax.config.update("jax_compilation_cache_dir", None)
+    np.testing.assert_array_equal(p(x, y, 2, False), 2 * np.arange(3.0) + 2)
+    assert not cache_dir.exists()
+
+
+def test_an_unstorable_program_still_runs(cache_dir):
+    p = programs.Persistent(lambda x: Pair(x + 1, x * 2))
+    out = p(np.ones(3, np.float32))
+    assert isinstance(out, Pair) and list(p.stored.values()) == [False]
+    np.testing.assert_array_equal(out.b, 2 * np.ones(3))
+    assert not list(cache_dir.glob("*.jaxexport"))
+
+
+def test_static_arguments_must_come_last():
+    with pytest.raises(ValueError, match="last"):
+        programs.Persistent(lambda n, x: x * n, static_argnames=("n",))
+
+
+def test_lifts_programs_are_stored():
+    """lift's block, mean-shape camera and result programs all export (their output types are
+    registered), so a repeated ``sdm lift`` traces none of them. Under the suite's persistent
+    cache (tests/conftest.py), on the 16-frame shipped-dictionary programs other tests run."""
+    from sdm_jax import Dictionary, lift
+
+    if not jax.config.jax_compilation_cache_dir:
+        pytest.skip("no persistent compilation cache configured (SDM_TEST_XLA_CACHE=off)")
+    lift_module = importlib.import_module("sdm_jax.lift")
+    with np.load(importlib.resources.files("sdm_jax") / "assets" / "example_cmu_walking.npz") as z:
+        x2d = z["x2d"][:16]
+    lift(x2d, Dictionary.default("sdm"))
+    for fn in (lift_module._sdm_block, lift_module._shape_cameras, lift_module._finish):
+        assert isinstance(fn, programs.Persistent)
+        assert fn.stored and all(fn.stored.values()), fn.name
