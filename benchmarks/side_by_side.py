@@ -64,8 +64,9 @@ def _rev(path: Path) -> str:
 def markdown(doc: dict) -> str:
     lines = ["# `lift` throughput side by side", "",
              f"Command: `{doc['command']}`; {doc['hardware']}; {doc['date']}.",
-             f"{doc['frames']:,} frames (the shipped example tiled), shipped `cmu15` dictionary, "
-             "defaults; one fresh process per row, baseline and this code alternating.", "",
+             (f"{doc['frames']:,} frames (the shipped example tiled), shipped `cmu15` "
+              "dictionary, defaults; one fresh process per row, baseline and this code "
+              "alternating."), "",
              "| run | code | frames/s | mean objective | PA-MPJPE (mm) | outer iterations |",
              "|---|---|---|---|---|---|"]
     for i, r in enumerate(doc["runs"]):
