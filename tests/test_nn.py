@@ -1,10 +1,11 @@
 """The SDMLayer Equinox module: shapes, gradients to every parameter, and the training loop.
 
 Compiling the implicit solver dominates this file, so every test runs at one set of shapes
-(K = 8, Kv = 3, P = 9, four training and four validation frames, batches of 4). The default
-suite compiles one program, the training step (``fit`` traces ``train_hyper`` and the step
-size and always passes start cameras, so every ``fit`` call reuses it); the slow tests add the
-batched solve that ``fit``'s validation runs.
+(K = 8, Kv = 3, P = 9, four training and four validation frames, batches of 4). The training
+step (``fit`` traces ``train_hyper`` and the step size and always passes start cameras, so
+every ``fit`` call reuses it) compiles for 35-50 s, so the training tests run with the slow
+marker, with the batched solve that ``fit``'s validation runs; the default suite checks the
+layer's start cameras, shapes and refusals.
 """
 
 from __future__ import annotations
@@ -105,9 +106,10 @@ def test_camera_output_is_the_rotated_canonical_pose(problem):
                                atol=1e-5)
 
 
+@pytest.mark.slow
 def test_one_step_reaches_every_parameter(problem, one_step):
     """Float32 implicit gradients (the layer's solve) are finite and nonzero for every
-    parameter: the default suite's float32 gradient check."""
+    parameter: the float32 gradient check."""
     _, _, _, _, start = problem
     free, frozen, frozen_eye = one_step
     # Adam's first step moves a parameter by exactly lr * |g| / (|g| + 1e-8): lr for every
@@ -130,6 +132,7 @@ def test_one_step_reaches_every_parameter(problem, one_step):
     assert isinstance(d, Dictionary) and d.K == 8 and d.Kv == 3
 
 
+@pytest.mark.slow
 def test_fit_lowers_the_training_loss(problem, one_step):
     x, g, _, _, start = problem
     res = fit(start, x, g, steps=7, learning_rate=0.02, batch_size=4, progress=False)
