@@ -43,3 +43,19 @@ def learn_kwargs():
     poses /= np.sqrt((poses ** 2).mean(axis=(1, 2)))[:, None, None]
     return poses, {"K": 8, "Kv": 4, "steps": 6, "batch_size": 16, "eval_size": 16,
                    "progress": False, "seed": 0}
+
+
+def regression():
+    """``(loss_fn, params, batches)`` of a least-squares fit for ``sdm_jax.train.optimize``:
+    batches ``(X (16, 3), y (16,), weight)``, the weight a Python float (replicated, static)."""
+    import jax.numpy as jnp
+
+    rng = np.random.default_rng(3)
+    X = rng.normal(size=(5, 16, 3)).astype(np.float32)
+    y = (X @ np.array([1.0, -2.0, 0.5], np.float32)).astype(np.float32)
+
+    def loss(w, batch, carry):
+        Xb, yb, weight = batch
+        return weight * jnp.mean((Xb @ w - yb) ** 2), None, carry
+
+    return loss, jnp.zeros(3, jnp.float32), [(X[i], y[i], 0.5) for i in range(5)]

@@ -26,17 +26,22 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np
 
 from sdm_jax import learn_dictionary, lift
-from tests._mesh_problem import learn_kwargs, lift_problem
+from sdm_jax.train import ADAM, optimize
+from tests._mesh_problem import learn_kwargs, lift_problem, regression
 
 x2d, d, kw = lift_problem()
 res = lift(x2d, d, mesh="all", **kw)
 share = lift(x2d, d, mesh="all", gather=False, **kw)
 poses, lkw = learn_kwargs()
 learned, _ = learn_dictionary(poses, mesh="all", **lkw)
+loss, w0, batches = regression()
+mesh = jax.sharding.Mesh(np.asarray(jax.devices()), ("frames",))
+fitted = optimize(loss, w0, ADAM, 5, learning_rate=0.1, batches=batches, mesh=mesh,
+                  split=(True, True, False)).params
 if jax.process_index() == 0:
     np.savez(OUT, devices=len(jax.devices()), processes=jax.process_count(),
              share_frames=share.pose3d.shape[0], **{f"lift_{k}": v for k, v in
                                                      res._asdict().items()},
-             Bu=np.asarray(learned.Bu), Bv=np.asarray(learned.Bv))
+             Bu=np.asarray(learned.Bu), Bv=np.asarray(learned.Bv), fitted=np.asarray(fitted))
 if MODE == "process":
     jax.distributed.shutdown()

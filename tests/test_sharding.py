@@ -23,7 +23,8 @@ import pytest
 
 from sdm_jax import learn_dictionary, lift
 from sdm_jax.lift import lift_parallel
-from tests._mesh_problem import FRAMES, learn_kwargs, lift_problem
+from sdm_jax.train import ADAM, optimize
+from tests._mesh_problem import FRAMES, learn_kwargs, lift_problem, regression
 
 REPO = Path(__file__).resolve().parents[1]
 TIMEOUT_S = 600
@@ -36,7 +37,9 @@ def one_device():
         res = lift(x2d, d, **kw)
     poses, lkw = learn_kwargs()
     learned, _ = learn_dictionary(poses, **lkw)
-    return res, learned
+    loss, w0, batches = regression()
+    fitted = optimize(loss, w0, ADAM, 5, learning_rate=0.1, batches=batches).params
+    return res, learned, np.asarray(fitted)
 
 
 def _env(**extra):
@@ -62,7 +65,7 @@ def _same_lift(iterations, objective, pose3d, res):
 
 
 def _agrees(out, one_device, devices, processes):
-    res, learned = one_device
+    res, learned, fitted = one_device
     assert int(out["devices"]) == devices and int(out["processes"]) == processes
     # each process (or the one process) lifts its np.array_split share; gather=False keeps it
     assert int(out["share_frames"]) == (FRAMES if processes == 1 else -(-FRAMES // processes))
@@ -70,6 +73,9 @@ def _agrees(out, one_device, devices, processes):
     # float32 learning: the per-device partial sums of the gradient round differently
     np.testing.assert_allclose(out["Bu"], learned.Bu, atol=2e-5)
     np.testing.assert_allclose(out["Bv"], learned.Bv, atol=2e-5)
+    # the shared training loop: split batch elements, a replicated Python number
+    np.testing.assert_allclose(out["fitted"], fitted, rtol=1e-5, atol=1e-6)
+    assert np.abs(fitted).max() > 0.3                    # five Adam steps of 0.1 moved it
 
 
 # slow: each of these starts interpreters that import JAX and compile lift and a learning step
