@@ -33,6 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks import _report
+
 RESULTS = Path(__file__).resolve().parent / "results"
 EXAMPLE = Path(__file__).resolve().parents[1] / "sdm_jax" / "assets" / "example_cmu_walking.npz"
 
@@ -148,15 +150,10 @@ def main(argv=None) -> int:
            "hardware": f"{os.cpu_count()}-core {platform.machine()} CPU",
            "date": datetime.date.today().isoformat()}
     if args.baseline is not None:
-        rev = subprocess.run(["git", "-C", str(args.baseline), "rev-parse", "--short", "HEAD"],
-                             capture_output=True, text=True, check=False).stdout.strip() or "?"
-        doc["baseline"] = {"code": f"commit {rev}",
+        doc["baseline"] = {"code": f"commit {_report.short_rev(args.baseline)}",
                            "results": measure(args.frames, args.repeats, args.baseline)}
     doc["results"] = measure(args.frames, args.repeats)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(doc, indent=2) + "\n")
-    args.out.with_suffix(".md").write_text(markdown(doc))
-    print(markdown(doc))
+    _report.write(doc, args.out, markdown)
     return 0
 
 

@@ -29,6 +29,8 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from benchmarks import _report
+
 RESULTS = Path(__file__).resolve().parent / "results"
 EXAMPLE = Path(__file__).resolve().parents[1] / "sdm_jax" / "assets" / "example_cmu_walking.npz"
 
@@ -92,10 +94,7 @@ def main(argv=None) -> int:
            "hardware": (f"{len(devices)} x {devices[0].device_kind} ({jax.default_backend()}), "
                         f"{platform.machine()} host"),
            "date": datetime.date.today().isoformat(), "mesh": args.mesh, "results": results}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(doc, indent=2) + "\n")
-    args.out.with_suffix(".md").write_text(markdown(doc))
-    print(markdown(doc))
+    _report.write(doc, args.out, markdown)
     return 0
 
 

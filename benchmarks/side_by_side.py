@@ -3,9 +3,9 @@
     git worktree add /tmp/base <commit>
     python -m benchmarks.side_by_side --baseline /tmp/base [--frames 10000] [--repeats 2]
 
-Input: ``benchmarks/gpu.py``'s frames (the shipped CMU walking example tiled, 1 % 2D jitter)
-and the shipped ``cmu15`` SDM dictionary at the defaults; it needs no data outside the
-repository. Each measurement is a fresh process (``PYTHONPATH`` picks the code) that warms up
+Input: ``benchmarks/gpu.py``'s frames (the shipped CMU walking example tiled, 1 % 2D jitter,
+handed to each process in a file) and the shipped ``cmu15`` SDM dictionary at the defaults; it
+needs no data outside the repository. Each measurement is a fresh process (``PYTHONPATH`` picks the code) that warms up
 on 600 frames, then times one ``lift`` of ``--frames``; baseline and this code alternate
 ``--repeats`` times, so slow drifts of the machine hit both. The objective and PA-MPJPE show
 that both solve the same problem equally well. Results: ``benchmarks/results/side_by_side.*``.
@@ -23,18 +23,20 @@ import sys
 import tempfile
 from pathlib import Path
 
+import numpy as np
+
+from benchmarks import _report, gpu
+
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results"
 
 _RUN = """
-import importlib.util, json, sys, time
+import json, sys, time
 import numpy as np
 import sdm_jax
-spec = importlib.util.spec_from_file_location("gpu_bench", sys.argv[1])
-gpu = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(gpu)
+with np.load(sys.argv[1]) as z:
+    x, gt = z["x2d"], z["gt"]
 d = sdm_jax.Dictionary.default("sdm")
-x, gt = gpu.frames(int(sys.argv[2]))
 sdm_jax.lift(x[:600], d)
 t = time.perf_counter()
 r = sdm_jax.lift(x, d)
@@ -46,19 +48,14 @@ print(json.dumps({"frames_per_s": len(x) / wall, "objective": float(r.objective.
 """
 
 
-def run(code: Path, frames: int) -> dict:
+def run(code: Path, inputs: Path) -> dict:
+    """One measurement of the package in checkout ``code`` on the frames in ``inputs``."""
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(code), os.environ.get("PYTHONPATH",
                                                                                  "")]))
     # outside the repository: `python -c` puts the working directory first on sys.path
-    out = subprocess.run([sys.executable, "-c", _RUN, str(REPO / "benchmarks" / "gpu.py"),
-                          str(frames)], env=env, cwd=tempfile.gettempdir(), check=True,
-                         capture_output=True, text=True).stdout
+    out = subprocess.run([sys.executable, "-c", _RUN, str(inputs)], env=env,
+                         cwd=inputs.parent, check=True, capture_output=True, text=True).stdout
     return json.loads(out.strip().splitlines()[-1])
-
-
-def _rev(path: Path) -> str:
-    return subprocess.run(["git", "-C", str(path), "rev-parse", "--short", "HEAD"],
-                          capture_output=True, text=True, check=False).stdout.strip() or "?"
 
 
 def markdown(doc: dict) -> str:
@@ -83,19 +80,21 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--out", type=Path, default=RESULTS / "side_by_side.json")
     args = ap.parse_args(argv)
-    names = {args.baseline: f"baseline {_rev(args.baseline)}", REPO: f"this code {_rev(REPO)}"}
+    names = {args.baseline: f"baseline {_report.short_rev(args.baseline)}",
+             REPO: f"this code {_report.short_rev(REPO)}"}
     runs = []
-    for _ in range(args.repeats):
-        for code in (args.baseline, REPO):
-            runs.append({"code": names[code], **run(code, args.frames)})
-            print(json.dumps(runs[-1]), flush=True)
+    x2d, gt = gpu.frames(args.frames)
+    with tempfile.TemporaryDirectory() as tmp:
+        inputs = Path(tmp) / "frames.npz"
+        np.savez(inputs, x2d=x2d, gt=gt)
+        for _ in range(args.repeats):
+            for code in (args.baseline, REPO):
+                runs.append({"code": names[code], **run(code, inputs)})
+                print(json.dumps(runs[-1]), flush=True)
     doc = {"command": " ".join(["python -m benchmarks.side_by_side", *(argv or sys.argv[1:])]),
            "hardware": f"{os.cpu_count()}-core {platform.machine()} CPU",
            "date": datetime.date.today().isoformat(), "frames": args.frames, "runs": runs}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(doc, indent=2) + "\n")
-    args.out.with_suffix(".md").write_text(markdown(doc))
-    print(markdown(doc))
+    _report.write(doc, args.out, markdown)
     return 0
 
 
