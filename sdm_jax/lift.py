@@ -717,8 +717,9 @@ def _collect(out, procs, timeout) -> LiftResult:
         try:
             rank, ok, value = out.get(timeout=1.0)
         except queue.Empty:
+            # a worker that exits 0 has sent its message (the queue flushes before exit)
             dead = [(i, p.exitcode) for i, p in enumerate(procs)
-                    if p.exitcode is not None and i not in got]
+                    if p.exitcode not in (None, 0) and i not in got]
             if dead:
                 raise RuntimeError(f"lift_parallel: worker {dead[0][0]} exited with code "
                                    f"{dead[0][1]} without a result") from None
