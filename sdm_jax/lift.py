@@ -2,8 +2,9 @@
 
 Validate (NumPy, before any tracing, with messages a user can act on) -> plan (normalise, pick
 the start, build the batched programs) -> execute (:mod:`sdm_jax.engine` over the per-frame
-kernels of :mod:`sdm_jax.solvers`) -> assemble a :class:`LiftResult`. Also here:
-:func:`lift_stream` (inputs larger than memory) and :func:`lift_parallel` (worker processes).
+kernels of :mod:`sdm_jax.solvers`) -> assemble a :class:`LiftResult`; with a ``mesh``, over
+several devices and ``jax.distributed`` processes. Also here: :func:`lift_stream` (inputs larger
+than memory) and :func:`lift_parallel` (local processes joined by ``jax.distributed``).
 """
 
 from __future__ import annotations
@@ -582,7 +583,7 @@ def _lift_across_processes(X, w, dictionary, alpha, beta, method, init, opts: Li
                         for g in every])
 
 
-# -- streaming and worker processes -----------------------------------------------------------
+# -- streaming and local processes ------------------------------------------------------------
 def lift_stream(chunks: Iterable, dictionary, *, total: int | None = None,
                 progress: bool = True, **lift_kwargs) -> Iterator[LiftResult]:
     """Lift an iterable of ``(F_i, 2, P)`` chunks (e.g. a generator reading from disk), yielding
