@@ -338,17 +338,29 @@ def method_specs(dics, alpha, beta, sr_alpha, convex_lam):
     }
 
 
+TUNING_RULE = ("SDM: min over the grid of mean-shape start + multistart(4 starts) PA-MPJPE; "
+               "SR alpha and convex lambda: min PA-MPJPE")
+
+
+def tuning_score(point):
+    """The SDM tuning rule's score of one grid point (a ``tune`` record), in mm."""
+    return point["mean_pa"] + point["multistart4_pa"]
+
+
 def tune(val, dics, grid, log):
     """Validation grid search; returns the chosen values and every measured point."""
     out = {"sdm": [], "sr": [], "convex": []}
     for a in grid["alpha"]:
         for b in grid["beta"]:
             r_id, _ = run(val, dics["sdm"], "sdm", a, b, "identity")
+            r_mean, _ = run(val, dics["sdm"], "sdm", a, b, "mean")
             r_ms, _ = run(val, dics["sdm"], "sdm", a, b, "multistart",
                           lift_options={"n_starts": 4})  # = N_STARTS by default
             out["sdm"].append({"alpha": a, "beta": b, "identity_pa": r_id["pa_mpjpe_mm"],
+                               "mean_pa": r_mean["pa_mpjpe_mm"],
                                "multistart4_pa": r_ms["pa_mpjpe_mm"]})
             log(f"  tune sdm alpha={a} beta={b}: identity {r_id['pa_mpjpe_mm']:.1f}, "
+                f"mean start {r_mean['pa_mpjpe_mm']:.1f}, "
                 f"multistart(4) {r_ms['pa_mpjpe_mm']:.1f} mm")
     for a in grid["sr_alpha"]:
         r, _ = run(val, dics["sr"], "sr", a, 0.0)
@@ -356,10 +368,11 @@ def tune(val, dics, grid, log):
     for lam in grid["convex_lam"]:
         r, _ = run(val, dics["sr"], "convex", lam, 0.0)
         out["convex"].append({"lam": lam, "pa": r["pa_mpjpe_mm"]})
-    # The SDM pair is chosen by the mean of the two inits' errors: one pair serves every SDM row.
-    # The identity term is fragile (which basin it lands in changes with float32 rounding), so
-    # close pairs can swap between versions of the solver; docs/results.md has the measurements.
-    best = min(out["sdm"], key=lambda p: p["identity_pa"] + p["multistart4_pa"])
+    # One pair serves every SDM row, chosen by the sum of the errors of lift's default start
+    # (the mean-shape camera) and of multistart. The identity start is recorded but not used:
+    # which basin it lands in changes with float32 rounding, and with it the pick changed between
+    # runs of the same code (docs/results.md, "Tuning rule").
+    best = min(out["sdm"], key=tuning_score)
     chosen = {"alpha": best["alpha"], "beta": best["beta"],
               "sr_alpha": min(out["sr"], key=lambda p: p["pa"])["alpha"],
               "convex_lam": min(out["convex"], key=lambda p: p["pa"])["lam"]}
@@ -549,8 +562,7 @@ def run_protocol(protocol, args) -> dict:
         "learning": learn,
         "tuned_hyperparameters": tuned,
         "tuning": {"grid": grid, "validation": val.settings, "points": tune_points,
-                   "rule": "SDM: min over the grid of identity + multistart(4 starts) PA-MPJPE; "
-                           "SR alpha and convex lambda: min PA-MPJPE"},
+                   "rule": TUNING_RULE},
         "test_set": test.settings,
         "subsampling": {"test": test_kw, "validation_frames": val.num_frames,
                         "sensitivity_frames": sens.num_frames},
