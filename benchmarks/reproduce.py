@@ -870,8 +870,10 @@ def parse_args(argv=None):
                     help="h36m: test positions file in the same format (default the shared one)")
     ap.add_argument("--test-subjects", nargs="+", default=None,
                     help="h36m: test subjects (default S9, and S11 when the file has it)")
-    ap.add_argument("--val-frames", type=int, default=100,
-                    help="validation frames for tuning (30 let the pick flip between grid points)")
+    ap.add_argument("--val-frames", type=int, default=500,
+                    help="validation frames for tuning (with 100, one frame that lands in another "
+                         "basin moves a grid point's score by about 1 mm, more than the grid's "
+                         "neighbours differ on Human3.6M)")
     ap.add_argument("--sens-frames", type=int, default=100, help="Fig. 3 frames")
     ap.add_argument("--noise-frames", type=int, default=60, help="Fig. 4c frames (CMU)")
     ap.add_argument("--K", type=int, default=None, help="override the paper's K")
