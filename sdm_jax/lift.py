@@ -347,6 +347,22 @@ def needs_lapack(atoms: alt.Atoms, beta, config: alt.Config) -> bool:
         atoms.Bv.shape[0] > 0 and not bool(alt.gauss_jordan_metric(beta, atoms.Gv)))
 
 
+_ROWS: dict[tuple, alt.State] = {}
+
+
+def _start_row(atoms: alt.Atoms, dtype, config: alt.Config) -> alt.State:
+    """:func:`alt.init`'s state for one frame as NumPy arrays, built once per size and dtype
+    (its eager JAX ops cost about as much as a one-frame solver block)."""
+    key = (atoms.Bu.shape[0], atoms.Bv.shape[0], np.dtype(dtype).name, config.anderson)
+    row = _ROWS.get(key)
+    if row is None:
+        row = jax.tree.map(np.asarray, alt.init(atoms, dtype, config))
+        for a in row:
+            a.flags.writeable = False   # shared between calls
+        _ROWS[key] = row
+    return row
+
+
 class _Ahead(NamedTuple):
     thread: threading.Thread
     block_ready: threading.Event
@@ -369,7 +385,7 @@ def _compile_ahead(n_frames, n_results, w, atoms: alt.Atoms, alpha, beta, config
     threads = 1 if needs_lapack(atoms, b, config) else opts.threads
     B, _ = engine.first_batch(n_frames, opts.batch_size, threads)
     C = engine.chunk_size(n_results, opts.batch_size)
-    row = jax.tree.map(np.asarray, alt.init(atoms, dtype, config))
+    row = _start_row(atoms, dtype, config)
     slots = lambda n: alt.State(*[np.zeros((n,) + r.shape, r.dtype) for r in row])
     unit = bool(np.all(w == 1))
     block = (slots(B), np.zeros((B, 2, P), dtype), np.ones((B, P), dtype), atoms, a, b, config,
@@ -420,7 +436,7 @@ def solve_frames(Xn, w, atoms: alt.Atoms, alpha, beta, config: alt.Config, *, dt
     alpha, beta = jnp.asarray(alpha, dtype), jnp.asarray(beta, dtype)
     if needs_lapack(atoms, beta, config):
         threads = 1
-    row = jax.tree.map(np.asarray, alt.init(atoms, dtype, config))
+    row = _start_row(atoms, dtype, config)
 
     def starts(idx):
         st = alt.State(*[np.repeat(a[None], idx.size, 0) for a in row])

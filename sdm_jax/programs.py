@@ -28,6 +28,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import jax
+import numpy as np
 from jax import export
 
 _log = logging.getLogger(__name__)
@@ -51,9 +52,21 @@ def _folder() -> Path | None:
     return None if not where else Path(where) / _FOLDER
 
 
-def _signature(tree, leaves, statics) -> str:
-    avals = [repr(jax.typeof(leaf)) for leaf in leaves]
-    return repr((str(tree), avals, sorted(statics.items()), jax.config.jax_enable_x64))
+def _aval(leaf) -> tuple:
+    # NumPy and JAX arrays read directly: jax.typeof and its repr cost more than a one-frame
+    # solver block at every call
+    if isinstance(leaf, np.ndarray):
+        return leaf.shape, leaf.dtype.name, False
+    if isinstance(leaf, jax.Array):
+        return leaf.shape, leaf.dtype.name, leaf.weak_type
+    a = jax.typeof(leaf)
+    return a.shape, a.dtype.name, a.weak_type
+
+
+def _signature(tree, leaves, statics) -> tuple:
+    """A hashable key of the argument types (its ``repr`` names the stored program)."""
+    return (tree, tuple(_aval(leaf) for leaf in leaves), tuple(sorted(statics.items())),
+            jax.config.jax_enable_x64)
 
 
 def _on_one_device(leaves) -> bool:
@@ -85,9 +98,9 @@ class Persistent:
                              "parameters")
         self.jitted = jax.jit(fn, static_argnames=self.static)
         self.name = f"{fn.__module__}.{fn.__qualname__}"
-        self.loaded: dict[str, Callable] = {}
-        self.stored: dict[str, bool] = {}   # per signature: loaded or stored (False: plain jit)
-        self.compiled: set[str] = set()     # signatures compiled in this process
+        self.loaded: dict[tuple, Callable] = {}
+        self.stored: dict[tuple, bool] = {}   # per signature: loaded or stored (False: plain jit)
+        self.compiled: set[tuple] = set()     # signatures compiled in this process
         functools.update_wrapper(self, fn)
 
     def _bind(self, args, kwargs):
@@ -138,7 +151,7 @@ class Persistent:
             self.compiled.add(sig)
 
     def _load(self, folder, sig, tree, leaves, statics):
-        key = hashlib.sha256(f"{self.name} {sig} {_source_hash()}".encode()).hexdigest()
+        key = hashlib.sha256(f"{self.name} {sig!r} {_source_hash()}".encode()).hexdigest()
         path = folder / f"{key[:40]}.jaxexport"
         try:
             exp = export.deserialize(bytearray(path.read_bytes()))
