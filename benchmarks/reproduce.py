@@ -37,6 +37,8 @@ cache folder and must never be committed.
 from __future__ import annotations
 
 import argparse
+import datetime
+import functools
 import hashlib
 import json
 import os
@@ -606,11 +608,14 @@ def machine_info() -> dict:
             "python": platform.python_version(), "jax": jax.__version__,
             "jax_backend": jax.default_backend(), "load_average": load,
             "note": "wall times vary by about +-10 % from run to run on a 2-core x86-64 CPU",
-            "git_commit": _git_commit()}
+            "git_commit": _git_commit(),
+            "date": datetime.datetime.now(datetime.timezone.utc).date().isoformat()}
 
 
+@functools.cache
 def _git_commit():
-    """The commit the code ran from (``$SDM_REPRO_COMMIT`` for a snapshot without .git)."""
+    """The commit the code ran from (``$SDM_REPRO_COMMIT`` for a snapshot without .git); read
+    once, when :func:`main` starts, as a long run may outlast the checkout's state."""
     import subprocess
 
     if os.environ.get("SDM_REPRO_COMMIT"):
@@ -633,7 +638,9 @@ def markdown(res: dict) -> str:
     lines = [f"# Reproduction: {p}", "",
              f"Command: `{res['command']}`  ", (f"Machine: {res['machine']['platform']}, "
              f"{res['machine']['cpu_count']} CPUs, JAX {res['machine']['jax']} "
-             f"({res['machine']['jax_backend']}); total wall time "
+             f"({res['machine']['jax_backend']}); commit "
+             f"{(res['machine'].get('git_commit') or '?')[:7]}, measured "
+             f"{res['machine'].get('date', '?')}; total wall time "
              f"{res['timings_s']['total_s'] / 60:.1f} min.  "),
              (f"Test set: {res['test_set'].get('frames')} frames "
              f"(subsampling {json.dumps(res['subsampling']['test'])}; "
@@ -897,6 +904,7 @@ def main(argv=None) -> int:
     if not args.data_root.is_dir():
         raise SystemExit(f"data root not found: {args.data_root}")
     args.out.mkdir(parents=True, exist_ok=True)
+    _git_commit()   # the commit the run starts from, recorded in every protocol's results
     names = PROTOCOL_NAMES if args.protocol == "all" else (args.protocol,)
     for name in names:
         res, fig5 = run_protocol(name, args)

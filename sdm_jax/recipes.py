@@ -54,7 +54,7 @@ LEARN_RECIPES = {
 
 #: ``(alpha, beta)`` chosen by the reproduction on each protocol's validation frames for the
 #: dictionaries of :data:`LEARN_RECIPES` (Human3.6M S8, HumanEva Train/S1-S3, CMU train).
-TUNED = {"h36m": (0.1, 1.0), "humaneva": (0.03, 3.0), "cmu": (0.03, 3.0)}
+TUNED = {"h36m": (0.03, 1.0), "humaneva": (0.03, 3.0), "cmu": (0.03, 3.0)}
 #: The SR baseline's alpha chosen the same way (``sr_alpha``); SR has no dense codes (beta 0).
 TUNED_SR = {"h36m": 0.3, "humaneva": 0.1, "cmu": 0.1}
 
