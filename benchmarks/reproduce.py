@@ -609,7 +609,7 @@ def machine_info() -> dict:
             "jax_backend": jax.default_backend(), "load_average": load,
             "note": "wall times vary by about +-10 % from run to run on a 2-core x86-64 CPU",
             "git_commit": _git_commit(),
-            "date": datetime.datetime.now(datetime.timezone.utc).date().isoformat()}
+            "date": datetime.datetime.now(datetime.UTC).date().isoformat()}
 
 
 @functools.cache
