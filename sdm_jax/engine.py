@@ -81,20 +81,6 @@ def _pad_rows(a: np.ndarray, n: int) -> np.ndarray:
     return a if a.shape[0] >= n else np.concatenate([a, np.repeat(a[:1], n - a.shape[0], 0)])
 
 
-def chunk_size(F: int, chunk: int, mesh: Mesh | None = None) -> int:
-    """The fixed chunk size :func:`map_chunks` runs ``F`` frames in."""
-    return multiple(bucket(F, chunk, smallest=64), 1 if mesh is None else mesh.devices.size)
-
-
-def first_batch(F: int, batch_size: int, threads: int = 1,
-                mesh: Mesh | None = None) -> tuple[int, int]:
-    """``(B, threads)``: the slots of each of :func:`run`'s first batches for ``F`` frames, and
-    the threads it runs them on."""
-    n_dev = 1 if mesh is None else mesh.devices.size
-    threads = 1 if mesh is not None else max(1, min(int(threads), -(-F // 16)))
-    return multiple(bucket(-(-F // threads), batch_size), n_dev), threads
-
-
 def map_chunks(fn: Callable, arrays, chunk: int, mesh: Mesh | None = None):
     """``fn`` (a jitted batched function) over ``arrays`` (tuple of ``(F, ...)`` NumPy arrays) in
     chunks of a fixed size ``bucket(F, chunk, 64)`` (the last padded), so repeated calls reuse
@@ -102,7 +88,7 @@ def map_chunks(fn: Callable, arrays, chunk: int, mesh: Mesh | None = None):
     ``fn``'s output pytree as NumPy arrays with leading axis F."""
     F = arrays[0].shape[0]
     put = placer(mesh)
-    B = chunk_size(F, chunk, mesh)
+    B = multiple(bucket(F, chunk, smallest=64), 1 if mesh is None else mesh.devices.size)
     outs = []
     for i in range(0, F, B):
         part = [a[i:i + B] for a in arrays]
@@ -130,7 +116,7 @@ class _Queue:
             return self.n - self.next
 
 
-def in_callers_context(fn):
+def _in_callers_context(fn):
     """``fn`` wrapped to run under the calling thread's JAX settings: ``jax.enable_x64``,
     ``jax.default_device`` and ``jax.default_matmul_precision`` are thread-local, so a worker
     thread would otherwise silently fall back to float32 under a caller's ``enable_x64``."""
@@ -190,7 +176,7 @@ def run(block: Callable, start: Callable, inputs: tuple, *, batch_size: int,
     F = inputs[0].shape[0]
     # a mesh: one program over all its devices, which XLA runs in parallel (no host threads)
     n_dev = 1 if mesh is None else mesh.devices.size
-    B0, threads = first_batch(F, batch_size, threads, mesh)
+    threads = 1 if mesh is not None else max(1, min(int(threads), -(-F // 16)))
     put = placer(mesh)
     queue = _Queue(F)
     own_bar = progress and bar is None
@@ -202,6 +188,7 @@ def run(block: Callable, start: Callable, inputs: tuple, *, batch_size: int,
     lock = threading.Lock()
     # the first thread compiles the batch program alone; the others would compile it again
     compiled = threading.Event()
+    B0 = multiple(bucket(-(-F // threads), batch_size), n_dev)
 
     def work(first):
         B = B0
@@ -266,7 +253,7 @@ def run(block: Callable, start: Callable, inputs: tuple, *, batch_size: int,
         if threads == 1:
             work(True)
         else:
-            target = in_callers_context(guarded)
+            target = _in_callers_context(guarded)
             pool = [threading.Thread(target=target, args=(i == 0,), daemon=True)
                     for i in range(threads)]
             for t in pool:

@@ -10,13 +10,11 @@ than memory) and :func:`lift_parallel` (local processes joined by ``jax.distribu
 from __future__ import annotations
 
 import dataclasses
-import logging
 import multiprocessing as mp
 import os
 import queue
 import socket
 import tempfile
-import threading
 import time
 from collections.abc import Iterable, Iterator
 from functools import partial
@@ -32,15 +30,13 @@ from sdm_jax import engine
 from sdm_jax._checks import as_array, check_cameras, nonneg_scalar, positive_int
 from sdm_jax.camera import complete_rotation, residual_operator
 from sdm_jax.dictionary import DEFAULT_INIT, Dictionary, resolve_hyperparameters
-from sdm_jax.programs import Persistent, persistent
+from sdm_jax.programs import persistent
 from sdm_jax.skeletons import get_skeleton
 from sdm_jax.solvers import alternating as alt
 from sdm_jax.solvers import temporal
 from sdm_jax.solvers.convex import convex_init, convex_relaxation
 from sdm_jax.solvers.pmp import pmp
 from sdm_jax.solvers.rotation import shape_camera
-
-_log = logging.getLogger(__name__)
 
 METHODS = ("sdm", "sr", "convex", "pmp")
 INITS = ("auto", "mean", "identity", "multistart", "convex")
@@ -347,72 +343,6 @@ def needs_lapack(atoms: alt.Atoms, beta, config: alt.Config) -> bool:
         atoms.Bv.shape[0] > 0 and not bool(alt.gauss_jordan_metric(beta, atoms.Gv)))
 
 
-_ROWS: dict[tuple, alt.State] = {}
-
-
-def _start_row(atoms: alt.Atoms, dtype, config: alt.Config) -> alt.State:
-    """:func:`alt.init`'s state for one frame as NumPy arrays, built once per size and dtype
-    (its eager JAX ops cost about as much as a one-frame solver block)."""
-    key = (atoms.Bu.shape[0], atoms.Bv.shape[0], np.dtype(dtype).name, config.anderson)
-    row = _ROWS.get(key)
-    if row is None:
-        row = jax.tree.map(np.asarray, alt.init(atoms, dtype, config))
-        for a in row:
-            a.flags.writeable = False   # shared between calls
-        _ROWS[key] = row
-    return row
-
-
-class _Ahead(NamedTuple):
-    thread: threading.Thread
-    block_ready: threading.Event
-
-
-def _compile_ahead(n_frames, n_results, w, atoms: alt.Atoms, alpha, beta, config: alt.Config,
-                   opts: LiftOptions) -> _Ahead | None:
-    """Compile the solver's first block program and the result program on a background thread.
-
-    On a first run the start cameras' program compiles meanwhile in the caller's thread, so the
-    compiles share the cores instead of following each other (docs/performance.md, "Cold
-    start"). The programs are those :func:`solve_frames` runs first for ``n_frames`` frames
-    (weights ``w`` (F, P)) and :func:`_finish` runs for ``n_results``. ``None`` when both are
-    compiled already, or with a mesh (its sharded programs are plain ``jax.jit``).
-    """
-    if opts.mesh is not None:
-        return None
-    dtype, P = opts.dtype, atoms.num_joints
-    a, b = jnp.asarray(alpha, dtype), jnp.asarray(beta, dtype)
-    threads = 1 if needs_lapack(atoms, b, config) else opts.threads
-    B, _ = engine.first_batch(n_frames, opts.batch_size, threads)
-    C = engine.chunk_size(n_results, opts.batch_size)
-    row = _start_row(atoms, dtype, config)
-    slots = lambda n: alt.State(*[np.zeros((n,) + r.shape, r.dtype) for r in row])
-    unit = bool(np.all(w == 1))
-    block = (slots(B), np.zeros((B, 2, P), dtype), np.ones((B, P), dtype), atoms, a, b, config,
-             opts.block, unit)
-    jobs = [(fn, args) for fn, args in ((_sdm_block, block), (_finish, (slots(C), atoms, config)))
-            if isinstance(fn, Persistent) and not fn.is_compiled(*args)]
-    if not jobs:
-        return None
-    ready = threading.Event()
-
-    def work():
-        try:
-            for fn, args in jobs:
-                try:
-                    fn.compile(*args)
-                except Exception as e:  # noqa: BLE001 - the real call raises it where it belongs
-                    _log.debug("compiling %s ahead failed: %r", fn.name, e)
-                if fn is _sdm_block:
-                    ready.set()
-        finally:
-            ready.set()
-
-    thread = threading.Thread(target=engine.in_callers_context(work), daemon=True)
-    thread.start()
-    return _Ahead(thread, ready)
-
-
 def solve_frames(Xn, w, atoms: alt.Atoms, alpha, beta, config: alt.Config, *, dtype,
                  batch_size: int, block: int, threads: int = 1, mesh: Mesh | None = None,
                  start=None, progress: bool = False, bar=None,
@@ -436,7 +366,7 @@ def solve_frames(Xn, w, atoms: alt.Atoms, alpha, beta, config: alt.Config, *, dt
     alpha, beta = jnp.asarray(alpha, dtype), jnp.asarray(beta, dtype)
     if needs_lapack(atoms, beta, config):
         threads = 1
-    row = _start_row(atoms, dtype, config)
+    row = jax.tree.map(np.asarray, alt.init(atoms, dtype, config))
 
     def starts(idx):
         st = alt.State(*[np.repeat(a[None], idx.size, 0) for a in row])
@@ -611,17 +541,11 @@ def lift(x2d, dictionary: Dictionary, *, alpha: float | None = None, beta: float
     if method in ("convex", "pmp"):
         return _lift_baseline(method, Xn, w, d, alpha, scale, centre, opts)
     atoms = alt.Atoms.build(d.Bu, d.Bv if method == "sdm" else None)
-    config = opts.config()
-    n = opts.n_starts if isinstance(init, str) and init == "multistart" else 1
-    ahead = _compile_ahead(F * n, F, w, atoms, alpha, beta, config, opts)
     Xj, wj, start, n = _start(init, Xn, w, d, atoms, alpha, Ybar, opts)
-    if ahead is not None:
-        ahead.block_ready.wait()
+    config = opts.config()
     st = solve_frames(Xj, wj, atoms, alpha, beta, config, dtype=dtype,
                       batch_size=opts.batch_size, block=opts.block, threads=opts.threads,
                       mesh=opts.mesh, start=start, progress=progress)
-    if ahead is not None:
-        ahead.thread.join()
     if n > 1:  # multistart: keep each frame's lowest objective
         best = st.objective.reshape(F, n).argmin(axis=1) + n * np.arange(F)
         st = alt.State(*[a[best] for a in st])

@@ -28,7 +28,6 @@ from collections.abc import Callable
 from pathlib import Path
 
 import jax
-import numpy as np
 from jax import export
 
 _log = logging.getLogger(__name__)
@@ -52,21 +51,9 @@ def _folder() -> Path | None:
     return None if not where else Path(where) / _FOLDER
 
 
-def _aval(leaf) -> tuple:
-    # NumPy and JAX arrays read directly: jax.typeof and its repr cost more than a one-frame
-    # solver block at every call
-    if isinstance(leaf, np.ndarray):
-        return leaf.shape, leaf.dtype.name, False
-    if isinstance(leaf, jax.Array):
-        return leaf.shape, leaf.dtype.name, leaf.weak_type
-    a = jax.typeof(leaf)
-    return a.shape, a.dtype.name, a.weak_type
-
-
-def _signature(tree, leaves, statics) -> tuple:
-    """A hashable key of the argument types (its ``repr`` names the stored program)."""
-    return (tree, tuple(_aval(leaf) for leaf in leaves), tuple(sorted(statics.items())),
-            jax.config.jax_enable_x64)
+def _signature(tree, leaves, statics) -> str:
+    avals = [repr(jax.typeof(leaf)) for leaf in leaves]
+    return repr((str(tree), avals, sorted(statics.items()), jax.config.jax_enable_x64))
 
 
 def _on_one_device(leaves) -> bool:
@@ -98,60 +85,28 @@ class Persistent:
                              "parameters")
         self.jitted = jax.jit(fn, static_argnames=self.static)
         self.name = f"{fn.__module__}.{fn.__qualname__}"
-        self.loaded: dict[tuple, Callable] = {}
-        self.stored: dict[tuple, bool] = {}   # per signature: loaded or stored (False: plain jit)
-        self.compiled: set[tuple] = set()     # signatures compiled in this process
+        self.loaded: dict[str, Callable] = {}
+        self.stored: dict[str, bool] = {}   # per signature: loaded or stored (False: plain jit)
         functools.update_wrapper(self, fn)
 
-    def _bind(self, args, kwargs):
+    def __call__(self, *args, **kwargs):
         bound = self.signature.bind(*args, **kwargs)
         bound.apply_defaults()
         statics = {k: bound.arguments.pop(k) for k in self.static}
-        leaves, tree = jax.tree.flatten(tuple(bound.arguments.values()))
-        return leaves, tree, statics
-
-    def _resolve(self, args, kwargs):
-        """``(fn, fn_args, fn_kwargs, sig)``: a jitted callable for these arguments (a loaded
-        program, or the plain jit), what to pass it, and the signature (``None`` under a
-        trace)."""
-        leaves, tree, statics = self._bind(args, kwargs)
-        if any(isinstance(a, jax.core.Tracer) for a in leaves):
-            return self.jitted, jax.tree.unflatten(tree, leaves), statics, None
-        sig = _signature(tree, leaves, statics)
+        args = tuple(bound.arguments.values())
         folder = _folder()
-        if folder is None or not _on_one_device(leaves):
-            return self.jitted, jax.tree.unflatten(tree, leaves), statics, sig
+        leaves, tree = jax.tree.flatten(args)
+        if (folder is None or any(isinstance(a, jax.core.Tracer) for a in leaves)
+                or not _on_one_device(leaves)):
+            return self.jitted(*args, **statics)
+        sig = _signature(tree, leaves, statics)
         call = self.loaded.get(sig)
         if call is None:
             call = self._load(folder, sig, tree, leaves, statics)
-        return call, leaves, {}, sig
-
-    def __call__(self, *args, **kwargs):
-        fn, fn_args, fn_kwargs, sig = self._resolve(args, kwargs)
-        out = fn(*fn_args, **fn_kwargs)
-        if sig is not None:
-            self.compiled.add(sig)
-        return out
-
-    def is_compiled(self, *args, **kwargs) -> bool:
-        """Whether a call with these arguments (or with arrays of their shapes and dtypes)
-        runs a program this process has compiled already."""
-        leaves, tree, statics = self._bind(args, kwargs)
-        return _signature(tree, leaves, statics) in self.compiled
-
-    def compile(self, *args, **kwargs) -> None:
-        """Load (or trace and store) and compile the program for these arguments without
-        running it, so that a later call with arguments of the same shapes and dtypes starts
-        at once. The arguments may be placeholders (zeros of the right shapes and dtypes)."""
-        fn, fn_args, fn_kwargs, sig = self._resolve(args, kwargs)
-        if sig is None or sig in self.compiled:
-            return
-        fn.lower(*fn_args, **fn_kwargs).compile()   # jit keeps it for the later call
-        with _lock:
-            self.compiled.add(sig)
+        return call(*leaves)
 
     def _load(self, folder, sig, tree, leaves, statics):
-        key = hashlib.sha256(f"{self.name} {sig!r} {_source_hash()}".encode()).hexdigest()
+        key = hashlib.sha256(f"{self.name} {sig} {_source_hash()}".encode()).hexdigest()
         path = folder / f"{key[:40]}.jaxexport"
         try:
             exp = export.deserialize(bytearray(path.read_bytes()))
@@ -166,7 +121,10 @@ class Persistent:
                 _write(path, exp.serialize())
             except Exception as e:  # noqa: BLE001 - an unexportable program runs as plain jit
                 _log.debug("%s not stored (%r): traced in every process", self.name, e)
-                call = jax.jit(lambda *xs: self.fn(*jax.tree.unflatten(tree, xs), **statics))
+
+                def call(*xs):
+                    return self.jitted(*jax.tree.unflatten(tree, xs), **statics)
+
                 with _lock:
                     self.loaded[sig], self.stored[sig] = call, False
                 return call

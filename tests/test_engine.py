@@ -218,7 +218,7 @@ def _within(seconds, fn):
         except BaseException as e:  # noqa: BLE001 - re-raised by the caller
             out["error"] = e
 
-    t = threading.Thread(target=engine.in_callers_context(run), daemon=True)  # keeps enable_x64
+    t = threading.Thread(target=engine._in_callers_context(run), daemon=True)  # keeps enable_x64
     t.start()
     t.join(seconds)
     assert not t.is_alive(), f"no result after {seconds} s: the threads hang"

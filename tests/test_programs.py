@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import importlib.resources
-import threading
 from typing import NamedTuple
 
 import jax
@@ -81,51 +80,6 @@ def test_an_unstorable_program_still_runs(cache_dir):
     assert isinstance(out, Pair) and list(p.stored.values()) == [False]
     np.testing.assert_array_equal(out.b, 2 * np.ones(3))
     assert not list(cache_dir.glob("*.jaxexport"))
-
-
-@pytest.mark.parametrize("stored", [True, False])
-def test_compile_ahead_then_call_runs_that_program(cache_dir, stored):
-    if not stored:
-        jax.config.update("jax_compilation_cache_dir", None)   # plain jit (restored by the fixture)
-    f, traces = _counted()
-    p = programs.Persistent(f, ("n", "flip"))
-    x, y = np.arange(4.0, dtype=np.float32), np.ones((2, 3), np.float32)
-    assert not p.is_compiled(x, y, 3, False)
-    p.compile(np.zeros_like(x), np.zeros_like(y), 3, flip=False)   # placeholders of the shapes
-    assert p.is_compiled(x, y, 3, False) and not p.is_compiled(x, y, 2, False)
-    n_traces = len(traces)
-    np.testing.assert_array_equal(p(x, y, 3, False), x * 3 + 6.0)
-    p.compile(x, y, 3, False)                                       # compiled: nothing to do
-    assert len(traces) == n_traces == 1
-    assert len(list(cache_dir.glob("*.jaxexport"))) == (1 if stored else 0)
-
-
-def test_lift_compiles_its_programs_ahead_on_another_thread(monkeypatch):
-    """While the start cameras are computed, lift compiles its block and result programs on a
-    background thread, with placeholders whose signature is the real calls' (one program each)."""
-    from sdm_jax import Dictionary, lift
-
-    lift_module = importlib.import_module("sdm_jax.lift")
-    with np.load(importlib.resources.files("sdm_jax") / "assets" / "example_cmu_walking.npz") as z:
-        x2d = z["x2d"][:16]
-    d = Dictionary.default("sdm")
-    first = lift(x2d, d)
-    seen, original = [], programs.Persistent.compile
-
-    def spy(self, *args, **kwargs):
-        seen.append((self.name.rsplit(".", 1)[-1],
-                     threading.current_thread() is threading.main_thread()))
-        return original(self, *args, **kwargs)
-
-    monkeypatch.setattr(programs.Persistent, "compile", spy)
-    lift(x2d, d)
-    assert seen == []                      # compiled already: no thread, nothing to compile
-    for fn in (lift_module._sdm_block, lift_module._finish):
-        monkeypatch.setattr(fn, "compiled", set())
-    again = lift(x2d, d)
-    assert seen == [("_sdm_block", False), ("_finish", False)]
-    assert len(lift_module._sdm_block.compiled) == len(lift_module._finish.compiled) == 1
-    np.testing.assert_array_equal(again.pose3d, first.pose3d)
 
 
 def test_static_arguments_must_come_last():
