@@ -373,7 +373,7 @@ def tune(val, dics, grid, log):
     # One pair serves every SDM row, chosen by the sum of the errors of lift's default start
     # (the mean-shape camera) and of multistart. The identity start is recorded but not used:
     # which basin it lands in changes with float32 rounding, and with it the pick changed between
-    # runs of the same code (docs/results.md, "Tuning rule").
+    # runs of nearly the same solver (docs/results.md, "Tuning rule").
     best = min(out["sdm"], key=tuning_score)
     chosen = {"alpha": best["alpha"], "beta": best["beta"],
               "sr_alpha": min(out["sr"], key=lambda p: p["pa"])["alpha"],
