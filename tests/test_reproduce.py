@@ -82,21 +82,19 @@ def test_quick_flag_sets_small_defaults_and_keeps_explicit_values():
 
 
 def test_tuning_ignores_the_identity_start(monkeypatch):
-    # identity errors that would pick (0.1, 1); mean-shape + multistart picks (0.03, 3)
-    pa = {("identity", 0.1, 1.0): 90.0, ("identity", 0.03, 3.0): 120.0,
-          ("mean", 0.1, 1.0): 55.0, ("mean", 0.03, 3.0): 52.0,
-          ("multistart", 0.1, 1.0): 54.0, ("multistart", 0.03, 3.0): 53.0}
+    # (identity, mean-shape, multistart) PA-MPJPE per grid point: the identity start alone would
+    # pick (0.1, 1); mean-shape + multistart picks (0.03, 3)
+    sdm = {(0.1, 1.0): (90.0, 55.0, 54.0), (0.03, 3.0): (120.0, 52.0, 53.0),
+           (0.1, 3.0): (200.0, 200.0, 200.0), (0.03, 1.0): (200.0, 200.0, 200.0)}
+    column = {"identity": 0, "mean": 1, "multistart": 2}
 
     def fake_run(val, dic, method, a, b, init="identity", lift_options=None):
-        key = (init, a, b) if method == "sdm" else None
-        return {"pa_mpjpe_mm": pa.get(key, 60.0 - a)}, None
+        pa = sdm[(a, b)][column[init]] if method == "sdm" else 60.0 - a
+        return {"pa_mpjpe_mm": pa}, None
 
     monkeypatch.setattr(rp, "run", fake_run)
     grid = {"alpha": [0.1, 0.03], "beta": [1.0, 3.0], "sr_alpha": [0.1, 0.3],
             "convex_lam": [0.03]}
-    pa.update({("identity", 0.1, 3.0): 200.0, ("mean", 0.1, 3.0): 200.0,
-               ("multistart", 0.1, 3.0): 200.0, ("identity", 0.03, 1.0): 200.0,
-               ("mean", 0.03, 1.0): 200.0, ("multistart", 0.03, 1.0): 200.0})
     chosen, points = rp.tune(None, {"sdm": None, "sr": None}, grid, lambda *_: None)
     assert (chosen["alpha"], chosen["beta"]) == (0.03, 3.0)
     assert chosen["sr_alpha"] == 0.3 and chosen["convex_lam"] == 0.03
