@@ -66,6 +66,9 @@ def main(argv=None) -> int:
                     help="training 2D: the four studio cameras (paired 2D-3D, the test "
                          "cameras) or random virtual cameras on the 3D alone (sdm finetune "
                          "--cameras virtual)")
+    ap.add_argument("--distance-m", type=float, nargs=2, default=None, metavar=("LOW", "HIGH"),
+                    help="--cameras virtual: perspective training cameras at this distance range "
+                         "in metres (sdm finetune --distance-m; default orthographic)")
     ap.add_argument("--stem", default=None,
                     help="results file name (default h36m_finetune, _virtual with virtual "
                          "cameras, _quick with --quick)")
@@ -146,7 +149,8 @@ def main(argv=None) -> int:
         validation=select, train_frames=args.train_frames, steps=args.steps,
         batch_size=args.batch_size, learning_rate=args.learning_rate, schedule=args.schedule,
         seed=args.seed, alpha=args.alpha, beta=args.beta, train_hyper=args.train_hyper,
-        eval_every=args.eval_every, cameras=args.cameras)
+        eval_every=args.eval_every, cameras=args.cameras,
+        build_options=None if args.distance_m is None else {"distance_m": tuple(args.distance_m)})
     n_train = res.train_frames
     fit_s = time.perf_counter() - t
     _log(f"fit: {n_train} frames of {' '.join(args.train_subjects)}, {args.steps} steps in "
@@ -168,7 +172,8 @@ def main(argv=None) -> int:
         rows[name]["validation_multistart"] = {"pa_mpjpe_mm": r["pa_mpjpe_mm"],
                                                "held_out": held_out or d is dic}
         _log(f"  {name:30s} validation (S8) multistart PA {r['pa_mpjpe_mm']:.1f}")
-        for label, init in (("Ours+refined", "convex"), ("Ours multistart", "multistart"),
+        for label, init in (("Ours, mean start", "mean"), ("Ours+refined", "convex"),
+                            ("Ours multistart", "multistart"),
                             ("from the true camera", rep.oracle_cameras(test, d))):
             r, _ = rep.run(test, d, "sdm", a, b, init)
             avg = r["action_average"]
@@ -177,7 +182,8 @@ def main(argv=None) -> int:
             _log(f"  {name:30s} {label:22s} PA {avg['pa_mpjpe_mm']:.1f}  N "
                  f"{avg['n_mpjpe_mm']:.1f} (action averages; frame mean PA "
                  f"{r['pa_mpjpe_mm']:.1f})")
-        for label, init in (("virtual cameras: Ours+refined", "convex"),
+        for label, init in (("virtual cameras: Ours, mean start", "mean"),
+                            ("virtual cameras: Ours+refined", "convex"),
                             ("virtual cameras: Ours multistart", "multistart")):
             r, _ = rep.run(vtest, d, "sdm", a, b, init)
             avg = r["action_average"]
@@ -191,8 +197,11 @@ def main(argv=None) -> int:
         "setup": {"quick": bool(args.quick), "K": K,
                   "train": " ".join(args.train_subjects) + (
                       ", all cameras" if args.cameras == "dataset" else
-                      ", 4 random virtual cameras per pose"),
+                      ", 4 random virtual cameras per pose" + (
+                          "" if args.distance_m is None else
+                          ", perspective at {:g}-{:g} m".format(*args.distance_m))),
                   "cameras": args.cameras, "virtual_test_seed": args.virtual_test_seed,
+                  "distance_m": args.distance_m,
                   "train_frames": n_train,
                   "test": "the reproduction's H3.6M test set", "test_frames": test.num_frames,
                   "val_frames": val.num_frames,
@@ -245,8 +254,9 @@ def markdown(out, command) -> str:
              f"{st.get('virtual_test_seed')}), cameras neither dictionary was trained with."), "",
              "| method | " + " | ".join(f"{n} PA / N" for n in names) + " | paper PA / N |",
              "|---|" + "---|" * (len(names) + 1)]
-    for label in ("Ours+refined", "Ours multistart", "from the true camera",
-                  "virtual cameras: Ours+refined", "virtual cameras: Ours multistart"):
+    for label in ("Ours, mean start", "Ours+refined", "Ours multistart", "from the true camera",
+                  "virtual cameras: Ours, mean start", "virtual cameras: Ours+refined",
+                  "virtual cameras: Ours multistart"):
         if label not in rows[names[0]]:
             continue
         cells = [f"{rows[n][label]['pa_mpjpe_mm']:.1f} / {rows[n][label]['n_mpjpe_mm']:.1f}"

@@ -48,7 +48,8 @@ SCHEDULES = ("constant", "cosine")
 CAMERA_MODES = ("virtual", "dataset")
 #: build_virtual options ``build_options`` may hold in virtual mode.
 _VIRTUAL_OPTIONS = ("actions", "stride", "allow_pickle", "views_per_pose", "elevation_deg",
-                    "roll_deg", "noise_std", "jitter_definitions")
+                    "roll_deg", "noise_std", "jitter_definitions", "distance_m",
+                    "off_axis_deg")
 STARTS = ("true", "identity")
 RECIPE_KEYS = ("train_subjects", "train_frames", "steps", "batch_size", "learning_rate",
                "schedule", "seed", "cameras")
@@ -488,7 +489,8 @@ def finetune(dictionary: Dictionary, data, *, protocol: str | None = None, camer
     if rec["cameras"] == "virtual":
         record["virtual_cameras"] = {k: train.settings[k] for k in
                                      ("views_per_pose", "elevation_deg", "roll_deg",
-                                      "noise_std_mm", "seed", "jitter_definitions")}
+                                      "noise_std_mm", "seed", "jitter_definitions",
+                                      "camera", "distance_m", "off_axis_deg")}
     tuned = res.layer.to_dictionary(skeleton=dictionary.skeleton,
                                     metadata={**dictionary.metadata, "fine_tuned": record})
     how = "learned" if train_hyper else "kept"

@@ -40,6 +40,8 @@ from sdm_jax.data.projection import (
     add_noise_2d,
     fit_camera_dlt,
     orbit_orthographic,
+    perspective_views,
+    random_placements,
     random_rotations,
 )
 from sdm_jax.dictionary import DEFAULT_INIT, resolve_hyperparameters
@@ -263,6 +265,8 @@ def build_cmu(data, *, split: str = "test", actions=None, stride: int = 1,
 #: The ranges :func:`build_virtual` draws its cameras' elevation and roll from (degrees).
 VIRTUAL_ELEVATION_DEG = (-15.0, 30.0)
 VIRTUAL_ROLL_DEG = (-10.0, 10.0)
+#: How far the root of a perspective virtual view may sit off the optical axis, in degrees.
+VIRTUAL_OFF_AXIS_DEG = 20.0
 _SKELETONS = {"h36m": "h36m17", "humaneva": "humaneva15", "cmu": "cmu15"}
 _DEFAULT_SUBJECTS = {"h36m": ("S9", "S11"),
                      "humaneva": ("Validate/S1", "Validate/S2", "Validate/S3"), "cmu": ("test",)}
@@ -288,12 +292,14 @@ def build_virtual(name: str, data, *, subjects=None, actions=None, views_per_pos
                   seed: int = 0, elevation_deg=VIRTUAL_ELEVATION_DEG,
                   roll_deg=VIRTUAL_ROLL_DEG, noise_std: float = 0.0, stride: int = 1,
                   max_frames: int | None = None, allow_pickle: bool = False,
-                  jitter_definitions: bool = False) -> ProtocolSet:
-    """A dataset's 3D poses seen by random orthographic cameras (no calibration used).
+                  jitter_definitions: bool = False, distance_m=None,
+                  off_axis_deg: float = VIRTUAL_OFF_AXIS_DEG) -> ProtocolSet:
+    """A dataset's 3D poses seen by random virtual cameras (no calibration used).
 
     Every pose is seen ``views_per_pose`` times, each time by its own camera
     (:func:`~sdm_jax.data.projection.random_rotations`: azimuth uniform over 360 degrees,
-    elevation and roll uniform over the given ranges).
+    elevation and roll uniform over the given ranges): orthographic by default, or a pinhole
+    camera at a random distance with the subject off the optical axis (``distance_m``).
 
     Args:
       name: ``"h36m"``, ``"humaneva"`` or ``"cmu"`` (the 3D file's dataset).
@@ -307,9 +313,14 @@ def build_virtual(name: str, data, *, subjects=None, actions=None, views_per_pos
       jitter_definitions: each view also moves the joints to a random joint definition
         (:func:`sdm_jax.augment.random_definition_maps`; ``cmu15`` and ``humaneva15`` only), in
         its 2D and its 3D alike.
+      distance_m: ``(low, high)`` camera distance in metres for perspective views
+        (:func:`~sdm_jax.data.projection.random_placements`, the root up to ``off_axis_deg``
+        off the optical axis in x and y; images scaled so 1 mm at the root's depth is 1 unit,
+        :func:`~sdm_jax.data.projection.perspective_views`); ``None``: orthographic.
     Returns:
-      :class:`ProtocolSet` named ``name``: ``x2d (F, 2, P)`` orthographic mm, ``gt3d`` the
-      camera-frame mm, root-centred, ``mm_per_unit`` 1, ``views`` ``"virtual"``.
+      :class:`ProtocolSet` named ``name``: ``x2d (F, 2, P)`` in mm (at the root's depth for
+      perspective views), root at 0; ``gt3d`` the camera-frame mm, root-centred,
+      ``mm_per_unit`` 1, ``views`` ``"virtual"``.
     """
     if name not in _SKELETONS:
         raise ValueError(f"unknown protocol {name!r}; choose one of {PROTOCOLS}")
@@ -328,6 +339,10 @@ def build_virtual(name: str, data, *, subjects=None, actions=None, views_per_pos
         M = random_definition_maps(n_poses * int(views_per_pose), skeleton=_SKELETONS[name],
                                    seed=np.random.default_rng([int(seed), 1]))
         M = M.reshape(int(views_per_pose), n_poses, P, P)
+    if distance_m is not None:
+        T = random_placements(n_poses * int(views_per_pose), np.random.default_rng([int(seed), 2]),
+                              distance_m=distance_m, off_axis_deg=off_axis_deg)
+        T = T.reshape(int(views_per_pose), n_poses, 3)
     parts, at = [], 0
     for i, seq in enumerate(seqs):
         X = seq.positions[::st] * 1000.0
@@ -335,7 +350,8 @@ def build_virtual(name: str, data, *, subjects=None, actions=None, views_per_pos
         for v in range(int(views_per_pose)):
             Xv = np.einsum("fjp,fcp->fcj", M[v, at:at + n], X) if jitter_definitions else X
             cam = np.einsum("fij,fjp->fip", Q[v, at:at + n], _root_centre(Xv))
-            x2d = cam[:, :2].copy()
+            x2d = (cam[:, :2].copy() if distance_m is None else
+                   perspective_views(cam, T[v, at:at + n]))
             if noise_std:
                 x2d = add_noise_2d(x2d, noise_std, seed=seed + 7919 * (i * views_per_pose + v))
             parts.append({"x2d": x2d, "gt3d": cam, "mm": np.ones(n),
@@ -345,7 +361,11 @@ def build_virtual(name: str, data, *, subjects=None, actions=None, views_per_pos
     settings = {"protocol": name, "data": str(data), "subjects": [str(x) for x in subjects],
                 "actions": sorted({q.action for q in seqs}), "stride": st,
                 "max_frames": max_frames, "sequences": len(seqs),
-                "camera": "virtual orthographic", "views_per_pose": int(views_per_pose),
+                "camera": ("virtual orthographic" if distance_m is None else
+                           "virtual perspective"),
+                "distance_m": None if distance_m is None else [float(v) for v in distance_m],
+                "off_axis_deg": None if distance_m is None else float(off_axis_deg),
+                "views_per_pose": int(views_per_pose),
                 "seed": int(seed), "elevation_deg": [float(v) for v in elevation_deg],
                 "roll_deg": [float(v) for v in roll_deg], "noise_std_mm": float(noise_std),
                 "jitter_definitions": bool(jitter_definitions)}

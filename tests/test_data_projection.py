@@ -116,6 +116,42 @@ def test_noise_is_seeded_and_has_the_given_std():
         pj.add_noise_2d(np.zeros((3, 3, 4)), 1.0)
 
 
+def test_random_placements_lie_within_the_stated_distance_and_angle():
+    t = pj.random_placements(5000, seed=1, distance_m=(4.0, 7.0), off_axis_deg=20.0)
+    assert t.shape == (5000, 3)
+    assert 4000 <= t[:, 2].min() and t[:, 2].max() <= 7000 and np.ptp(t[:, 2]) > 2900
+    angle = np.rad2deg(np.arctan2(t[:, :2], t[:, 2:]))
+    assert np.abs(angle).max() <= 20 + 1e-9 and np.abs(angle).max() > 19.5
+    np.testing.assert_array_equal(t, pj.random_placements(5000, seed=1))   # the defaults
+    for bad in ({"distance_m": (0.0, 3.0)}, {"distance_m": (5.0, 4.0)}, {"off_axis_deg": 60.0},
+                {"off_axis_deg": np.nan}):
+        with pytest.raises(ValueError, match="distance_m|off_axis_deg"):
+            pj.random_placements(3, **bad)
+
+
+def test_perspective_views_are_the_pinhole_image_at_the_root_scale():
+    """Against the pinhole projection (focal length = the root's depth, root at 0), and the
+    orthographic view in the limit of a far camera on the axis."""
+    rng = np.random.default_rng(0)
+    X = rng.normal(0, 300, (6, 3, 15))
+    X -= X[:, :, :1]
+    t = pj.random_placements(6, seed=2)
+    x = pj.perspective_views(X, t)
+    for f in range(6):
+        d = t[f, 2]
+        px = pj.perspective(X[f] + t[f][:, None], f=(d, d), c=(0.0, 0.0))
+        np.testing.assert_allclose(x[f], px - px[:, :1], atol=1e-9)
+    np.testing.assert_allclose(x[:, :, 0], 0.0, atol=1e-9)
+    far = pj.perspective_views(X, np.tile([0.0, 0.0, 1e9], (6, 1)))
+    np.testing.assert_allclose(far, X[:, :2], atol=1e-3)
+    # near the camera a joint 300 mm closer is magnified: depth matters, unlike orthographic
+    assert np.abs(x - X[:, :2]).mean() > 10
+    with pytest.raises(ValueError, match="behind the camera"):
+        pj.perspective_views(X, np.tile([0.0, 0.0, 100.0], (6, 1)))
+    with pytest.raises(ValueError, match=r"root_cam must be \(F, 3\)"):
+        pj.perspective_views(X, t[:2])
+
+
 def test_fit_camera_dlt_recovers_a_known_camera():
     rng = np.random.default_rng(0)
     R0 = Rotation.random(random_state=1).as_matrix()

@@ -66,6 +66,13 @@ def add_data_flags(p, *, subjects_help: str) -> None:
                         "random joint definition (pelvis height, hip and shoulder width, bone "
                         "proportions; sdm_jax.augment), in its 2D and 3D alike; cmu and "
                         "humaneva only")
+    p.add_argument("--distance-m", type=float, nargs=2, default=None, metavar=("LOW", "HIGH"),
+                   help="virtual cameras only: perspective (pinhole) cameras at a random distance "
+                        "in this range of metres, the subject up to 20 degrees off the optical "
+                        "axis (default: orthographic)")
+    p.add_argument("--noise-std", type=float, default=0.0, metavar="MM",
+                   help="virtual cameras only: Gaussian noise added to the training 2D, in mm "
+                        "at the subject's depth (default: 0)")
     p.add_argument("--views", nargs="+", default=None,
                    help="h36m: cameras to project into, 1..4 or ids (default all four)")
     p.add_argument("--data2d", type=Path, default=None,
@@ -93,9 +100,16 @@ def build_options(args) -> dict:
         opts = {"allow_pickle": args.allow_pickle} if args.protocol != "cmu" else {}
         if args.jitter_definitions:
             opts["jitter_definitions"] = True
+        if args.distance_m is not None:
+            opts["distance_m"] = tuple(args.distance_m)
+        if args.noise_std:
+            opts["noise_std"] = args.noise_std
         return opts
-    if args.jitter_definitions:
-        raise ValueError("--jitter-definitions needs --cameras virtual")
+    for flag, given in (("--jitter-definitions", args.jitter_definitions),
+                        ("--distance-m", args.distance_m is not None),
+                        ("--noise-std", bool(args.noise_std))):
+        if given:
+            raise ValueError(f"{flag} needs --cameras virtual")
     if args.protocol == "h36m":
         if args.views is not None:
             opts["views"] = args.views

@@ -163,6 +163,58 @@ def random_rotations(n: int, seed: int = 0, *, elevation_deg=(-15.0, 30.0),
     return roll @ orbit_rotations(n, az, elevation_deg=el)
 
 
+def random_placements(n: int, seed: int = 0, *, distance_m=(4.0, 7.0),
+                      off_axis_deg: float = 20.0) -> np.ndarray:
+    """``(n, 3)`` random root positions in a pinhole camera's frame, in mm.
+
+    The depth is uniform over ``distance_m`` (metres, ``(low, high)``) and the root's direction
+    leaves the optical axis by up to ``off_axis_deg`` degrees horizontally and vertically (the
+    subject anywhere in the middle of the image, not only at its centre), so the views hold
+    the perspective effects of a real camera: depth-dependent scale within the body and the
+    shear of an off-centre subject.
+    """
+    lo, hi = (float(v) for v in distance_m)
+    if not (np.isfinite(lo) and np.isfinite(hi) and 0.0 < lo <= hi):
+        raise ValueError(f"distance_m must be a range (low, high) with 0 < low <= high metres, "
+                         f"got {distance_m!r}")
+    off = float(off_axis_deg)
+    if not (np.isfinite(off) and 0.0 <= off < 60.0):
+        raise ValueError(f"off_axis_deg must be in [0, 60), got {off_axis_deg!r}")
+    rng = np.random.default_rng(seed)
+    depth = rng.uniform(lo, hi, n) * 1000.0
+    tan = np.tan(np.deg2rad(rng.uniform(-off, off, (n, 2))))
+    return np.concatenate([tan * depth[:, None], depth[:, None]], axis=1)
+
+
+def perspective_views(points_cam, root_cam):
+    """Pinhole images of root-centred camera-frame poses placed at ``root_cam``.
+
+    Each pose is moved to its root position and projected with the focal length equal to the
+    root's depth, so that 1 mm at the root's depth is 1 unit in the image (the scale of the
+    orthographic views, :func:`orbit_orthographic`), and the root's image is moved to the
+    origin.
+
+    Args:
+      points_cam: ``(F, 3, P)`` camera-frame poses, root at the origin (mm).
+      root_cam: ``(F, 3)`` root positions in the camera frame (mm), depth > 0
+        (:func:`random_placements`).
+    Returns:
+      ``(F, 2, P)`` image coordinates (x right, y down), root at 0.
+    Raises:
+      ValueError if a joint is not in front of the camera.
+    """
+    X = _poses(points_cam, "points_cam", 3)
+    t = np.asarray(root_cam, np.float64)
+    if X.ndim != 3 or t.shape != (X.shape[0], 3):
+        raise ValueError(f"root_cam must be (F, 3) for points_cam {X.shape}, got {t.shape}")
+    Y = X + t[:, :, None]
+    depth = t[:, 2:3, None]
+    if np.any(Y[:, 2] <= 0):
+        raise ValueError("a joint lies behind the camera: place the poses further away")
+    # the root's image is depth * t_xy / depth = t_xy
+    return depth * Y[:, :2] / Y[:, 2:3] - t[:, :2, None]
+
+
 def add_noise_2d(x2d, std: float, seed: int = 0):
     """``x2d + N(0, std^2)`` i.i.d. per coordinate; ``std`` in the units of ``x2d``.
 

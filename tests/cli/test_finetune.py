@@ -130,6 +130,34 @@ def test_jittered_definitions_reach_the_training_loop(tiny_cmu, tiny_dictionary,
     assert "--jitter-definitions needs --cameras virtual" in capsys.readouterr().err
 
 
+def test_perspective_cameras_and_noise_reach_the_training_loop(tiny_cmu, tiny_dictionary,
+                                                              tmp_path, recorded_fit, capsys):
+    """``--distance-m LOW HIGH``: the training 2D is the pinhole image (not the orthographic
+    one) of the same camera-frame 3D, recorded in the dictionary; ``--noise-std`` adds noise;
+    both refused with dataset cameras."""
+    calls = recorded_fit
+    out = tmp_path / "ft.npz"
+    args = _short_args(tiny_cmu, tiny_dictionary, out)
+    assert main(args + ["--distance-m", "3", "5"]) == 0
+    x2d, gt3d = calls[0]
+    ortho = gt3d[:, :2]
+    rel = np.abs(x2d - ortho).mean() / np.abs(ortho).mean()
+    assert 0.01 < rel < 0.3                                  # perspective, not orthographic
+    vc = Dictionary.load(out).metadata["fine_tuned"]["virtual_cameras"]
+    assert vc["camera"] == "virtual perspective" and vc["distance_m"] == [3.0, 5.0]
+    assert vc["off_axis_deg"] == 20.0
+    assert main(args + ["--noise-std", "5"]) == 0
+    noise = calls[1][0] - calls[1][1][:, :2]
+    assert 4.5 < noise.std() < 5.5
+    assert Dictionary.load(out).metadata["fine_tuned"]["virtual_cameras"]["noise_std_mm"] == 5
+    capsys.readouterr()
+    for flag in (["--distance-m", "3", "5"], ["--noise-std", "2"]):
+        assert main(args + ["--cameras", "dataset"] + flag) == 2
+        assert f"{flag[0]} needs --cameras virtual" in capsys.readouterr().err
+    assert main(args + ["--distance-m", "0", "5"]) == 2
+    assert "distance_m must be a range" in capsys.readouterr().err
+
+
 def test_validation_words():
     assert parse_validation(None) == 0.1 and parse_validation(["0.2"]) == 0.2
     assert parse_validation(["none"]) is None and parse_validation(["S8"]) == ["S8"]
