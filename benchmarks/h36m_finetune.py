@@ -107,6 +107,7 @@ def main(argv=None) -> int:
     from sdm_jax.protocols import build_virtual
 
     check_subjects("h36m", args.train_subjects, "fine-tuning")   # S9, S11: before learning
+    machine = rep.machine_info()     # the commit the run starts from
     t0 = time.perf_counter()
     s = rep.SETTINGS["h36m"]
     learn = dict(rep.LEARN, **s["learn"])
@@ -216,7 +217,7 @@ def main(argv=None) -> int:
         "losses": [float(v) for v in res.losses], "fit_s": fit_s, "results": rows,
         "checkpoints": [[int(k), float(v)] for k, v in res.checkpoints],
         "best_step": int(res.best_step),
-        "wall_s": time.perf_counter() - t0,
+        "wall_s": time.perf_counter() - t0, "machine": machine,
     }
     args.out.mkdir(parents=True, exist_ok=True)
     stem = args.stem or ("h36m_finetune" + ("_virtual" if args.cameras == "virtual" else "")
@@ -237,8 +238,12 @@ def markdown(out, command) -> str:
     hyper = (f"alpha, beta learned too (from {st['alpha']:g}, {st['beta']:g} to "
              f"{rows[names[-1]]['alpha']:.3g}, {rows[names[-1]]['beta']:.3g})"
              if st.get("train_hyper") else f"alpha = {st['alpha']:g}, beta = {st['beta']:g} fixed")
+    m = out.get("machine")
+    machine = [(f"Machine: {m['cpu_count']}-core {m['machine']} CPU ({m['platform']}), "
+                f"{m['date']}, commit {m['git_commit']}.  ")] if m else []
     lines = ["# Human3.6M: the SDM dictionary fine-tuned through the solver", "",
              f"Command: `{command}`  ",
+             *machine,
              (f"Fine-tuning: {st['steps']} Adam steps of {st['batch_size']} frames (peak step "
              f"{st['learning_rate']:g}), {st['train_frames']} frames of {st['train']}, started "
              f"from their true cameras, PA-MPJPE loss through the implicit layer; {hyper}. "

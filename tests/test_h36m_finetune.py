@@ -40,6 +40,11 @@ def test_markdown_puts_each_method_beside_the_paper(tmp_path):
     assert "| Ours multistart | 51.0 / 91.0 | 47.0 / 83.0 | 47.7 / 99.5 |" in md
     assert "| from the true camera | 52.0 / 92.0 | 48.0 / 84.0 | - |" in md
     assert "fine-tuned through the solver 43.0" in md and "fixed" in md
+    assert "Machine:" not in md          # a result without the record: no made-up line
+    machine = {"cpu_count": 2, "machine": "x86_64", "platform": "Linux-6", "date": "2026-12-23",
+               "git_commit": "abc1234"}
+    md = ft.markdown({**_result(), "machine": machine}, "cmd")
+    assert "Machine: 2-core x86_64 CPU (Linux-6), 2026-12-23, commit abc1234." in md
     ft.plot(_result(), tmp_path / "p.png")
     assert (tmp_path / "p.png").stat().st_size > 10_000
 
