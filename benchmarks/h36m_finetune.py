@@ -38,7 +38,8 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from sdm_jax.recipes import TUNED
+from sdm_jax.cli.finetune import parse_distance
+from sdm_jax.recipes import FINETUNE_RECIPES, TUNED
 
 
 def _log(msg):
@@ -66,9 +67,10 @@ def main(argv=None) -> int:
                     help="training 2D: the four studio cameras (paired 2D-3D, the test "
                          "cameras) or random virtual cameras on the 3D alone (sdm finetune "
                          "--cameras virtual)")
-    ap.add_argument("--distance-m", type=float, nargs=2, default=None, metavar=("LOW", "HIGH"),
-                    help="--cameras virtual: perspective training cameras at this distance range "
-                         "in metres (sdm finetune --distance-m; default orthographic)")
+    ap.add_argument("--distance-m", nargs="+", default=None, metavar="LOW HIGH|none",
+                    help="--cameras virtual: pinhole training cameras at this distance range in "
+                         "metres, or 'none' for orthographic ones (sdm finetune --distance-m; "
+                         "default the recipe's)")
     ap.add_argument("--stem", default=None,
                     help="results file name (default h36m_finetune, _virtual with virtual "
                          "cameras, _quick with --quick)")
@@ -107,6 +109,8 @@ def main(argv=None) -> int:
     from sdm_jax.protocols import build_virtual
 
     check_subjects("h36m", args.train_subjects, "fine-tuning")   # S9, S11: before learning
+    distance = (FINETUNE_RECIPES["h36m"]["distance_m"] if args.distance_m is None
+                else parse_distance(args.distance_m))
     machine = rep.machine_info()     # the commit the run starts from
     t0 = time.perf_counter()
     s = rep.SETTINGS["h36m"]
@@ -151,7 +155,7 @@ def main(argv=None) -> int:
         batch_size=args.batch_size, learning_rate=args.learning_rate, schedule=args.schedule,
         seed=args.seed, alpha=args.alpha, beta=args.beta, train_hyper=args.train_hyper,
         eval_every=args.eval_every, cameras=args.cameras,
-        build_options=None if args.distance_m is None else {"distance_m": tuple(args.distance_m)})
+        build_options=None if args.cameras != "virtual" else {"distance_m": distance})
     n_train = res.train_frames
     fit_s = time.perf_counter() - t
     _log(f"fit: {n_train} frames of {' '.join(args.train_subjects)}, {args.steps} steps in "
@@ -199,10 +203,11 @@ def main(argv=None) -> int:
                   "train": " ".join(args.train_subjects) + (
                       ", all cameras" if args.cameras == "dataset" else
                       ", 4 random virtual cameras per pose" + (
-                          "" if args.distance_m is None else
-                          ", perspective at {:g}-{:g} m".format(*args.distance_m))),
+                          "" if distance is None else
+                          ", perspective at {:g}-{:g} m".format(*distance))),
                   "cameras": args.cameras, "virtual_test_seed": args.virtual_test_seed,
-                  "distance_m": args.distance_m,
+                  "distance_m": None if args.cameras != "virtual" or distance is None
+                  else list(distance),
                   "train_frames": n_train,
                   "test": "the reproduction's H3.6M test set", "test_frames": test.num_frames,
                   "val_frames": val.num_frames,

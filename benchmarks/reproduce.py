@@ -195,8 +195,10 @@ def learn_or_load(protocol, D, info, skeleton, desc, *, method, K, Kv, learn, ca
 from sdm_jax.recipes import FINETUNE_RECIPES
 
 # The reproduction's fine-tuned rows use the dataset's cameras (paired 2D-3D of the training
-# subjects), whatever the recipe's default: its results and cache keys stay those of that setting.
-FINETUNE = {"h36m": {k: v for k, v in FINETUNE_RECIPES["h36m"].items() if k != "cameras"}}
+# subjects), whatever the recipe's default (virtual cameras, their distance): its results and
+# cache keys stay those of that setting.
+FINETUNE = {"h36m": {k: v for k, v in FINETUNE_RECIPES["h36m"].items()
+                     if k not in ("cameras", "distance_m")}}
 FINETUNE_QUICK = {"train_frames": 32, "steps": 2, "batch_size": 8}
 FT_ROWS = (("Ours, mean start", "mean"), ("Ours multistart", "multistart"),
            ("Ours+refined", "convex"), ("from the true camera", None))

@@ -52,7 +52,7 @@ _VIRTUAL_OPTIONS = ("actions", "stride", "allow_pickle", "views_per_pose", "elev
                     "off_axis_deg")
 STARTS = ("true", "identity")
 RECIPE_KEYS = ("train_subjects", "train_frames", "steps", "batch_size", "learning_rate",
-               "schedule", "seed", "cameras")
+               "schedule", "seed", "cameras", "distance_m")
 _NAMES = {"h36m": "Human3.6M", "humaneva": "HumanEva-I", "cmu": "CMU"}
 
 
@@ -355,7 +355,9 @@ def finetune(dictionary: Dictionary, data, *, protocol: str | None = None, camer
       train_hyper: also learn alpha and beta (default: fixed).
       start: ``"true"`` (every frame starts from its true camera, :func:`true_cameras`; needs
         the dictionary's recorded mean shape) or ``"identity"``.
-      build_options: more keyword arguments of :func:`sdm_jax.protocols.build_protocol`.
+      build_options: more keyword arguments of :func:`sdm_jax.protocols.build_protocol` (or,
+        with virtual cameras, of :func:`~sdm_jax.protocols.build_virtual`: ``distance_m``
+        defaults to the recipe's, ``None`` for orthographic views).
       mesh: data parallelism over a :class:`jax.sharding.Mesh` (or ``"all"``), as in
         :func:`sdm_jax.nn.fit`.
       progress: tqdm bar over the steps.
@@ -432,6 +434,13 @@ def finetune(dictionary: Dictionary, data, *, protocol: str | None = None, camer
         raise ValueError("cameras='virtual' needs the 3D file, not a ProtocolSet; pass "
                          "cameras='dataset' to train on the ProtocolSet's 2D")
     mode, h5 = camera_mode(protocol, cameras if cameras is not None else rec["cameras"])
+    if mode == "virtual":
+        # the recipe's camera distance unless build_options names one (None: orthographic)
+        build_options = {"distance_m": rec["distance_m"], **(build_options or {})}
+        d = build_options["distance_m"]
+        rec["distance_m"] = None if d is None else [float(v) for v in d]
+    else:
+        rec["distance_m"] = None
     kw = {"cameras": mode if h5 is None else h5, "build_options": build_options,
           "allow_test_subjects": allow_test_subjects, "seed": int(rec["seed"])}
     held = []

@@ -63,11 +63,15 @@ TUNED_SR = {"h36m": 0.3, "humaneva": 0.1, "cmu": 0.1}
 #: Human3.6M recipe is the reproduction's, chosen with S8 held out (benchmarks/h36m_finetune.py,
 #: h36m_gap.md section 8); HumanEva and CMU reuse its optimiser settings, not tuned for them.
 #: ``cameras``: training 2D from random virtual cameras on the 3D alone (the paper's data regime;
-#: docs/accuracy-gap.md section 5 compares it with the dataset's own cameras).
+#: docs/accuracy-gap.md section 5 compares it with the dataset's own cameras). ``distance_m``:
+#: those cameras are pinhole cameras at a random distance in this range (metres), or
+#: orthographic (``None``); Human3.6M's was chosen on S8 validation frames (section 5b), the
+#: others were not measured and stay orthographic.
+VIRTUAL_DISTANCE_M = {"h36m": (4.0, 7.0), "humaneva": None, "cmu": None}
 FINETUNE_RECIPES = {
     p: {"train_subjects": list(TRAINING_SETS[p]["subjects"]), "train_frames": 25000,
         "steps": 1500, "batch_size": 32, "learning_rate": 1e-3, "schedule": "cosine", "seed": 0,
-        "cameras": "virtual"}
+        "cameras": "virtual", "distance_m": VIRTUAL_DISTANCE_M[p]}
     for p in PROTOCOLS}
 
 
@@ -148,5 +152,5 @@ def load_training_poses(protocol: str, data, *, subjects=None, every: int | None
 
 
 __all__ = ["FINETUNE_RECIPES", "LEARN_DEFAULTS", "LEARN_KEYS", "LEARN_RECIPES", "PROTOCOLS",
-           "TRAINING_SETS", "TUNED", "TUNED_SR", "learn_overrides", "load_training_poses", "recipe",
-           "tuned_hyperparameters"]
+           "TRAINING_SETS", "TUNED", "TUNED_SR", "VIRTUAL_DISTANCE_M", "learn_overrides",
+           "load_training_poses", "recipe", "tuned_hyperparameters"]

@@ -13,7 +13,7 @@ import json
 from pathlib import Path
 
 from sdm_jax.finetune import CAMERA_MODES, STARTS, TEST_SUBJECTS
-from sdm_jax.recipes import FINETUNE_RECIPES, PROTOCOLS
+from sdm_jax.recipes import FINETUNE_RECIPES, PROTOCOLS, VIRTUAL_DISTANCE_M
 
 # flag -> recipe key
 _FLAGS = {"train_frames": "train_frames", "steps": "steps", "batch_size": "batch_size",
@@ -28,6 +28,19 @@ def _per_protocol(key: str) -> str:
     if len({show(v) for v in vals.values()}) == 1:
         return f"{show(next(iter(vals.values())))} for every protocol"
     return "; ".join(f"{p} {show(v)}" for p, v in vals.items())
+
+
+def parse_distance(words):
+    """``--distance-m`` words -> ``(low, high)`` metres, or ``None`` for ``none``
+    (orthographic)."""
+    if [w.lower() for w in words] == ["none"]:
+        return None
+    try:
+        lo, hi = (float(w) for w in words)
+    except ValueError:
+        raise ValueError(f"--distance-m takes LOW HIGH in metres or 'none', got "
+                         f"{' '.join(words)!r}") from None
+    return lo, hi
 
 
 def parse_validation(words):
@@ -66,10 +79,13 @@ def add_data_flags(p, *, subjects_help: str) -> None:
                         "random joint definition (pelvis height, hip and shoulder width, bone "
                         "proportions; sdm_jax.augment), in its 2D and 3D alike; cmu and "
                         "humaneva only")
-    p.add_argument("--distance-m", type=float, nargs=2, default=None, metavar=("LOW", "HIGH"),
-                   help="virtual cameras only: perspective (pinhole) cameras at a random distance "
-                        "in this range of metres, the subject up to 20 degrees off the optical "
-                        "axis (default: orthographic)")
+    dist = "; ".join(f"{p} " + ("orthographic" if v is None else "{:g}-{:g} m".format(*v))
+                     for p, v in VIRTUAL_DISTANCE_M.items())
+    p.add_argument("--distance-m", nargs="+", default=None, metavar="LOW HIGH|none",
+                   help="virtual cameras only: pinhole cameras at a random distance in this range "
+                        "of metres, the subject up to 20 degrees off the optical axis, or 'none' "
+                        f"for orthographic cameras (default: the recipe's, {dist}; sdm tune: "
+                        "orthographic)")
     p.add_argument("--noise-std", type=float, default=0.0, metavar="MM",
                    help="virtual cameras only: Gaussian noise added to the training 2D, in mm "
                         "at the subject's depth (default: 0)")
@@ -101,7 +117,7 @@ def build_options(args) -> dict:
         if args.jitter_definitions:
             opts["jitter_definitions"] = True
         if args.distance_m is not None:
-            opts["distance_m"] = tuple(args.distance_m)
+            opts["distance_m"] = parse_distance(args.distance_m)
         if args.noise_std:
             opts["noise_std"] = args.noise_std
         return opts

@@ -156,6 +156,32 @@ def test_perspective_cameras_and_noise_reach_the_training_loop(tiny_cmu, tiny_di
         assert f"{flag[0]} needs --cameras virtual" in capsys.readouterr().err
     assert main(args + ["--distance-m", "0", "5"]) == 2
     assert "distance_m must be a range" in capsys.readouterr().err
+    assert main(args + ["--distance-m", "3"]) == 2
+    assert "--distance-m takes LOW HIGH in metres or 'none', got '3'" in capsys.readouterr().err
+
+
+def test_the_recipes_camera_distance_is_the_default(tiny_cmu, tiny_dictionary, tmp_path,
+                                                    recorded_fit, monkeypatch):
+    """Without ``--distance-m`` the recipe's distance applies (Human3.6M's 4-7 m; CMU's
+    orthographic, here replaced by 3-5 m); ``--distance-m none`` asks for orthographic views."""
+    from sdm_jax.recipes import VIRTUAL_DISTANCE_M
+
+    assert FINETUNE_RECIPES["h36m"]["distance_m"] == VIRTUAL_DISTANCE_M["h36m"] == (4.0, 7.0)
+    assert FINETUNE_RECIPES["cmu"]["distance_m"] is None
+    calls = recorded_fit
+    out = tmp_path / "ft.npz"
+    args = _short_args(tiny_cmu, tiny_dictionary, out)
+    monkeypatch.setitem(FINETUNE_RECIPES["cmu"], "distance_m", (3.0, 5.0))
+    assert main(args) == 0
+    ft = Dictionary.load(out).metadata["fine_tuned"]
+    assert ft["distance_m"] == [3.0, 5.0] and ft["virtual_cameras"]["distance_m"] == [3.0, 5.0]
+    assert np.abs(calls[0][0] - calls[0][1][:, :2]).max() > 1.0       # pinhole views
+    assert main(args + ["--distance-m", "none"]) == 0
+    np.testing.assert_allclose(calls[1][0], calls[1][1][:, :2], rtol=1e-6)   # orthographic
+    ft = Dictionary.load(out).metadata["fine_tuned"]
+    assert ft["distance_m"] is None and ft["virtual_cameras"]["camera"] == "virtual orthographic"
+    assert main(args + ["--cameras", "dataset"]) == 0
+    assert Dictionary.load(out).metadata["fine_tuned"]["distance_m"] is None
 
 
 def test_validation_words():
