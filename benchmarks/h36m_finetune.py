@@ -67,7 +67,7 @@ def main(argv=None) -> int:
                     help="training 2D: the four studio cameras (paired 2D-3D, the test "
                          "cameras) or random virtual cameras on the 3D alone (sdm finetune "
                          "--cameras virtual)")
-    ap.add_argument("--distance-m", nargs="+", default=None, metavar="LOW HIGH|none",
+    ap.add_argument("--distance-m", nargs="+", default=None, metavar=("LOW|none", "HIGH"),
                     help="--cameras virtual: pinhole training cameras at this distance range in "
                          "metres, or 'none' for orthographic ones (sdm finetune --distance-m; "
                          "default the recipe's)")

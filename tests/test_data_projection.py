@@ -117,16 +117,17 @@ def test_noise_is_seeded_and_has_the_given_std():
 
 
 def test_random_placements_lie_within_the_stated_distance_and_angle():
-    t = pj.random_placements(5000, seed=1, distance_m=(4.0, 7.0), off_axis_deg=20.0)
+    kw = {"distance_m": (4.0, 7.0), "off_axis_deg": 20.0}
+    t = pj.random_placements(5000, seed=1, **kw)
     assert t.shape == (5000, 3)
     assert 4000 <= t[:, 2].min() and t[:, 2].max() <= 7000 and np.ptp(t[:, 2]) > 2900
     angle = np.rad2deg(np.arctan2(t[:, :2], t[:, 2:]))
     assert np.abs(angle).max() <= 20 + 1e-9 and np.abs(angle).max() > 19.5
-    np.testing.assert_array_equal(t, pj.random_placements(5000, seed=1))   # the defaults
+    np.testing.assert_array_equal(t, pj.random_placements(5000, seed=1, **kw))   # seeded
     for bad in ({"distance_m": (0.0, 3.0)}, {"distance_m": (5.0, 4.0)}, {"off_axis_deg": 60.0},
                 {"off_axis_deg": np.nan}):
         with pytest.raises(ValueError, match="distance_m|off_axis_deg"):
-            pj.random_placements(3, **bad)
+            pj.random_placements(3, **{**kw, **bad})
 
 
 def test_perspective_views_are_the_pinhole_image_at_the_root_scale():
@@ -135,7 +136,7 @@ def test_perspective_views_are_the_pinhole_image_at_the_root_scale():
     rng = np.random.default_rng(0)
     X = rng.normal(0, 300, (6, 3, 15))
     X -= X[:, :, :1]
-    t = pj.random_placements(6, seed=2)
+    t = pj.random_placements(6, seed=2, distance_m=(4.0, 7.0), off_axis_deg=20.0)
     x = pj.perspective_views(X, t)
     for f in range(6):
         d = t[f, 2]

@@ -13,6 +13,7 @@ import json
 from pathlib import Path
 
 from sdm_jax.finetune import CAMERA_MODES, STARTS, TEST_SUBJECTS
+from sdm_jax.protocols import VIRTUAL_OFF_AXIS_DEG
 from sdm_jax.recipes import FINETUNE_RECIPES, PROTOCOLS, VIRTUAL_DISTANCE_M
 
 # flag -> recipe key
@@ -81,11 +82,11 @@ def add_data_flags(p, *, subjects_help: str) -> None:
                         "humaneva only")
     dist = "; ".join(f"{p} " + ("orthographic" if v is None else "{:g}-{:g} m".format(*v))
                      for p, v in VIRTUAL_DISTANCE_M.items())
-    p.add_argument("--distance-m", nargs="+", default=None, metavar="LOW HIGH|none",
+    p.add_argument("--distance-m", nargs="+", default=None, metavar=("LOW|none", "HIGH"),
                    help="virtual cameras only: pinhole cameras at a random distance in this range "
-                        "of metres, the subject up to 20 degrees off the optical axis, or 'none' "
-                        f"for orthographic cameras (default: the recipe's, {dist}; sdm tune: "
-                        "orthographic)")
+                        f"of metres, the subject up to {VIRTUAL_OFF_AXIS_DEG:g} degrees off the "
+                        "optical axis, or 'none' for orthographic cameras (default: the "
+                        f"recipe's, {dist}; sdm tune: orthographic)")
     p.add_argument("--noise-std", type=float, default=0.0, metavar="MM",
                    help="virtual cameras only: Gaussian noise added to the training 2D, in mm "
                         "at the subject's depth (default: 0)")

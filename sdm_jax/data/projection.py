@@ -163,15 +163,16 @@ def random_rotations(n: int, seed: int = 0, *, elevation_deg=(-15.0, 30.0),
     return roll @ orbit_rotations(n, az, elevation_deg=el)
 
 
-def random_placements(n: int, seed: int = 0, *, distance_m=(4.0, 7.0),
-                      off_axis_deg: float = 20.0) -> np.ndarray:
+def random_placements(n: int, seed=0, *, distance_m, off_axis_deg: float) -> np.ndarray:
     """``(n, 3)`` random root positions in a pinhole camera's frame, in mm.
 
     The depth is uniform over ``distance_m`` (metres, ``(low, high)``) and the root's direction
     leaves the optical axis by up to ``off_axis_deg`` degrees horizontally and vertically (the
     subject anywhere in the middle of the image, not only at its centre), so the views hold
     the perspective effects of a real camera: depth-dependent scale within the body and the
-    shear of an off-centre subject.
+    shear of an off-centre subject. ``seed``: anything ``np.random.default_rng`` takes. (The
+    defaults of the virtual cameras are :func:`sdm_jax.protocols.build_virtual`'s and the
+    fine-tuning recipe's.)
     """
     lo, hi = (float(v) for v in distance_m)
     if not (np.isfinite(lo) and np.isfinite(hi) and 0.0 < lo <= hi):
