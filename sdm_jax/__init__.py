@@ -15,6 +15,7 @@ from sdm_jax import data, io, metrics
 from sdm_jax.adjoint import Implicit, Unrolled
 from sdm_jax.augment import definition_map, jitter_definitions, random_definition_maps
 from sdm_jax.dictionary import DEFAULT_ALPHA, DEFAULT_BETA, DEFAULT_INIT, Dictionary
+from sdm_jax.finetune import fit_start
 from sdm_jax.implicit import DiffSolution, solve_differentiable
 from sdm_jax.learn import (
     align_to_reference,
@@ -27,6 +28,7 @@ from sdm_jax.lift import (
     LiftOptions,
     LiftResult,
     concat_results,
+    learned_cameras,
     lift,
     lift_parallel,
     lift_sequence,
@@ -70,11 +72,13 @@ __all__ = [
     "definition_map",
     "encode",
     "evaluate",
+    "fit_start",
     "from_coco17",
     "get_skeleton",
     "io",
     "jitter_definitions",
     "learn_dictionary",
+    "learned_cameras",
     "lift",
     "lift_parallel",
     "lift_sequence",

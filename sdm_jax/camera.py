@@ -8,6 +8,7 @@ is ``Q = [r1; r2; r1 x r2]`` (``(3, 3)``, det +1), whose third row is the viewin
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 
 
 def weighted_centre(X, w):
@@ -92,8 +93,6 @@ def body_frame(Y, keys):
     Returns:
       ``(3, 3)`` proper rotation (NumPy).
     """
-    import numpy as np
-
     Y = np.asarray(Y, np.float64)
     keys = list(keys)
 
@@ -109,3 +108,36 @@ def body_frame(Y, keys):
     x = left - (left @ y) * y
     x /= np.linalg.norm(x)
     return np.stack([x, y, np.cross(x, y)])
+
+
+def kabsch_cameras(poses, shape):
+    """``(F, 2, 3)`` float64: per frame, the first two rows of the rotation that best maps
+    ``shape`` onto the pose (Kabsch: least squares over rotations, both centred over joints).
+
+    With ``poses`` camera-frame 3D poses and ``shape`` a dictionary's mean training shape, these
+    are the frames' true weak-perspective cameras relative to the dictionary's frame: a training
+    target (:mod:`sdm_jax.start`) and a diagnostic start, never available at test time.
+
+    Args:
+      poses: ``(F, 3, P)``; shape: ``(3, P)``.
+    """
+    shape = np.asarray(shape, np.float64)
+    poses = np.asarray(poses, np.float64)
+    if poses.ndim != 3 or shape.shape != poses.shape[1:] or shape.shape[0] != 3:
+        raise ValueError(f"the shape is {shape.shape} and the poses {poses.shape[1:]}: both must "
+                         "be (3, P) with the same P")
+    shape = shape - shape.mean(axis=1, keepdims=True)
+    gt = poses - poses.mean(axis=2, keepdims=True)
+    U, _, Vt = np.linalg.svd(np.einsum("fdp,ep->fde", gt, shape))
+    d = np.sign(np.linalg.det(U @ Vt))
+    U[:, :, 2] *= d[:, None]
+    return (U @ Vt)[:, :2]
+
+
+def camera_angle_deg(Ra, Rb):
+    """``(F,)`` float64 degrees: the angle of the rotation between two sets of weak-perspective
+    cameras ``(F, 2, 3)`` (each completed to a full rotation, third row ``r1 x r2``)."""
+    full = lambda R: np.concatenate([R, np.cross(R[:, 0], R[:, 1])[:, None]], axis=1)
+    Qa, Qb = full(np.asarray(Ra, np.float64)), full(np.asarray(Rb, np.float64))
+    c = (np.einsum("fij,fij->f", Qa, Qb) - 1.0) / 2.0
+    return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))

@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sdm_jax._checks import as_array
+from sdm_jax.start import check_layers, rotate_layers
 
 FORMAT = "sdm_jax.dictionary/1"
 
@@ -41,18 +42,23 @@ class Dictionary(eqx.Module):
       Bv: ``(Kv, 3, P)`` float or ``None``, deformation atoms (dense codes).
       skeleton: name of the joint set (for example ``"cmu15"``, ``"h36m17"``).
       metadata_json: JSON text of the metadata (static, so the pytree stays hashable under jit).
+      camera_start: ``None``, or the learned start camera network ``(W0, b0, ..., Wn, bn)``
+        float32 arrays, from ``(3P,)`` features to six outputs (:mod:`sdm_jax.start`), which
+        ``lift(init="learned")`` uses (and ``init="auto"`` when present).
     """
 
     Bu: jnp.ndarray
     Bv: jnp.ndarray | None
     skeleton: str = eqx.field(static=True)
     metadata_json: str = eqx.field(static=True, default="{}")
+    camera_start: tuple | None = None
 
     # -- construction -----------------------------------------------------------------------
     @classmethod
     def from_arrays(cls, Bu, Bv=None, *, skeleton: str = "unknown", metadata: dict | None = None,
-                    dtype=None) -> Dictionary:
-        """Validate and build a dictionary from array-likes of shape ``(K, 3, P)``."""
+                    dtype=None, camera_start=None) -> Dictionary:
+        """Validate and build a dictionary from array-likes of shape ``(K, 3, P)`` (and an
+        optional start network, :func:`sdm_jax.start.check_layers`)."""
         Bu = as_array(Bu, "Bu", ndim=3)
         if Bu.shape[1] != 3 or Bu.shape[0] < 1:
             raise ValueError(f"Bu must have shape (K, 3, P) with K >= 1, got {Bu.shape}")
@@ -72,8 +78,11 @@ class Dictionary(eqx.Module):
             raise ValueError(f"metadata must be JSON-serialisable: {exc}") from None
         if dtype is None:
             dtype = jnp.result_type(float)  # float32, or float64 under jax_enable_x64
+        if camera_start is not None:
+            camera_start = tuple(jnp.asarray(a, jnp.float32)
+                                 for a in check_layers(camera_start, Bu.shape[2]))
         return cls(Bu=jnp.asarray(Bu, dtype), Bv=None if Bv is None else jnp.asarray(Bv, dtype),
-                   skeleton=str(skeleton), metadata_json=text)
+                   skeleton=str(skeleton), metadata_json=text, camera_start=camera_start)
 
     # -- properties -------------------------------------------------------------------------
     @property
@@ -101,12 +110,14 @@ class Dictionary(eqx.Module):
     def astype(self, dtype) -> Dictionary:
         return Dictionary(Bu=self.Bu.astype(dtype),
                           Bv=None if self.Bv is None else self.Bv.astype(dtype),
-                          skeleton=self.skeleton, metadata_json=self.metadata_json)
+                          skeleton=self.skeleton, metadata_json=self.metadata_json,
+                          camera_start=self.camera_start)
 
     def rotated(self, Q) -> Dictionary:
         """Every atom (and a stored ``normalisation.mean_shape``) premultiplied by ``Q`` (3, 3).
 
         The model is unchanged up to the camera: ``R (Q Y)`` with ``R Q`` as the new camera.
+        A start network is rotated with it, so it predicts the new frame's cameras.
         """
         Q = jnp.asarray(as_array(Q, "Q", ndim=2), self.Bu.dtype)
         if Q.shape != (3, 3):
@@ -117,8 +128,10 @@ class Dictionary(eqx.Module):
             norm["mean_shape"] = np.round(np.asarray(Q) @ np.asarray(norm["mean_shape"]),
                                           6).tolist()
         rot = lambda B: None if B is None else jnp.einsum("ij,kjp->kip", Q, B)
+        start = (None if self.camera_start is None else
+                 tuple(jnp.asarray(a) for a in rotate_layers(self.camera_start, np.asarray(Q))))
         return Dictionary(Bu=rot(self.Bu), Bv=rot(self.Bv), skeleton=self.skeleton,
-                          metadata_json=json.dumps(meta, sort_keys=True))
+                          metadata_json=json.dumps(meta, sort_keys=True), camera_start=start)
 
     @property
     def hyperparameters(self) -> dict:
@@ -150,7 +163,18 @@ class Dictionary(eqx.Module):
         meta = self.metadata
         meta.update(updates)
         return Dictionary(Bu=self.Bu, Bv=self.Bv, skeleton=self.skeleton,
-                          metadata_json=json.dumps(meta, sort_keys=True))
+                          metadata_json=json.dumps(meta, sort_keys=True),
+                          camera_start=self.camera_start)
+
+    def with_camera_start(self, layers, info: dict | None = None) -> Dictionary:
+        """A copy holding the start network ``layers`` (:mod:`sdm_jax.start`; ``None`` removes
+        it), with ``info`` (how it was trained) recorded in ``metadata["camera_start"]``."""
+        meta = self.metadata
+        meta.pop("camera_start", None)
+        if layers is not None and info is not None:
+            meta["camera_start"] = dict(info)
+        return Dictionary.from_arrays(self.Bu, self.Bv, skeleton=self.skeleton, metadata=meta,
+                                      dtype=self.Bu.dtype, camera_start=layers)
 
     def __repr__(self) -> str:  # equinox's repr prints whole arrays
         kv = "None" if self.Bv is None else f"{self.Kv}"
@@ -165,6 +189,8 @@ class Dictionary(eqx.Module):
                   "skeleton": np.array(self.skeleton), "metadata": np.array(self.metadata_json)}
         if self.Bv is not None:
             arrays["Bv"] = np.asarray(self.Bv, np.float64)
+        for i, a in enumerate(self.camera_start or ()):
+            arrays[f"camera_start_{i}"] = np.asarray(a, np.float32)
         with open(path, "wb") as fh:  # np.savez would append ".npz" to other suffixes
             np.savez(fh, **arrays)
         return path
@@ -186,6 +212,12 @@ class Dictionary(eqx.Module):
                 Bv = f["Bv"] if "Bv" in keys else None
                 skeleton = str(f["skeleton"]) if "skeleton" in keys else "unknown"
                 meta_text = str(f["metadata"]) if "metadata" in keys else "{}"
+                n_start = sum(k.startswith("camera_start_") for k in keys)
+                names = [f"camera_start_{i}" for i in range(n_start)]
+                if not set(names) <= keys:
+                    raise ValueError(f"{path}: the camera_start arrays are not numbered 0.."
+                                     f"{n_start - 1}: {sorted(k for k in keys if 'camera' in k)}")
+                start = tuple(f[k] for k in names) if n_start else None
         except ValueError as exc:
             if "allow_pickle" in str(exc) or "Object arrays" in str(exc):
                 raise ValueError(f"{path}: holds pickled objects; sdm_jax dictionaries are "
@@ -200,7 +232,8 @@ class Dictionary(eqx.Module):
         except json.JSONDecodeError as exc:
             raise ValueError(f"{path}: metadata is not valid JSON ({exc})") from None
         try:
-            return cls.from_arrays(Bu, Bv, skeleton=skeleton, metadata=meta, dtype=dtype)
+            return cls.from_arrays(Bu, Bv, skeleton=skeleton, metadata=meta, dtype=dtype,
+                                   camera_start=start)
         except ValueError as exc:
             raise ValueError(f"{path}: {exc}") from None
 

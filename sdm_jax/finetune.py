@@ -32,10 +32,14 @@ from pathlib import Path
 import numpy as np
 
 from sdm_jax._checks import positive_int
+from sdm_jax.camera import camera_angle_deg, kabsch_cameras
 from sdm_jax.dictionary import Dictionary, resolve_hyperparameters
+from sdm_jax.lift import learned_cameras, mean_shape, mean_shape_cameras
 from sdm_jax.protocols import PROTOCOLS, ProtocolSet, build_protocol, build_virtual
 from sdm_jax.recipes import FINETUNE_RECIPES
 from sdm_jax.skeletons import convert
+from sdm_jax.start import FIT_DEFAULTS as START_FIT_DEFAULTS
+from sdm_jax.start import fit as fit_network
 
 #: Each protocol's test subjects (CMU: its test split), refused for training and validation
 #: unless ``allow_test_subjects=True``.
@@ -51,6 +55,8 @@ _VIRTUAL_OPTIONS = ("actions", "stride", "allow_pickle", "views_per_pose", "elev
                     "roll_deg", "noise_std", "jitter_definitions", "distance_m",
                     "off_axis_deg")
 STARTS = ("true", "identity")
+#: Virtual views of each training pose for :func:`fit_start`.
+START_VIEWS = 4
 RECIPE_KEYS = ("train_subjects", "train_frames", "steps", "batch_size", "learning_rate",
                "schedule", "seed", "cameras", "distance_m")
 _NAMES = {"h36m": "Human3.6M", "humaneva": "HumanEva-I", "cmu": "CMU"}
@@ -204,17 +210,10 @@ def true_cameras(gt3d, dictionary: Dictionary) -> np.ndarray:
     except (KeyError, TypeError):
         raise ValueError("the dictionary records no normalisation.mean_shape, so its frame is "
                          "unknown: use start='identity' (--start identity)") from None
-    gt3d = np.asarray(gt3d, np.float64)
-    if mean.shape != gt3d.shape[1:]:
+    if mean.shape != np.shape(gt3d)[1:]:
         raise ValueError(f"the dictionary's mean shape is {mean.shape}, the poses "
-                         f"{gt3d.shape[1:]}")
-    mean = mean - mean.mean(axis=1, keepdims=True)
-    gt = gt3d - gt3d.mean(axis=2, keepdims=True)
-    M = np.einsum("fdp,ep->fde", gt, mean)                  # gt mean^T
-    U, _, Vt = np.linalg.svd(M)
-    d = np.sign(np.linalg.det(U @ Vt))
-    U[:, :, 2] *= d[:, None]
-    return (U @ Vt)[:, :2]
+                         f"{np.shape(gt3d)[1:]}")
+    return kabsch_cameras(gt3d, mean)
 
 
 def to_dictionary_skeleton(ps: ProtocolSet, dictionary: Dictionary):
@@ -502,6 +501,9 @@ def finetune(dictionary: Dictionary, data, *, protocol: str | None = None, camer
                                       "camera", "distance_m", "off_axis_deg")}
     tuned = res.layer.to_dictionary(skeleton=dictionary.skeleton,
                                     metadata={**dictionary.metadata, "fine_tuned": record})
+    # the start network predicts cameras in the atoms' frame, which fine-tuning keeps
+    tuned = tuned.with_camera_start(dictionary.camera_start,
+                                    dictionary.metadata.get("camera_start"))
     how = "learned" if train_hyper else "kept"
     tuned = tuned.with_hyperparameters(
         alpha_ft, beta_ft,
@@ -518,6 +520,73 @@ def finetune(dictionary: Dictionary, data, *, protocol: str | None = None, camer
     return tuned, report
 
 
+# -- the learned start camera -------------------------------------------------------------------
+def fit_start(dictionary: Dictionary, data, *, protocol: str, subjects=None,
+              views_per_pose: int = START_VIEWS, distance_m="recipe",
+              max_frames: int | None = None, allow_pickle: bool = False,
+              allow_test_subjects: bool = False, progress: bool = False,
+              **fit_options) -> tuple[Dictionary, dict]:
+    """Train a start camera network (:mod:`sdm_jax.start`) for ``dictionary`` from 3D alone.
+
+    Training 2D: the training subjects' 3D poses seen by random virtual cameras
+    (:func:`training_frames` with ``cameras="virtual"``, ``views_per_pose`` views each, seeded by
+    the fit's ``seed``), converted to the dictionary's joints; no dataset calibration is used.
+
+    Args:
+      dictionary: the :class:`Dictionary` the cameras are for; it must record its mean training
+        shape (``metadata["normalisation"]["mean_shape"]``), which defines its frame.
+      data: the protocol's 3D file; protocol: ``"h36m"``, ``"humaneva"`` or ``"cmu"``.
+      subjects: training subjects (CMU: splits); default the protocol's training subjects
+        (:data:`~sdm_jax.recipes.FINETUNE_RECIPES`); the test subjects are refused unless
+        ``allow_test_subjects``.
+      distance_m: ``"recipe"`` (the protocol's :data:`~sdm_jax.recipes.VIRTUAL_DISTANCE_M`),
+        ``None`` (orthographic) or ``(low, high)`` metres (pinhole cameras).
+      max_frames: at most this many training views, evenly spaced.
+      fit_options: :func:`sdm_jax.start.fit`'s settings (``steps``, ``hidden``, ``seed``, ...).
+    Returns:
+      ``(dictionary with camera_start, info)``; ``info`` (also in the output's
+      ``metadata["camera_start"]``) records the data and settings, and the median camera error
+      on up to 2,000 of the training views (``training_camera_error_deg``: the network's and
+      the mean-shape fit's, degrees).
+    """
+    rec = finetune_recipe(protocol)
+    subjects = rec["train_subjects"] if subjects is None else subjects
+    if mean_shape(dictionary) is None:
+        raise ValueError("the dictionary records no normalisation.mean_shape, so the frame its "
+                         "cameras live in is unknown; a start network cannot be trained for it")
+    if isinstance(distance_m, str):
+        if distance_m != "recipe":
+            raise ValueError(f"distance_m must be 'recipe', None or (low, high), got "
+                             f"{distance_m!r}")
+        distance_m = rec["distance_m"]
+    opts = {**START_FIT_DEFAULTS, **fit_options}
+    build = {"views_per_pose": int(views_per_pose), "distance_m": distance_m,
+             "allow_pickle": bool(allow_pickle)}
+    train = training_frames(protocol, data, subjects, cameras="virtual", max_frames=max_frames,
+                            build_options=build, allow_test_subjects=allow_test_subjects,
+                            seed=int(opts["seed"]))
+    x2d, gt3d = to_dictionary_skeleton(train, dictionary)
+    res = fit_network(x2d, gt3d, mean_shape(dictionary), progress=progress, **opts)
+    # how far the predicted cameras are from the targets on (some of) the training views,
+    # beside the mean-shape fit's: a check a user can read, not a validation
+    pick = np.unique(np.linspace(0, len(x2d) - 1, min(len(x2d), 2000)).round().astype(int))
+    X, w = x2d[pick], np.ones((pick.size, x2d.shape[2]))
+    target = kabsch_cameras(gt3d[pick], mean_shape(dictionary))
+    err = {name: float(np.median(camera_angle_deg(R, target))) for name, R in (
+        ("learned", learned_cameras(X, w, res.layers)),
+        ("mean_shape", mean_shape_cameras(X, w, mean_shape(dictionary))))}
+    info = {"protocol": protocol, "subjects": [str(s) for s in subjects],
+            "views": int(train.num_frames), "views_per_pose": int(views_per_pose),
+            "distance_m": None if distance_m is None else [float(v) for v in distance_m],
+            "elevation_deg": list(train.settings.get("elevation_deg", ())),
+            "roll_deg": list(train.settings.get("roll_deg", ())),
+            "fit": {k: (list(v) if isinstance(v, tuple) else v) for k, v in opts.items()},
+            "final_loss": float(res.history[-1]), "wall_s": round(res.wall_s, 1),
+            "training_camera_error_deg": {k: round(v, 2) for k, v in err.items()},
+            "made_by": "sdm learn-start"}
+    return dictionary.with_camera_start(res.layers, info), info
+
+
 __all__ = ["FINETUNE_RECIPES", "TEST_SUBJECTS", "FinetuneReport", "check_subjects", "evenly",
-           "finetune", "finetune_recipe", "subject_of", "to_dictionary_skeleton",
+           "finetune", "finetune_recipe", "fit_start", "subject_of", "to_dictionary_skeleton",
            "training_frames", "true_cameras"]

@@ -37,9 +37,10 @@ from sdm_jax.solvers import temporal
 from sdm_jax.solvers.convex import convex_init, convex_relaxation
 from sdm_jax.solvers.pmp import pmp
 from sdm_jax.solvers.rotation import shape_camera
+from sdm_jax.start import predict_one
 
 METHODS = ("sdm", "sr", "convex", "pmp")
-INITS = ("auto", "mean", "identity", "multistart", "convex")
+INITS = ("auto", "learned", "mean", "identity", "multistart", "convex")
 ROTATIONS = ("exact", "svd", "ls")
 
 
@@ -303,6 +304,27 @@ def mean_shape_cameras(Xn, w, Ybar, starts=None, dtype=None):
     return U @ Vt
 
 
+@persistent
+def _learned_cameras(X, w, layers):
+    return jax.vmap(lambda x, wi: predict_one(layers, x, wi))(X, w)
+
+
+def learned_cameras(Xn, w, layers, dtype=None):
+    """``(F, 2, 3)`` float64 cameras predicted by a start network ``layers`` (``init="learned"``,
+    :mod:`sdm_jax.start`), in fixed-size chunks; the rows are re-orthonormalised in float64.
+
+    Args:
+      Xn: ``(F, 2, P)`` 2D joints; w: ``(F, P)`` weights; layers: a dictionary's
+        ``camera_start``.
+    """
+    dtype = jnp.result_type(float) if dtype is None else dtype
+    layers = tuple(jnp.asarray(a, dtype) for a in layers)
+    fn = lambda X, wi: _learned_cameras(X, wi, layers)
+    R = engine.map_chunks(fn, (np.asarray(Xn, dtype), np.asarray(w, dtype)), 1024)
+    U, _, Vt = np.linalg.svd(np.asarray(R, np.float64), full_matrices=False)
+    return U @ Vt
+
+
 @partial(jax.jit, static_argnames=("max_iter",))
 def _convex_frames(X, w, Bu, lam, max_iter):
     return jax.vmap(lambda x, wi: convex_relaxation(x, Bu, lam, weights=wi,
@@ -442,6 +464,8 @@ def _start(init, Xn, w, d, atoms, alpha, Ybar, opts: LiftOptions):
         return Xn, w, None, 1
     if init == "mean":
         return Xn, w, (mean_shape_cameras(Xn, w, Ybar, dtype=dtype), *zeros(F)), 1
+    if init == "learned":
+        return Xn, w, (learned_cameras(Xn, w, d.camera_start, dtype=dtype), *zeros(F)), 1
     if init == "convex":
         fn = lambda X, wi: _convex_init_frames(X, wi, d.Bu, jnp.asarray(alpha, dtype))
         R0, cu0 = engine.map_chunks(fn, (Xn.astype(dtype), w.astype(dtype)), opts.batch_size,
@@ -467,6 +491,12 @@ def _plan_init(init, method, dictionary, F):
         if init not in ("auto", "identity"):
             raise ValueError(f"method={method!r} has no init option (it is an initialiser itself)")
         return init, None
+    if init == "learned" and dictionary.camera_start is None:
+        raise ValueError("init='learned' needs a dictionary with a start camera network "
+                         "(Dictionary.camera_start, made by `sdm learn-start` or "
+                         "sdm_jax.start.fit); this one has none: use init='mean' or 'auto'")
+    if init == "auto" and dictionary.camera_start is not None:
+        return "learned", None
     Ybar = mean_shape(dictionary) if init in ("auto", "mean") else None
     if init == "mean" and Ybar is None:
         raise ValueError("init='mean' needs the dictionary's mean training shape "
@@ -495,8 +525,10 @@ def lift(x2d, dictionary: Dictionary, *, alpha: float | None = None, beta: float
       method: ``"sdm"`` (needs ``dictionary.Bv``), ``"sr"`` (uses ``Bu`` only), ``"convex"``
         (Zhou et al.'s convex relaxation on ``Bu`` with ``lam = alpha``) or ``"pmp"``
         (Ramakrishna et al.'s projected matching pursuit on ``Bu``).
-      init: ``"auto"`` (the default: ``"mean"`` when the dictionary records its mean shape, see
-        :func:`mean_shape`, otherwise ``"identity"``); ``"mean"`` (each frame's camera and
+      init: ``"auto"`` (the default: ``"learned"`` when the dictionary holds a start network,
+        else ``"mean"`` when it records its mean shape, see :func:`mean_shape`, otherwise
+        ``"identity"``); ``"learned"`` (each frame's camera predicted from its 2D joints by the
+        dictionary's start network, :func:`learned_cameras`, then one solve); ``"mean"`` (each frame's camera and
         scale fitted to the dictionary's mean training shape, :func:`mean_shape_cameras`, then
         one solve); ``"identity"`` (``R = [I|0]``, codes 0: the paper's "Ours");
         ``"multistart"`` (``n_starts`` cameras yawed about the body's vertical axis, solved in

@@ -33,6 +33,7 @@ from sdm_jax.lift import mean_shape
 from sdm_jax.metrics import pa_mpjpe
 from sdm_jax.solvers import alternating as alt
 from sdm_jax.solvers.rotation import shape_camera
+from sdm_jax.start import predict_one
 from sdm_jax.train import ADAM, epoch_batches, optimize
 
 OUTPUTS = ("camera", "canonical")
@@ -47,8 +48,11 @@ class SDMLayer(eqx.Module):
       config: static primal solver settings; polish: Newton polish steps.
       output: ``"camera"`` (``pose3d_camera``) or ``"canonical"`` (``pose3d``).
       mean_shape: ``(3, P)`` centred mean training shape or ``None``. With it, frames given no
-        start camera start from the camera fitted to this shape (``lift``'s ``init="auto"``);
+        start camera start from the camera fitted to this shape (``lift``'s ``init="mean"``);
         without it, from the identity. It is a constant of the layer: no gradient reaches it.
+      camera_start: the dictionary's start network (:mod:`sdm_jax.start`) or ``None``; when
+        present it predicts the start cameras instead (``lift``'s ``init="learned"``, which
+        ``"auto"`` picks). A constant too.
     """
 
     Bu: jax.Array
@@ -59,6 +63,7 @@ class SDMLayer(eqx.Module):
     polish: int = eqx.field(static=True, default=1)
     output: str = eqx.field(static=True, default="camera")
     mean_shape: jax.Array | None = None
+    camera_start: tuple | None = None
 
     def __check_init__(self):
         if self.output not in OUTPUTS:
@@ -79,8 +84,9 @@ class SDMLayer(eqx.Module):
 
         ``alpha``/``beta`` default to the values the dictionary records
         (:func:`sdm_jax.dictionary.resolve_hyperparameters`), else the package defaults.
-        ``init``: ``"auto"`` (as in ``lift``) keeps the dictionary's mean training shape, when it
-        records one, for the start cameras; ``"identity"`` starts every frame from ``[I | 0]``.
+        ``init``: ``"auto"`` (as in ``lift``) keeps the dictionary's start network or, without
+        one, its mean training shape, when it records one, for the start cameras;
+        ``"identity"`` starts every frame from ``[I | 0]``.
         """
         if init not in ("auto", "identity"):
             raise ValueError(f"init must be 'auto' or 'identity', got {init!r}")
@@ -91,9 +97,12 @@ class SDMLayer(eqx.Module):
             raise ValueError(f"alpha and beta must be > 0 (log-parametrised), got {alpha}, {beta}")
         dt = dictionary.Bu.dtype
         m = mean_shape(dictionary) if init == "auto" else None
+        net = dictionary.camera_start if init == "auto" else None
         return cls(Bu=dictionary.Bu, Bv=dictionary.Bv, log_alpha=jnp.log(jnp.asarray(alpha, dt)),
                    log_beta=jnp.log(jnp.asarray(beta, dt)),
-                   mean_shape=None if m is None else jnp.asarray(m, dt), **kwargs)
+                   mean_shape=None if m is None else jnp.asarray(m, dt),
+                   camera_start=None if net is None else tuple(jnp.asarray(a, dt) for a in net),
+                   **kwargs)
 
     @property
     def alpha(self):
@@ -104,17 +113,22 @@ class SDMLayer(eqx.Module):
         return jnp.exp(self.log_beta)
 
     def start_cameras(self, x2d, weights=None):
-        """``(F, 2, 3)`` start cameras for ``(F, 2, P)`` frames: the weak-perspective fit of
+        """``(F, 2, 3)`` start cameras for ``(F, 2, P)`` frames: the :attr:`camera_start`
+        network's (as ``lift``'s ``init="learned"``), else the weak-perspective fit of
         :attr:`mean_shape` (:func:`~sdm_jax.solvers.rotation.shape_camera` from the identity,
-        as ``lift``'s ``init="mean"``), or ``None`` (the identity) without a mean shape.
+        as ``lift``'s ``init="mean"``), or ``None`` (the identity) without either.
         Gradients do not flow through them."""
+        w = jnp.ones(x2d.shape[::2], x2d.dtype) if weights is None else jnp.asarray(weights)
+        if self.camera_start is not None:
+            net = jax.lax.stop_gradient(self.camera_start)
+            return jax.lax.stop_gradient(
+                jax.vmap(lambda x, wi: predict_one(net, x, wi))(x2d, w))
         if self.mean_shape is None:
             return None
         Y = jax.lax.stop_gradient(self.mean_shape)
         start = jnp.eye(2, 3, dtype=Y.dtype)[None]
         S = (lambda w: None) if weights is None else residual_operator
         fit = lambda x, w: shape_camera(x, Y, S(w), start)
-        w = jnp.ones(x2d.shape[::2], x2d.dtype) if weights is None else jnp.asarray(weights)
         return jax.lax.stop_gradient(jax.vmap(fit)(x2d, w))
 
     def solve(self, x2d, weights=None, R0=None) -> DiffSolution:
@@ -161,7 +175,8 @@ class SDMLayer(eqx.Module):
         if self.mean_shape is not None and "normalisation" not in meta:
             meta["normalisation"] = {"mean_shape": np.asarray(self.mean_shape, float).tolist()}
         d = Dictionary.from_arrays(np.asarray(self.Bu), np.asarray(self.Bv), skeleton=skeleton,
-                                   metadata=meta, dtype=self.Bu.dtype)
+                                   metadata=meta, dtype=self.Bu.dtype,
+                                   camera_start=self.camera_start)
         if "solver" in meta:
             return d
         return d.with_hyperparameters(float(self.alpha), float(self.beta), "SDMLayer")

@@ -25,7 +25,7 @@ import numpy as np
 from sdm_jax._checks import as_array, nonneg_scalar, positive_int
 from sdm_jax.dictionary import DEFAULT_INIT, Dictionary, resolve_hyperparameters
 from sdm_jax.implicit import solve_differentiable
-from sdm_jax.lift import lift, mean_shape, mean_shape_cameras
+from sdm_jax.lift import learned_cameras, lift, mean_shape, mean_shape_cameras
 from sdm_jax.metrics import pa_mpjpe
 from sdm_jax.solvers import alternating as alt
 from sdm_jax.train import ADAM, optimize
@@ -108,11 +108,20 @@ def validation_loss(log_params, x2d, gt3d, Bu, Bv, R0=None, *, config: alt.Confi
 
 def start_cameras(x2d, dictionary: Dictionary, init: str = DEFAULT_INIT):
     """``(F, 2, 3)`` start cameras for the validation frames ``x2d`` ``(F, 2, P)``, as ``lift``
-    chooses them: ``"auto"`` is the mean-shape fit when the dictionary records a mean shape
-    (:func:`sdm_jax.lift.mean_shape_cameras`), else ``None`` (the identity), like
-    ``"identity"``. They do not depend on alpha and beta, so the tuning computes them once."""
-    if init not in ("auto", "mean", "identity"):
-        raise ValueError(f"init must be 'auto', 'mean' or 'identity', got {init!r}")
+    chooses them: ``"auto"`` is the dictionary's start network when it has one
+    (``"learned"``, :func:`sdm_jax.lift.learned_cameras`), else the mean-shape fit when it
+    records a mean shape (``"mean"``, :func:`sdm_jax.lift.mean_shape_cameras`), else ``None``
+    (the identity), like ``"identity"``. They do not depend on alpha and beta, so the tuning
+    computes them once."""
+    if init not in ("auto", "learned", "mean", "identity"):
+        raise ValueError(f"init must be 'auto', 'learned', 'mean' or 'identity', got {init!r}")
+    if init == "learned" or (init == "auto" and dictionary.camera_start is not None):
+        if dictionary.camera_start is None:
+            raise ValueError("init='learned' needs a dictionary with a start camera network "
+                             "(Dictionary.camera_start)")
+        X = np.asarray(x2d, np.float64)
+        return learned_cameras(X, np.ones((X.shape[0], X.shape[2])), dictionary.camera_start,
+                               dtype=dictionary.Bu.dtype)
     Ybar = None if init == "identity" else mean_shape(dictionary)
     if Ybar is None:
         if init == "mean":

@@ -82,3 +82,52 @@ def test_rotated_changes_only_the_camera():
                                rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(e.metadata["normalisation"]["mean_shape"], Q @ np.ones((3, 7)),
                                atol=1e-5)
+
+
+def _start_layers(P, seed=0, hidden=8):
+    rng = np.random.default_rng(seed)
+    return (rng.normal(size=(3 * P, hidden)), rng.normal(size=hidden),
+            rng.normal(size=(hidden, 6)), rng.normal(size=6))
+
+
+def test_camera_start_round_trips_and_survives_copies(tmp_path):
+    d = _d().with_camera_start(_start_layers(7), {"trained_on": "test"})
+    assert d.metadata["camera_start"] == {"trained_on": "test"}
+    e = Dictionary.load(d.save(tmp_path / "s.npz"))
+    assert len(e.camera_start) == 4 and e.metadata == d.metadata
+    for a, b in zip(e.camera_start, d.camera_start):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        assert a.dtype == jnp.float32
+    for copy in (e.astype(jnp.float32), e.with_metadata(note="y"),
+                 e.with_hyperparameters(0.1, 1.0, "test")):
+        assert copy.camera_start is not None
+    # rotated: only the last layer changes, by the rotation (sdm_jax.start.rotate_layers)
+    Q = np.linalg.qr(np.random.default_rng(1).normal(size=(3, 3)))[0]
+    Q *= np.sign(np.linalg.det(Q))
+    r = e.rotated(Q)
+    np.testing.assert_array_equal(np.asarray(r.camera_start[0]), np.asarray(e.camera_start[0]))
+    np.testing.assert_allclose(np.asarray(r.camera_start[3])[:3],
+                               np.asarray(e.camera_start[3])[:3] @ Q.T, atol=1e-5)
+    plain = e.with_camera_start(None)
+    assert plain.camera_start is None and "camera_start" not in plain.metadata
+    assert len(jax.tree_util.tree_leaves(e)) == 6
+
+
+def test_camera_start_that_does_not_fit_is_refused(tmp_path):
+    with pytest.raises(ValueError, match="input of width 21"):
+        _d().with_camera_start(_start_layers(5))            # made for 5 joints, not 7
+    d = _d()
+    arrays = {"Bu": np.asarray(d.Bu), "Bv": np.asarray(d.Bv),
+              **{f"camera_start_{i}": a for i, a in enumerate(_start_layers(5))}}
+    np.savez(tmp_path / "bad.npz", **arrays)
+    with pytest.raises(ValueError, match="bad.npz: camera_start layer 0"):
+        Dictionary.load(tmp_path / "bad.npz")
+    arrays = {"Bu": np.asarray(d.Bu), "camera_start_0": np.ones((21, 6)),
+              "camera_start_2": np.ones(6)}
+    np.savez(tmp_path / "gap.npz", **arrays)
+    with pytest.raises(ValueError, match="not numbered"):
+        Dictionary.load(tmp_path / "gap.npz")
+    nan = _start_layers(7)
+    nan[1][0] = np.nan
+    with pytest.raises(ValueError, match="NaN or inf"):
+        _d().with_camera_start(nan)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from sdm_jax import Dictionary, lift, sdm_objective
-from sdm_jax.lift import mean_shape_cameras, yaw_starts
+from sdm_jax.lift import learned_cameras, mean_shape_cameras, yaw_starts
 from tests._problems import unit_atoms
 from tests.reference import numpy_sdm as ref
 
@@ -177,6 +177,30 @@ def test_mean_start_fits_the_mean_shape_and_auto_picks_it():
     plain = Dictionary.from_arrays(d.Bu, d.Bv, skeleton=d.skeleton)  # no mean: auto = identity
     np.testing.assert_array_equal(lift(X, plain, **kw).rotation,
                                   lift(X, plain, init="identity", **kw).rotation)
+
+
+def test_learned_start_is_a_start_from_the_networks_cameras_and_auto_picks_it():
+    # the shipped atoms and the weighted kernel, as the mean-start test above (the same programs)
+    shipped = Dictionary.default("sdm")
+    P15 = shipped.num_joints
+    rng = np.random.default_rng(6)
+    layers = (rng.normal(size=(3 * P15, 8)), rng.normal(size=8), rng.normal(size=(8, 6)),
+              rng.normal(size=6))
+    d = shipped.with_camera_start(layers, {"note": "random weights"})
+    X = rng.normal(size=(4, 2, P15)) * 40.0 + 300.0
+    w = np.ones((4, P15))
+    w[:, 0] = 0.0
+    kw = {"alpha": 0.05, "beta": 0.5, "max_iter": 50, "weights": w}
+    R0 = learned_cameras(X, w, d.camera_start, dtype=jnp.float32)
+    np.testing.assert_allclose(np.einsum("fij,fkj->fik", R0, R0),
+                               np.broadcast_to(np.eye(2), (4, 2, 2)), atol=1e-12)
+    r = lift(X, d, init="learned", normalize=False, **kw)
+    given = lift(X, d, init=R0, normalize=False, **kw)
+    np.testing.assert_array_equal(r.rotation, given.rotation)
+    np.testing.assert_array_equal(lift(X, d, **kw).rotation,
+                                  lift(X, d, init="learned", **kw).rotation)     # auto
+    with pytest.raises(ValueError, match="start camera network"):
+        lift(X, shipped, init="learned", **kw)
 
 
 def test_mean_start_bad_metadata(problem):

@@ -1,7 +1,7 @@
 """The ``sdm`` command line: a thin layer over the public API.
 
-Each subcommand is a module ``sdm_jax.cli.<name>`` (see :data:`COMMANDS`) defining
-``register(subparsers) -> argparse.ArgumentParser``, which adds its sub-parser and sets its
+Each subcommand is a module ``sdm_jax.cli.<name>`` (``-`` as ``_``; see :data:`COMMANDS`)
+defining ``register(subparsers) -> argparse.ArgumentParser``, which adds its sub-parser and sets its
 handler with ``set_defaults(func=run)``; ``run(args) -> int`` parses nothing itself: it calls
 the public functions, writes files and prints. Bad input raises ``ValueError`` /
 ``FileNotFoundError``, which :func:`main` prints as ``sdm <command>: error: ...`` (exit 2).
@@ -14,12 +14,12 @@ import importlib
 import os
 import sys
 
-#: Subcommands in ``sdm --help`` order; each is the module ``sdm_jax.cli.<name>``.
-COMMANDS = ("demo", "lift", "show", "eval", "learn", "finetune", "tune")
+#: Subcommands in ``sdm --help`` order; each is the module ``sdm_jax.cli.<name>`` (``-`` -> ``_``).
+COMMANDS = ("demo", "lift", "show", "eval", "learn", "learn-start", "finetune", "tune")
 
 def _registrar(name: str):
     """The ``register`` function of subcommand ``name``, or ``None`` when it is not installed."""
-    modname = f"{__name__}.{name}"
+    modname = f"{__name__}.{name.replace('-', '_')}"
     try:
         return importlib.import_module(modname).register
     except ModuleNotFoundError as exc:

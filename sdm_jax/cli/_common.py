@@ -11,8 +11,10 @@ import numpy as np
 from sdm_jax.dictionary import DEFAULT_ALPHA, DEFAULT_BETA, DEFAULT_INIT
 from sdm_jax.lift import INITS
 
-INIT_HELP = (f"starting cameras (default: {DEFAULT_INIT}, i.e. mean when the dictionary records "
-             "its mean training shape, as every learned and shipped one does, else identity; "
+INIT_HELP = (f"starting cameras (default: {DEFAULT_INIT}, i.e. learned when the dictionary holds "
+             "a start camera network (sdm learn-start), else mean when it records its mean "
+             "training shape, as every learned and shipped one does, else identity; learned = "
+             "each frame's camera predicted from its 2D by that network, one solve; "
              "mean = each frame's camera fitted to that shape, one solve; multistart = several "
              "yaw starts, the lowest objective kept; identity = the paper's 'Ours'; convex = "
              "the convex relaxation's camera and codes, the paper's 'Ours+refined')")

@@ -11,7 +11,7 @@ import pytest
 from sdm_jax import cli
 from sdm_jax.cli import COMMANDS, build_parser, main, subcommands
 
-README_COMMANDS = ("demo", "lift", "show", "eval", "learn", "finetune", "tune")
+README_COMMANDS = ("demo", "lift", "show", "eval", "learn", "learn-start", "finetune", "tune")
 
 
 def test_every_command_is_installed():
