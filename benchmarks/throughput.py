@@ -56,6 +56,9 @@ DICTIONARIES = {
     "repro": "h36m17_repro_sdm258.npz",
     # a quick dictionary: S1 only, gamma 0.01, 300 steps, principal-axes frame
     "quick": "h36m17_sdm258.npz",
+    # "repro" with a start camera network (sdm_jax.finetune.fit_start's defaults, trained on
+    # virtual views of S1 S5 S6 S7 S8): init="auto" is then the learned start
+    "repro_start": "h36m17_repro_sdm258_start.npz",
 }
 
 
@@ -78,6 +81,12 @@ def prepare(steps: int = 300):
     if not (CACHE / DICTIONARIES["repro"]).exists():
         _repro_dictionary(CACHE / DICTIONARIES["repro"])
     h = SHARED / "data" / "h36m"
+    if not (CACHE / DICTIONARIES["repro_start"]).exists():
+        from sdm_jax import Dictionary
+        from sdm_jax.finetune import fit_start
+        d, _ = fit_start(Dictionary.load(CACHE / DICTIONARIES["repro"]),
+                         h / "positions_3d_10hz.npz", protocol="h36m")
+        d.save(CACHE / DICTIONARIES["repro_start"])
     if not data.exists():
         from sdm_jax.data import h36m
         seqs = h36m.load_sequences(h / "positions_3d_10hz.npz", subjects=["S9"])
@@ -466,7 +475,8 @@ def main(argv=None):
                     help="also run the largest size with lift_parallel on this many processes")
     ap.add_argument("--dictionary", choices=sorted(DICTIONARIES), default="repro",
                     help="repro: the reproduction's H36M dictionary (default); quick: a dictionary "
-                         "learned on S1 only (gamma 0.01)")
+                         "learned on S1 only (gamma 0.01); repro_start: repro with a start "
+                         "camera network (init auto = learned)")
     ap.add_argument("--init", choices=("auto", "identity"), default="auto",
                     help="lift's start for every case (auto: lift's default, the mean-shape "
                          "camera); the largest size is also run with the other dictionary and "

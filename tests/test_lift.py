@@ -200,7 +200,7 @@ def test_learned_start_is_a_start_from_the_networks_cameras_and_auto_picks_it():
     np.testing.assert_array_equal(lift(X, d, **kw).rotation,
                                   lift(X, d, init="learned", **kw).rotation)     # auto
     with pytest.raises(ValueError, match="start camera network"):
-        lift(X, shipped, init="learned", **kw)
+        lift(X, shipped.with_camera_start(None), init="learned", **kw)
 
 
 def test_mean_start_bad_metadata(problem):

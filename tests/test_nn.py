@@ -72,6 +72,27 @@ def test_mean_shape_start_is_lifts_and_travels_with_the_dictionary(problem):
         SDMLayer.from_dictionary(d, init="psychic")
 
 
+def test_learned_start_is_lifts_and_travels_with_the_dictionary(problem):
+    """A dictionary with a start network gives the layer lift's ``init="learned"`` cameras (what
+    ``"auto"`` picks), no gradient reaches the network, and fine-tuned copies keep it."""
+    from sdm_jax.lift import learned_cameras
+
+    x, _, _, _, start = problem
+    rng = np.random.default_rng(0)
+    net = (rng.normal(size=(27, 8)), rng.normal(size=8), rng.normal(size=(8, 6)),
+           rng.normal(size=6))
+    d = start.to_dictionary(skeleton="test").with_camera_start(net, {"note": "random"})
+    layer = SDMLayer.from_dictionary(d)
+    R = np.asarray(layer.start_cameras(jnp.asarray(x, jnp.float32)))
+    np.testing.assert_allclose(R, learned_cameras(x, np.ones((4, 9)), d.camera_start), atol=1e-5)
+    assert SDMLayer.from_dictionary(d, init="identity").camera_start is None
+    back = layer.to_dictionary(skeleton="test")
+    np.testing.assert_array_equal(np.asarray(back.camera_start[2]), np.asarray(d.camera_start[2]))
+    grad = jax.grad(lambda m: jnp.sum(m.start_cameras(jnp.asarray(x, jnp.float32)) ** 2),
+                    allow_int=True)(layer)
+    assert all(float(jnp.abs(a).max()) == 0.0 for a in grad.camera_start)
+
+
 # slow: differentiating the camera fit's loops compiles two more programs (about 20 s)
 @pytest.mark.slow
 def test_no_gradient_reaches_the_start_cameras(problem):

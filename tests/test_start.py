@@ -105,13 +105,13 @@ def test_fit_learns_cameras_of_views_of_one_body():
     Q = random_rotations(3000, seed=4)
     poses = np.einsum("fij,fjp->fip", Q, Y + 0.02 * rng.normal(size=(3000, 3, 12)))
     x2d = poses[:, :2]
-    res = start.fit(x2d[:2500], poses[:2500], Y, hidden=(64, 64), steps=1500, batch_size=256,
+    res = start.fit(x2d[:2500], poses[:2500], Y, hidden=(32, 32), steps=600, batch_size=256,
                     dropout=0.0)
     assert res.history[-50:].mean() < 0.2 * res.history[:50].mean()
     R = np.asarray(_predict(res.layers, x2d[2500:].astype(np.float32),
                             np.ones((500, 12), np.float32)), np.float64)
     err = camera_angle_deg(R, kabsch_cameras(poses[2500:], Y))
-    assert np.median(err) < 10.0, np.median(err)
+    assert np.median(err) < 10.0, np.median(err)     # 5.0 degrees when written
     const = camera_angle_deg(np.broadcast_to(np.eye(2, 3), (500, 2, 3)),
                              kabsch_cameras(poses[2500:], Y))
     assert np.median(err) < 0.2 * np.median(const)

@@ -9,7 +9,7 @@ import optax
 import pytest
 
 from sdm_jax import Dictionary
-from sdm_jax.lift import mean_shape_cameras
+from sdm_jax.lift import learned_cameras, mean_shape_cameras
 from sdm_jax.tune import cmu_frames, evaluate, grid_search, start_cameras, tune_gradient
 from tests._problems import synthetic_frames
 
@@ -57,6 +57,18 @@ def test_start_cameras_are_lifts_start():
                                                         mean - mean.mean(1, keepdims=True),
                                                         dtype=dm.Bu.dtype))
     assert start_cameras(x2d, dm, "identity") is None
+    # a start network: auto is the learned start, as in lift
+    rng = np.random.default_rng(0)
+    P = x2d.shape[2]
+    net = (rng.normal(size=(3 * P, 8)), rng.normal(size=8), rng.normal(size=(8, 6)),
+           rng.normal(size=6))
+    dn = dm.with_camera_start(net)
+    ref = learned_cameras(x2d, np.ones((3, P)), dn.camera_start, dtype=dn.Bu.dtype)
+    np.testing.assert_array_equal(start_cameras(x2d, dn), ref)
+    np.testing.assert_array_equal(start_cameras(x2d, dn, "learned"), ref)
+    np.testing.assert_array_equal(start_cameras(x2d, dn, "mean"), R)
+    with pytest.raises(ValueError, match="start camera network"):
+        start_cameras(x2d, dm, "learned")
     with pytest.raises(ValueError, match="mean training shape"):
         start_cameras(x2d, d, "mean")
     with pytest.raises(ValueError, match="init must be"):

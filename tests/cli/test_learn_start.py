@@ -21,11 +21,11 @@ def tiny_cmu(tmp_path_factory):
 
 
 def test_learn_start_then_lift(sdm, tiny_cmu, tmp_path, example):
-    shipped = Dictionary.default("sdm")
+    shipped = Dictionary.default("sdm").with_camera_start(None)
     src = shipped.save(tmp_path / "shipped.npz")
     out = tmp_path / "with_start.npz"
     proc = sdm("learn-start", "--protocol", "cmu", "--data", tiny_cmu, "--dictionary", src,
-               "--out", out, "--steps", 300, "--batch-size", 64, "--views", 8, "--quiet")
+               "--out", out, "--steps", 100, "--batch-size", 64, "--views", 8, "--quiet")
     assert "virtual views (orthographic) of train" in proc.stdout
     learned = number_after("camera error on the training views (median):", proc.stdout)
     assert 0.0 <= learned < 60.0
@@ -33,28 +33,27 @@ def test_learn_start_then_lift(sdm, tiny_cmu, tmp_path, example):
     assert d.camera_start is not None and d.camera_start[0].shape == (45, 128)
     info = d.metadata["camera_start"]
     assert info["views"] == 8 * 48 and info["subjects"] == ["train"]
-    assert info["fit"]["steps"] == 300 and info["training_camera_error_deg"]["learned"] == \
+    assert info["fit"]["steps"] == 100 and info["training_camera_error_deg"]["learned"] == \
         pytest.approx(learned, abs=0.05)
     np.testing.assert_array_equal(np.asarray(d.Bu), np.asarray(shipped.Bu))  # atoms unchanged
-    # sdm lift with it: the default start is the network's (auto = learned)
+    # sdm lift with it (in process: the console script's lift has tests of its own): the
+    # default start is the network's (auto = learned), not the mean-shape start
     x2d, _ = example
     np.save(tmp_path / "x.npy", x2d.astype(np.float32))
-    poses_file = tmp_path / "p.npz"
-    sdm("lift", tmp_path / "x.npy", "--dictionary", out, "--out", poses_file, "--quiet")
-    auto = io.load(poses_file)
-    assert auto.pose3d.shape == (len(x2d), 15, 3)
-    # the same as naming the learned start, not the mean-shape start's solutions
     runs = {}
-    for init in ("learned", "mean"):
+    for init in ("auto", "learned", "mean"):
         runs[init] = tmp_path / f"{init}.npz"
         assert main(["lift", str(tmp_path / "x.npy"), "--dictionary", str(out), "--init", init,
                      "--out", str(runs[init]), "--quiet"]) == 0
+    auto = io.load(runs["auto"])
+    assert auto.pose3d.shape == (len(x2d), 15, 3)
     np.testing.assert_array_equal(io.load(runs["learned"]).rotation, auto.rotation)
     assert np.abs(io.load(runs["mean"]).rotation - auto.rotation).max() > 1e-3
 
 
 def test_learn_start_refusals(tiny_cmu, tmp_path, capsys):
-    src = str(Dictionary.default("sdm").save(tmp_path / "d.npz"))
+    # the shipped atoms without the shipped start network
+    src = str(Dictionary.default("sdm").with_camera_start(None).save(tmp_path / "d.npz"))
     base = ["learn-start", "--protocol", "cmu", "--data", str(tiny_cmu), "--dictionary", src,
             "--out", str(tmp_path / "o.npz")]
     assert main(base + ["--subjects", "test"]) == 2

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import sys
 import types
 
@@ -74,8 +75,8 @@ def test_help_shows_the_effective_defaults(capsys):
 
 def test_top_level_help_through_the_console_script(sdm):
     out = sdm("--help").stdout
-    for name in README_COMMANDS:
-        assert f"    {name} " in out
+    for name in README_COMMANDS:   # a long name has its help on the next line
+        assert re.search(rf"^    {re.escape(name)}\s", out, re.MULTILINE), name
 
 
 def test_errors_are_reported_not_raised(tmp_path, capsys):
