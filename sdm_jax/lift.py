@@ -477,6 +477,16 @@ def _start(init, Xn, w, d, atoms, alpha, Ybar, opts: LiftOptions):
     return (np.repeat(Xn, n, axis=0), np.repeat(w, n, axis=0), (R0, *zeros(F * n)), n)
 
 
+def resolved_init(init, dictionary: Dictionary, method: str = "sdm"):
+    """The start ``lift`` uses for ``init`` with ``dictionary``: ``"auto"`` resolved to
+    ``"learned"``, ``"mean"`` or ``"identity"`` (for printing; other values as given)."""
+    if isinstance(init, str) and init == "auto" and method not in ("convex", "pmp"):
+        if dictionary.camera_start is not None:
+            return "learned"
+        return "identity" if mean_shape(dictionary) is None else "mean"
+    return init
+
+
 def _plan_init(init, method, dictionary, F):
     """Validated ``(init, Ybar)``: a start name (``"auto"`` resolved) or an ``(F, 2, 3)`` array
     of cameras, and the mean shape when the start needs it."""

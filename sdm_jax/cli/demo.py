@@ -40,7 +40,7 @@ def load_example():
 
 def run(args) -> int:
     from sdm_jax.dictionary import Dictionary, resolve_hyperparameters
-    from sdm_jax.lift import lift
+    from sdm_jax.lift import lift, resolved_init
     from sdm_jax.metrics import pa_mpjpe
     from sdm_jax.viz import _pyplot, figure_lifts
 
@@ -54,7 +54,9 @@ def run(args) -> int:
     src = hyperparameter_source(d, args.alpha, args.beta)
     print(f"sdm demo: {x2d.shape[0]} frames of {source} (2D from a camera circling the subject)")
     print(f"dictionary: shipped default {d!r}")
-    print(f"solver: method={args.method} init={args.init} alpha={alpha:g} beta={beta:g} "
+    start = resolved_init(args.init, d, args.method)
+    init = args.init if start == args.init else f"{args.init} ({start})"
+    print(f"solver: method={args.method} init={init} alpha={alpha:g} beta={beta:g} "
           f"(alpha, beta from: {src})", flush=True)
     t0 = time.perf_counter()
     res = lift(x2d, d, alpha=alpha, beta=beta, method=args.method, init=args.init, progress=True)

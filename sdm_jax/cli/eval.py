@@ -84,6 +84,7 @@ def build_options(args) -> dict:
 
 def run(args) -> int:
     from sdm_jax.dictionary import Dictionary
+    from sdm_jax.lift import resolved_init
     from sdm_jax.protocols import evaluate, format_table
 
     dictionary = (Dictionary.load(args.dictionary) if args.dictionary is not None
@@ -94,8 +95,10 @@ def run(args) -> int:
                       progress=not args.no_progress, lift_options=lift_options,
                       **build_options(args))
     s = result["settings"]
+    start = resolved_init(args.init, dictionary, args.method)
+    init = args.init if start == args.init else f"{args.init} ({start})"
     print(f"sdm eval: {args.protocol}, {result['frames']} frames, {dictionary!r}, "
-          f"method={args.method} init={args.init} alpha={s['alpha']:g} beta={s['beta']:g} "
+          f"method={args.method} init={init} alpha={s['alpha']:g} beta={s['beta']:g} "
           f"({s['hyperparameters_source']})")
     print(format_table(result))
     print(f"{result['frames']} frames, {result['wall_time_s']:.1f} s")

@@ -21,7 +21,7 @@ def test_demo(sdm, tmp_path):
     hp = Dictionary.default("sdm").hyperparameters
     assert number_after("alpha", text) == hp["alpha"]
     assert number_after("beta", text) == hp["beta"]
-    assert "init=auto" in text and "tune_shipped_dictionaries" in text
+    assert "init=auto (learned)" in text and "tune_shipped_dictionaries" in text
     pa = number_after("PA-MPJPE", text)
     assert 10.0 < pa < 45.0           # 16 walking frames; the full sequence gives ~30 mm
     img = plt.imread(out)
