@@ -3,7 +3,8 @@
     python -m benchmarks.cold_start [--frames 100] [--repeats 50] [--baseline DIR]
 
 Three numbers, on the shipped ``cmu15`` SDM dictionary with its recorded alpha/beta and the
-default start (``init="auto"``, the mean-shape camera):
+default start (``init="auto"``: the learned start camera the file holds since commit 379d909,
+the mean-shape camera before):
 
 * ``sdm lift`` of ``--frames`` frames (the shipped CMU walking example, tiled) in a fresh
   process with an empty XLA cache (``SDM_JAX_CACHE`` pointed at a new folder): what a first
@@ -121,7 +122,8 @@ def markdown(res: dict) -> str:
         "",
         f"Command: `{res['command']}`; {res['hardware']}; {res['date']}.",
         (f"Input: {r['output_frames']} frames of the shipped CMU walking example, shipped `cmu15` "
-         "SDM dictionary, default settings (`init=auto`: the mean-shape camera)."),
+         "SDM dictionary, default settings (`init=auto`: the learned start camera where the "
+         "shipped file holds one, as since commit 379d909, else the mean-shape camera)."),
         "",
         "| " + " | ".join(cols) + " |",
         "|" + "---|" * len(cols),
