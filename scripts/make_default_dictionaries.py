@@ -5,7 +5,11 @@
 Writes ``sdm_jax/assets/cmu15_sdm.npz`` (K = 158 sparse + 158 dense, the paper's K for CMU) and
 ``sdm_jax/assets/cmu15_sr.npz`` (K = 158), each about 60-120 kB, and prints the held-out (CMU
 test split) reconstruction error. CMU mocap is free to redistribute; Human3.6M/HumanEva-learned
-files must never be written here. Takes a few minutes on two CPU cores.
+files must never be written here. Takes a few minutes on two CPU cores. The SDM file then gets
+its start camera network (about 100 kB more) from ``sdm learn-start --protocol cmu --data
+../shared/data/cmu/positions_3d.npz --dictionary sdm_jax/assets/cmu15_sdm.npz --out
+sdm_jax/assets/cmu15_sdm.npz`` (docs/shipped-dictionaries.md), and both their alpha/beta from
+``scripts/tune_shipped_dictionaries.py --write``.
 """
 
 from __future__ import annotations
