@@ -1,4 +1,5 @@
-"""Helpers shared by the ``sdm`` subcommands: solver-weight flags and their help text."""
+"""Helpers shared by the ``sdm`` subcommands: solver-weight flags and their help text, and the
+checks of a training command's count flags and data file."""
 
 from __future__ import annotations
 
@@ -68,3 +69,14 @@ def hyperparameter_source(dictionary, alpha, beta) -> str:
         return "command line"
     rec = dictionary.hyperparameters["source"]
     return rec if not given else f"{given[0]} from the command line, the other: {rec}"
+
+
+def check_counts_and_data(args, flags) -> None:
+    """``ValueError`` unless every flag of ``flags`` (argparse names) that was given is >= 1;
+    ``FileNotFoundError`` unless ``args.data`` exists."""
+    for flag in flags:
+        v = getattr(args, flag)
+        if v is not None and v < 1:
+            raise ValueError(f"--{flag.replace('_', '-')} must be >= 1, got {v}")
+    if not args.data.exists():
+        raise FileNotFoundError(f"--data not found: {args.data}")

@@ -205,15 +205,12 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args) -> int:
+    from sdm_jax.cli._common import check_counts_and_data
     from sdm_jax.dictionary import Dictionary
     from sdm_jax.finetune import finetune
 
-    for flag in ("val_frames", "eval_every", "train_frames", "steps", "batch_size"):
-        v = getattr(args, flag)
-        if v is not None and v < 1:
-            raise ValueError(f"--{flag.replace('_', '-')} must be >= 1, got {v}")
-    if not args.data.exists():
-        raise FileNotFoundError(f"--data not found: {args.data}")
+    check_counts_and_data(args, ("val_frames", "eval_every", "train_frames", "steps",
+                                 "batch_size"))
     dic = Dictionary.load(args.dictionary)
     kw = {key: getattr(args, flag) for flag, key in _FLAGS.items()}
     validation = parse_validation(args.validation)

@@ -73,16 +73,12 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args) -> int:
+    from sdm_jax.cli._common import check_counts_and_data
     from sdm_jax.cli.finetune import parse_distance
     from sdm_jax.dictionary import Dictionary
     from sdm_jax.finetune import fit_start
 
-    for flag in ("views", "steps", "batch_size", "max_frames"):
-        v = getattr(args, flag)
-        if v is not None and v < 1:
-            raise ValueError(f"--{flag.replace('_', '-')} must be >= 1, got {v}")
-    if not args.data.exists():
-        raise FileNotFoundError(f"--data not found: {args.data}")
+    check_counts_and_data(args, ("views", "steps", "batch_size", "max_frames"))
     dic = Dictionary.load(args.dictionary)
     distance = "recipe" if args.distance_m is None else parse_distance(args.distance_m)
     print(f"sdm learn-start: {args.protocol}, for {dic!r} ({args.dictionary})")

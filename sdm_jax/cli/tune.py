@@ -94,18 +94,15 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args) -> int:
+    from sdm_jax.cli._common import check_counts_and_data
     from sdm_jax.dictionary import Dictionary, resolve_hyperparameters
     from sdm_jax.finetune import check_subjects, to_dictionary_skeleton, training_frames
     from sdm_jax.protocols import build_protocol, build_virtual
     from sdm_jax.tune import GRID_ALPHAS, GRID_BETAS, evaluate, grid_search, tune_gradient
 
-    for flag in ("val_frames", "steps"):
-        if getattr(args, flag) < 1:
-            raise ValueError(f"--{flag.replace('_', '-')} must be >= 1, got {getattr(args, flag)}")
     if args.test_frames < 0:
         raise ValueError(f"--test-frames must be >= 0, got {args.test_frames}")
-    if not args.data.exists():
-        raise FileNotFoundError(f"--data not found: {args.data}")
+    check_counts_and_data(args, ("val_frames", "steps"))
     subjects = check_subjects(args.protocol, args.subjects or VALIDATION_SUBJECTS[args.protocol],
                               "tuning", args.allow_test_subjects)
     d = Dictionary.load(args.dictionary)
