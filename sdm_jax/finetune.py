@@ -34,7 +34,7 @@ import numpy as np
 from sdm_jax._checks import positive_int
 from sdm_jax.camera import camera_angle_deg, kabsch_cameras
 from sdm_jax.dictionary import Dictionary, resolve_hyperparameters
-from sdm_jax.lift import learned_cameras, mean_shape, mean_shape_cameras
+from sdm_jax.lift import learned_cameras, mean_shape
 from sdm_jax.protocols import PROTOCOLS, ProtocolSet, build_protocol, build_virtual
 from sdm_jax.recipes import FINETUNE_RECIPES
 from sdm_jax.skeletons import convert
@@ -545,9 +545,9 @@ def fit_start(dictionary: Dictionary, data, *, protocol: str, subjects=None,
       fit_options: :func:`sdm_jax.start.fit`'s settings (``steps``, ``hidden``, ``seed``, ...).
     Returns:
       ``(dictionary with camera_start, info)``; ``info`` (also in the output's
-      ``metadata["camera_start"]``) records the data and settings, and the median camera error
-      on up to 2,000 of the training views (``training_camera_error_deg``: the network's and
-      the mean-shape fit's, degrees).
+      ``metadata["camera_start"]``) records the data and settings, and the network's median
+      camera error on up to 2,000 of the training views (``training_camera_error_deg``,
+      degrees).
     """
     rec = finetune_recipe(protocol)
     subjects = rec["train_subjects"] if subjects is None else subjects
@@ -567,14 +567,11 @@ def fit_start(dictionary: Dictionary, data, *, protocol: str, subjects=None,
                             seed=int(opts["seed"]))
     x2d, gt3d = to_dictionary_skeleton(train, dictionary)
     res = fit_network(x2d, gt3d, mean_shape(dictionary), progress=progress, **opts)
-    # how far the predicted cameras are from the targets on (some of) the training views,
-    # beside the mean-shape fit's: a check a user can read, not a validation
+    # how far the predicted cameras are from the targets on (some of) the training views: a
+    # check a user can read, not a validation (docs/accuracy-gap.md 2b compares the starts)
     pick = np.unique(np.linspace(0, len(x2d) - 1, min(len(x2d), 2000)).round().astype(int))
-    X, w = x2d[pick], np.ones((pick.size, x2d.shape[2]))
-    target = kabsch_cameras(gt3d[pick], mean_shape(dictionary))
-    err = {name: float(np.median(camera_angle_deg(R, target))) for name, R in (
-        ("learned", learned_cameras(X, w, res.layers)),
-        ("mean_shape", mean_shape_cameras(X, w, mean_shape(dictionary))))}
+    R = learned_cameras(x2d[pick], np.ones((pick.size, x2d.shape[2])), res.layers)
+    err = float(np.median(camera_angle_deg(R, kabsch_cameras(gt3d[pick], mean_shape(dictionary)))))
     info = {"protocol": protocol, "subjects": [str(s) for s in subjects],
             "views": int(train.num_frames), "views_per_pose": int(views_per_pose),
             "distance_m": None if distance_m is None else [float(v) for v in distance_m],
@@ -582,7 +579,7 @@ def fit_start(dictionary: Dictionary, data, *, protocol: str, subjects=None,
             "roll_deg": list(train.settings.get("roll_deg", ())),
             "fit": {k: (list(v) if isinstance(v, tuple) else v) for k, v in opts.items()},
             "final_loss": float(res.history[-1]), "wall_s": round(res.wall_s, 1),
-            "training_camera_error_deg": {k: round(v, 2) for k, v in err.items()},
+            "training_camera_error_deg": round(err, 2),
             "made_by": "sdm learn-start"}
     return dictionary.with_camera_start(res.layers, info), info
 

@@ -504,17 +504,14 @@ def _plan_init(init, method, dictionary, F):
     if init == "learned" and dictionary.camera_start is None:
         raise ValueError("init='learned' needs a dictionary with a start camera network "
                          "(Dictionary.camera_start, made by `sdm learn-start` or "
-                         "sdm_jax.start.fit); this one has none: use init='mean' or 'auto'")
-    if init == "auto" and dictionary.camera_start is not None:
-        return "learned", None
-    Ybar = mean_shape(dictionary) if init in ("auto", "mean") else None
+                         "sdm_jax.fit_start); this one has none: use init='mean' or 'auto'")
+    init = resolved_init(init, dictionary, method)
+    Ybar = mean_shape(dictionary) if init == "mean" else None
     if init == "mean" and Ybar is None:
         raise ValueError("init='mean' needs the dictionary's mean training shape "
                          "(metadata['normalisation']['mean_shape'], recorded by "
                          "prepare_training_poses); this dictionary has none: use init='identity', "
                          "'multistart' or 'convex'")
-    if init == "auto":
-        init = "identity" if Ybar is None else "mean"
     return init, Ybar
 
 
@@ -535,12 +532,13 @@ def lift(x2d, dictionary: Dictionary, *, alpha: float | None = None, beta: float
       method: ``"sdm"`` (needs ``dictionary.Bv``), ``"sr"`` (uses ``Bu`` only), ``"convex"``
         (Zhou et al.'s convex relaxation on ``Bu`` with ``lam = alpha``) or ``"pmp"``
         (Ramakrishna et al.'s projected matching pursuit on ``Bu``).
-      init: ``"auto"`` (the default: ``"learned"`` when the dictionary holds a start network,
-        else ``"mean"`` when it records its mean shape, see :func:`mean_shape`, otherwise
-        ``"identity"``); ``"learned"`` (each frame's camera predicted from its 2D joints by the
-        dictionary's start network, :func:`learned_cameras`, then one solve); ``"mean"`` (each frame's camera and
-        scale fitted to the dictionary's mean training shape, :func:`mean_shape_cameras`, then
-        one solve); ``"identity"`` (``R = [I|0]``, codes 0: the paper's "Ours");
+      init: ``"auto"`` (the default, :func:`resolved_init`: ``"learned"`` when the dictionary
+        holds a start network, else ``"mean"`` when it records its mean shape, see
+        :func:`mean_shape`, otherwise ``"identity"``); ``"learned"`` (each frame's camera
+        predicted from its 2D joints by the dictionary's start network,
+        :func:`learned_cameras`, then one solve); ``"mean"`` (each frame's camera and scale
+        fitted to the dictionary's mean training shape, :func:`mean_shape_cameras`, then one
+        solve); ``"identity"`` (``R = [I|0]``, codes 0: the paper's "Ours");
         ``"multistart"`` (``n_starts`` cameras yawed about the body's vertical axis, solved in
         one batch, the lowest objective kept per frame); ``"convex"`` (the convex relaxation's
         camera and codes: the paper's "Ours+refined"); or an ``(F, 2, 3)`` / ``(2, 3)`` array

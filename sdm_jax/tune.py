@@ -118,7 +118,8 @@ def start_cameras(x2d, dictionary: Dictionary, init: str = DEFAULT_INIT):
     if init == "learned" or (init == "auto" and dictionary.camera_start is not None):
         if dictionary.camera_start is None:
             raise ValueError("init='learned' needs a dictionary with a start camera network "
-                             "(Dictionary.camera_start)")
+                             "(Dictionary.camera_start, made by `sdm learn-start` or "
+                             "sdm_jax.fit_start)")
         X = np.asarray(x2d, np.float64)
         return learned_cameras(X, np.ones((X.shape[0], X.shape[2])), dictionary.camera_start,
                                dtype=dictionary.Bu.dtype)

@@ -94,9 +94,8 @@ def run(args) -> int:
             else "pinhole {:g}-{:g} m".format(*info["distance_m"]))
     print(f"trained on {info['views']} virtual views ({cams}) of {' '.join(info['subjects'])}; "
           f"{args.steps} steps, final loss {info['final_loss']:.4f} ({info['wall_s']:.0f} s)")
-    e = info["training_camera_error_deg"]
-    print(f"camera error on the training views (median): {e['learned']:.1f} degrees, against "
-          f"{e['mean_shape']:.1f} for the mean-shape fit")
+    print(f"camera error on the training views (median): "
+          f"{info['training_camera_error_deg']:.1f} degrees")
     print(f"wrote {args.out}: {out!r} with a start camera network; sdm lift / sdm eval use it "
           "by default (--init auto)")
     return 0
