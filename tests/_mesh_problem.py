@@ -17,8 +17,10 @@ FRAMES = 37
 
 def lift_problem():
     """``(x2d (37, 2, 15), dictionary, lift keywords)``: views of sparse combinations of the
-    shipped atoms, with noise and per-joint weights."""
-    d = Dictionary.default("sdm")
+    shipped atoms, with noise and per-joint weights. The shipped start network is removed: the
+    tolerances below were set for the mean-shape start's paths (another start moves which frames
+    creep along flat valleys after 60 iterations, and so how far rounding carries)."""
+    d = Dictionary.default("sdm").with_camera_start(None)
     Bu = np.asarray(d.Bu, np.float64)
     P = Bu.shape[2]
     rng = np.random.default_rng(1)
