@@ -15,6 +15,7 @@ every step (:func:`sdm_jax.learn.project_atoms`, as in dictionary learning).
 
 from __future__ import annotations
 
+from functools import partial
 from typing import NamedTuple
 
 import equinox as eqx
@@ -125,11 +126,8 @@ class SDMLayer(eqx.Module):
                 jax.vmap(lambda x, wi: predict_one(net, x, wi))(x2d, w))
         if self.mean_shape is None:
             return None
-        Y = jax.lax.stop_gradient(self.mean_shape)
-        start = jnp.eye(2, 3, dtype=Y.dtype)[None]
-        S = (lambda w: None) if weights is None else residual_operator
-        fit = lambda x, w: shape_camera(x, Y, S(w), start)
-        return jax.lax.stop_gradient(jax.vmap(fit)(x2d, w))
+        return jax.lax.stop_gradient(_mean_shape_starts(
+            x2d, w, jax.lax.stop_gradient(self.mean_shape), weighted=weights is not None))
 
     def solve(self, x2d, weights=None, R0=None) -> DiffSolution:
         """Full solutions for ``(F, 2, P)`` input (optional ``(F, P)`` weights and ``(F, 2, 3)``
@@ -180,6 +178,16 @@ class SDMLayer(eqx.Module):
         if "solver" in meta:
             return d
         return d.with_hyperparameters(float(self.alpha), float(self.beta), "SDMLayer")
+
+
+@partial(jax.jit, static_argnames=("weighted",))
+def _mean_shape_starts(x2d, w, Y, weighted):
+    """``(F, 2, 3)`` cameras fitting ``Y`` ``(3, P)`` to each frame (``SDMLayer.start_cameras``),
+    one compiled program: called eagerly (as ``fit`` does), the fit's unrolled 3x3 algebra would
+    dispatch thousands of small operations."""
+    start = jnp.eye(2, 3, dtype=Y.dtype)[None]
+    S = residual_operator if weighted else (lambda wi: None)
+    return jax.vmap(lambda x, wi: shape_camera(x, Y, S(wi), start))(x2d, w)
 
 
 def pa_mpjpe_loss(layer: SDMLayer, x2d, gt3d, R0=None):
