@@ -33,7 +33,7 @@ from sdm_jax.camera import kabsch_cameras
 from sdm_jax.train import ADAM, epoch_batches, optimize
 
 #: The training settings of :func:`fit` (chosen on Human3.6M S8 with S1, S5, S6, S7 views;
-#: docs/accuracy-gap.md section 9).
+#: docs/accuracy-gap.md section 2b).
 FIT_DEFAULTS = {"hidden": (128, 128), "steps": 4000, "batch_size": 1024,
                 "learning_rate": 1e-3, "dropout": 0.2, "seed": 0}
 

@@ -25,7 +25,7 @@ import numpy as np
 from sdm_jax._checks import as_array, nonneg_scalar, positive_int
 from sdm_jax.dictionary import DEFAULT_INIT, Dictionary, resolve_hyperparameters
 from sdm_jax.implicit import solve_differentiable
-from sdm_jax.lift import learned_cameras, lift, mean_shape, mean_shape_cameras
+from sdm_jax.lift import learned_cameras, lift, mean_shape, mean_shape_cameras, resolved_init
 from sdm_jax.metrics import pa_mpjpe
 from sdm_jax.solvers import alternating as alt
 from sdm_jax.train import ADAM, optimize
@@ -115,23 +115,22 @@ def start_cameras(x2d, dictionary: Dictionary, init: str = DEFAULT_INIT):
     computes them once."""
     if init not in ("auto", "learned", "mean", "identity"):
         raise ValueError(f"init must be 'auto', 'learned', 'mean' or 'identity', got {init!r}")
-    if init == "learned" or (init == "auto" and dictionary.camera_start is not None):
-        if dictionary.camera_start is None:
-            raise ValueError("init='learned' needs a dictionary with a start camera network "
-                             "(Dictionary.camera_start, made by `sdm learn-start` or "
-                             "sdm_jax.fit_start)")
-        X = np.asarray(x2d, np.float64)
-        return learned_cameras(X, np.ones((X.shape[0], X.shape[2])), dictionary.camera_start,
-                               dtype=dictionary.Bu.dtype)
+    if init == "learned" and dictionary.camera_start is None:
+        raise ValueError("init='learned' needs a dictionary with a start camera network "
+                         "(Dictionary.camera_start, made by `sdm learn-start` or "
+                         "sdm_jax.fit_start)")
+    init = resolved_init(init, dictionary)
+    X = np.asarray(x2d, np.float64)
+    w = np.ones((X.shape[0], X.shape[2]))
+    if init == "learned":
+        return learned_cameras(X, w, dictionary.camera_start, dtype=dictionary.Bu.dtype)
     Ybar = None if init == "identity" else mean_shape(dictionary)
     if Ybar is None:
         if init == "mean":
             raise ValueError("init='mean' needs the dictionary's mean training shape "
                              "(metadata['normalisation']['mean_shape'])")
         return None
-    X = np.asarray(x2d, np.float64)
-    return mean_shape_cameras(X, np.ones((X.shape[0], X.shape[2])), Ybar,
-                              dtype=dictionary.Bu.dtype)
+    return mean_shape_cameras(X, w, Ybar, dtype=dictionary.Bu.dtype)
 
 
 def evaluate(x2d, gt3d, dictionary: Dictionary, alpha: float | None = None,
