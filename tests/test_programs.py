@@ -88,9 +88,10 @@ def test_static_arguments_must_come_last():
 
 
 def test_lifts_programs_are_stored():
-    """lift's block, mean-shape camera and result programs all export (their output types are
+    """lift's block, start camera and result programs all export (their output types are
     registered), so a repeated ``sdm lift`` traces none of them. Under the suite's persistent
-    cache (tests/conftest.py), on the 16-frame shipped-dictionary programs other tests run."""
+    cache (tests/conftest.py), on the 16-frame shipped-dictionary programs other tests run; the
+    shipped dictionary's default start is its network's (``_learned_cameras``)."""
     from sdm_jax import Dictionary, lift
 
     if not jax.config.jax_compilation_cache_dir:
@@ -99,6 +100,6 @@ def test_lifts_programs_are_stored():
     with np.load(importlib.resources.files("sdm_jax") / "assets" / "example_cmu_walking.npz") as z:
         x2d = z["x2d"][:16]
     lift(x2d, Dictionary.default("sdm"))
-    for fn in (lift_module._sdm_block, lift_module._shape_cameras, lift_module._finish):
+    for fn in (lift_module._sdm_block, lift_module._learned_cameras, lift_module._finish):
         assert isinstance(fn, programs.Persistent)
         assert fn.stored and all(fn.stored.values()), fn.name
