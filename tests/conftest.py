@@ -60,6 +60,62 @@ def pytest_configure(config):
     os.environ.setdefault("SDM_JAX_TEST_CACHE", str(path))
 
 
+# Test files that run the same solver programs (tests/test_lift.py's problem size: K = 16,
+# Kv = 8, P = 10, float64, batch bucket 16). pytest-xdist hands each test file to one worker
+# (``--dist loadgroup`` with a group per file, set below); these files form one group, so they
+# run one after another on one worker and the later ones load what the first compiled, where
+# two workers would compile the same programs at the same time (8-15 s each).
+_SHARED_PROGRAMS = {"tests/test_lift.py", "tests/test_engine.py",
+                    "tests/test_solvers_alternating.py"}
+
+
+# Seconds of the slow tests that take longest, as one fresh-clone `.ci/run` measured them
+# (2 cores, 2026-12-23; only their order matters). `-m slow --dist worksteal` gives each worker
+# a contiguous share of the list and lets an idle worker take the tail of another's, so a long
+# test near the end leaves one worker running alone: each share starts with its longest tests
+# (longest first, dealt out in turn) and ends with short ones.
+_SLOW_SECONDS = {
+    "tests/test_notebooks.py::test_notebook_runs[differentiable_layer]": 211,
+    "tests/test_reproduce.py::test_quick_reproduction_on_cmu_writes_complete_results": 143,
+    "tests/test_notebooks.py::test_notebook_runs[hyperparameters]": 128,
+    "tests/test_implicit.py::test_fd_h36m_frames": 125,
+    "tests/test_implicit.py::test_unrolled_converges_to_implicit": 119,
+    "tests/test_h36m_finetune.py::test_quick_run_writes_finite_results": 108,
+    "tests/cli/test_finetune.py::test_a_short_run_writes_a_dictionary_recording_alpha_beta": 98,
+    "tests/test_implicit.py::test_fd_random_sdm": 97,
+    "tests/cli/test_tune.py::test_a_short_run_records_the_tuned_alpha_beta": 82,
+    "tests/test_implicit.py::test_vmap_matches_single_frames_and_lift": 80,
+    "tests/test_sharding.py::test_two_devices_equal_one": 74,
+    "tests/test_implicit.py::test_fd_random_sr_with_weights": 64,
+    "tests/test_lift_sequence.py::test_quick_temporal_benchmark": 62,
+    "tests/test_tune.py::test_gradient_tuning_improves_on_a_poor_start": 61,
+    "tests/test_sharding.py::test_two_processes_joined_by_jax_distributed_equal_one": 55,
+    "tests/test_nn.py::test_one_step_reaches_every_parameter": 45,
+    "tests/test_tune.py::test_recorded_gradient_matches_finite_differences_of_recorded_losses": 39,
+}
+
+
+def _workers(config) -> int:
+    n = getattr(config.option, "numprocesses", None)
+    if n in (None, 0):
+        return 1
+    if n in ("auto", "logical"):
+        n = os.cpu_count() or 1
+    return max(1, min(int(n), getattr(config.option, "maxprocesses", None) or int(n)))
+
+
+@pytest.hookimpl(trylast=True)   # after `-m` has deselected
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        path = item.nodeid.split("::")[0]
+        group = "lift-programs" if path in _SHARED_PROGRAMS else path
+        item.add_marker(pytest.mark.xdist_group(group))
+    if getattr(config.option, "dist", "no") == "worksteal":
+        n = _workers(config)
+        ranked = sorted(items, key=lambda it: -_SLOW_SECONDS.get(it.nodeid, 0))
+        items[:] = [it for k in range(n) for it in ranked[k::n]]
+
+
 def find_shared() -> Path | None:
     """Return the shared folder if it exists (``$SDM_SHARED`` first, then ``../shared``)."""
     env = os.environ.get("SDM_SHARED")

@@ -97,9 +97,12 @@ def _blocks_to_the_end(X, w, atoms, a, b, cfg, unit):
     """The engine's block program (``BLOCK`` steps per block) run until every frame stops."""
     blk = importlib.import_module("sdm_jax.lift")._sdm_block
     row = alt.init(atoms, jnp.float64, cfg)
-    state = jax.tree.map(lambda r: jnp.repeat(r[None], X.shape[0], 0), row)
+    # host (NumPy) arguments, as the engine passes them: a device array is committed to its
+    # device, and jit compiles committed arguments into a program of their own (8 s here)
+    state = jax.tree.map(lambda r: np.repeat(np.asarray(r)[None], X.shape[0], 0), row)
     for _ in range(cfg.max_iter):
-        state, done = blk(state, jnp.asarray(X), jnp.asarray(w), atoms, a, b, cfg, BLOCK, unit)
+        state, done = blk(state, X, w, atoms, a, b, cfg, BLOCK, unit)
+        state = jax.tree.map(np.asarray, state)
         if bool(np.all(done)):
             return state
     raise AssertionError("frames still running after max_iter blocks")

@@ -128,6 +128,9 @@ def test_outer_objective_never_increases():
         for k in range(1, 26):
             state, _ = block(state, X, w, atoms, jnp.float64(0.1), jnp.float64(1.0),
                              cfg.replace(max_iter=k), 10, True)
+            # on the host, as the engine passes it: the block's outputs are committed to their
+            # device, and committed arguments compile a program of their own
+            state = jax.tree.map(np.asarray, state)
             assert np.all(np.asarray(state.iterations) == k)
             f = np.asarray(state.objective)
             assert np.all(f <= prev * (1 + 1e-10) + 1e-12), (k, f - prev)
@@ -209,12 +212,13 @@ def test_all_codes_shrink_to_zero_terminates():
     """A penalty so large that every code is 0 from the first step: the frame stops (the
     objective stops changing) at the identity camera, with a finite objective."""
     rng, _, _, d = _lift_dictionary(3, dtype=jnp.float32, dense=False)
-    X = rng.normal(size=(1, 2, P_LIFT))
+    # two frames: the batch-16 program of tests/test_lift.py's sr test (one frame compiles its own)
+    X = rng.normal(size=(2, 2, P_LIFT))
     r = lift(X, d, alpha=1e3, method="sr", normalize=False, max_iter=50)
-    assert bool(r.converged[0]) and r.iterations[0] < 50
+    assert np.all(r.converged) and np.all(r.iterations < 50)
     np.testing.assert_array_equal(r.coef_sparse, 0.0)
-    np.testing.assert_allclose(r.rotation[0], np.eye(2, 3))
-    assert np.isfinite(r.objective[0])
+    np.testing.assert_allclose(r.rotation, np.broadcast_to(np.eye(2, 3), (2, 2, 3)))
+    assert np.all(np.isfinite(r.objective))
 
 
 @pytest.mark.parametrize("weighted", [False, True])
