@@ -286,6 +286,9 @@ _primal = jax.jit(lambda x, Bu, Bv, r, cfg: solve_differentiable(
     x, Bu, Bv, 0.3, 0.5, config=cfg, R0=r, normalize=False, adjoint=Implicit(polish=0)))
 
 
+# slow, with test_unrolled_forward_is_the_production_solver: the primal program they share
+# compiles for 10 s on 2 cores
+@pytest.mark.slow
 def test_start_camera_reaches_the_primal():
     """``R0`` is the primal's start: the converged camera as start returns the same solution
     after a few iterations instead of many."""
@@ -347,6 +350,7 @@ def test_a_singular_system_gives_nan_not_an_error():
     np.testing.assert_allclose(np.asarray(jax.jacfwd(g)(1.0)), [1.0 / 1.001, 0.0], rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_unrolled_forward_is_the_production_solver():
     """``Unrolled(n)`` differentiates the production iterations: its value equals ``n`` steps
     of :func:`alternating.solve` (plain alternation, the implicit adjoint's primal) to

@@ -47,6 +47,9 @@ def one_step(problem):
             fit(start, x, g, train_hyper=False, R0=EYE, **kw))
 
 
+# slow: the layer's mean-shape start program (15 s on 2 cores); the shipped dictionary's
+# default start is its network's, whose layer path the default suite checks
+@pytest.mark.slow
 def test_mean_shape_start_is_lifts_and_travels_with_the_dictionary(problem):
     """A dictionary that records a mean shape gives the layer lift's ``init="auto"`` start
     cameras, and ``to_dictionary`` records the shape and the layer's

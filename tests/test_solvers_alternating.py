@@ -137,6 +137,9 @@ def test_outer_objective_never_increases():
             prev = f
 
 
+# slow: a per-frame solve program of its own (18 s on 2 cores); the default suite keeps the
+# planted problems and the step-by-step descent through lift's programs
+@pytest.mark.slow
 def test_anderson_reaches_a_stationary_point(coef):
     """The accelerated loop stops where plain alternation would: the codes are a fixed point of
     the coefficient step at the final camera (the lasso's optimality conditions hold) and the

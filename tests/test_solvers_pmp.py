@@ -79,6 +79,9 @@ def test_planted_pose_recovered(with_mean):
     np.testing.assert_allclose(r.S2 + r.translation[:, None], X, atol=1e-6)
 
 
+# slow: a float32 vmapped program of its own (12 s of compiling on 2 cores); the default suite
+# keeps the planted recoveries and the missing joint
+@pytest.mark.slow
 def test_default_target_is_the_mean_and_is_enforced_under_vmap():
     X, B, mu, _, _, _, _ = planted(4)
     rng = np.random.default_rng(0)

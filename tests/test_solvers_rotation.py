@@ -123,6 +123,9 @@ def _scale_free_cost(R, C, N):
     return -0.5 * t * t / np.sum((R @ C) * R)
 
 
+# slow: a second check of the shape camera (the default suite keeps
+# test_shape_camera_recovers_the_camera_of_a_template); two programs of its own, 16 s on 2 cores
+@pytest.mark.slow
 def test_shape_camera_is_the_scale_free_optimum_and_honours_weights():
     rng = np.random.default_rng(4)
     X, Y = _problem(rng, noise=0.5)

@@ -137,6 +137,9 @@ def _camera(problem, atoms, R, c, w):
     return T.camera_step(problem, atoms, R, c, w)
 
 
+# slow: a second check of the camera step (the default suite keeps the whole solve's descent,
+# test_solve_lowers_the_joint_objective); its own program, 12-15 s of compiling on 2 cores
+@pytest.mark.slow
 def test_camera_step_decreases_and_is_per_frame_without_coupling():
     Bu, Bv, X, w, ratio, R, c = random_problem(3)
     atoms, problem = as_jax(Bu, Bv, X, w, ratio)
@@ -176,7 +179,8 @@ def test_solve_lowers_the_joint_objective():
     assert 1 <= int(st.iterations) <= 5
 
 
-@pytest.mark.parametrize("memory", [0, 3])
+# memory 0 (plain sweeps) is a program of its own (12 s of compiling): slow; 3 is the default
+@pytest.mark.parametrize("memory", [pytest.param(0, marks=pytest.mark.slow), 3])
 def test_a_non_finite_sweep_is_never_kept_and_stops_the_loop(monkeypatch, memory):
     """A sweep whose objective overflows (a very stiff prior in float32 did) leaves the last
     finite state, marked ``broke_down``, and ends the loop instead of returning NaN poses."""
