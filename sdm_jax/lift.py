@@ -17,7 +17,7 @@ import socket
 import tempfile
 import time
 from collections.abc import Iterable, Iterator
-from functools import partial
+from functools import lru_cache, partial
 from typing import NamedTuple
 
 import jax
@@ -365,6 +365,18 @@ def needs_lapack(atoms: alt.Atoms, beta, config: alt.Config) -> bool:
         atoms.Bv.shape[0] > 0 and not bool(alt.gauss_jordan_metric(beta, atoms.Gv)))
 
 
+@lru_cache(maxsize=64)
+def _start_row(K: int, Kv: int, dtype: str, anderson: int) -> alt.State:
+    """:func:`alt.init`'s identity start for one frame as read-only NumPy arrays, built once per
+    shape: built eagerly on every call it is a dozen dispatched operations, a share of a
+    one-frame lift worth saving (docs/performance.md)."""
+    shapes = alt.Atoms(np.zeros((K, 0)), np.zeros((Kv, 0)), None, None)   # init reads K, Kv
+    row = jax.tree.map(np.array, alt.init(shapes, dtype, alt.Config(anderson=anderson)))
+    for a in row:
+        a.setflags(write=False)
+    return row
+
+
 def solve_frames(Xn, w, atoms: alt.Atoms, alpha, beta, config: alt.Config, *, dtype,
                  batch_size: int, block: int, threads: int = 1, mesh: Mesh | None = None,
                  start=None, progress: bool = False, bar=None,
@@ -388,7 +400,7 @@ def solve_frames(Xn, w, atoms: alt.Atoms, alpha, beta, config: alt.Config, *, dt
     alpha, beta = jnp.asarray(alpha, dtype), jnp.asarray(beta, dtype)
     if needs_lapack(atoms, beta, config):
         threads = 1
-    row = jax.tree.map(np.asarray, alt.init(atoms, dtype, config))
+    row = _start_row(atoms.Bu.shape[0], atoms.Bv.shape[0], np.dtype(dtype).name, config.anderson)
 
     def starts(idx):
         st = alt.State(*[np.repeat(a[None], idx.size, 0) for a in row])

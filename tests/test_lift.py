@@ -1,5 +1,7 @@
 """The front door: batching, dtypes, the NumPy reference, the objective from outside, bad input."""
 
+import importlib
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -7,6 +9,7 @@ import pytest
 
 from sdm_jax import Dictionary, lift, sdm_objective
 from sdm_jax.lift import learned_cameras, mean_shape_cameras, yaw_starts
+from sdm_jax.solvers import alternating as alt
 from tests._problems import unit_atoms
 from tests.reference import numpy_sdm as ref
 
@@ -250,3 +253,18 @@ def test_no_nan_when_the_dense_part_explains_everything():
     r = lift(x2d, d, alpha=0.0, beta=0.0, init="mean", max_iter=3)
     assert np.all(np.isfinite(r.pose3d)) and np.all(np.isfinite(r.coef_sparse))
     assert r.objective.max() < 1e-5      # the dense part fits the 2D exactly
+
+
+def test_the_cached_start_is_alt_init_on_the_host():
+    # lift builds the identity start once per shape (solve_frames), not eagerly per call
+    lift_module = importlib.import_module("sdm_jax.lift")
+    for dtype, x64 in (("float32", False), ("float64", True)):
+        with jax.enable_x64(x64):
+            atoms = alt.Atoms.build(jnp.ones((4, 3, 5), dtype), jnp.ones((2, 3, 5), dtype))
+            ref = alt.init(atoms, dtype, alt.Config())
+            row = lift_module._start_row(4, 2, dtype, alt.Config().anderson)
+        assert row is lift_module._start_row(4, 2, dtype, alt.Config().anderson)
+        for a, b in zip(row, ref, strict=True):
+            assert isinstance(a, np.ndarray) and not a.flags.writeable
+            assert a.dtype == b.dtype
+            np.testing.assert_array_equal(a, np.asarray(b))
