@@ -108,6 +108,8 @@ class Dictionary(eqx.Module):
         return "sr" if self.Bv is None else "sdm"
 
     def astype(self, dtype) -> Dictionary:
+        if self.Bu.dtype == dtype and (self.Bv is None or self.Bv.dtype == dtype):
+            return self   # a conversion to the same dtype still dispatches an operation each
         return Dictionary(Bu=self.Bu.astype(dtype),
                           Bv=None if self.Bv is None else self.Bv.astype(dtype),
                           skeleton=self.skeleton, metadata_json=self.metadata_json,

@@ -318,7 +318,7 @@ def learned_cameras(Xn, w, layers, dtype=None):
         ``camera_start``.
     """
     dtype = jnp.result_type(float) if dtype is None else dtype
-    layers = tuple(jnp.asarray(a, dtype) for a in layers)
+    layers = tuple(np.asarray(a, dtype) for a in layers)
     fn = lambda X, wi: _learned_cameras(X, wi, layers)
     R = engine.map_chunks(fn, (np.asarray(Xn, dtype), np.asarray(w, dtype)), 1024)
     U, _, Vt = np.linalg.svd(np.asarray(R, np.float64), full_matrices=False)
@@ -397,7 +397,7 @@ def solve_frames(Xn, w, atoms: alt.Atoms, alpha, beta, config: alt.Config, *, dt
       :class:`~alt.State` with a leading frame axis ``F`` (NumPy arrays).
     """
     unit = bool(np.all(w == 1))
-    alpha, beta = jnp.asarray(alpha, dtype), jnp.asarray(beta, dtype)
+    alpha, beta = np.asarray(alpha, dtype), np.asarray(beta, dtype)
     if needs_lapack(atoms, beta, config):
         threads = 1
     row = _start_row(atoms.Bu.shape[0], atoms.Bv.shape[0], np.dtype(dtype).name, config.anderson)
@@ -592,7 +592,9 @@ def lift(x2d, dictionary: Dictionary, *, alpha: float | None = None, beta: float
     d = dictionary.astype(dtype)
     if method in ("convex", "pmp"):
         return _lift_baseline(method, Xn, w, d, alpha, scale, centre, opts)
-    atoms = alt.Atoms.build(d.Bu, d.Bv if method == "sdm" else None)
+    # on the host: built with jnp, the atoms and their Grams were a handful of dispatched
+    # operations on every call (docs/performance.md, one-frame latency)
+    atoms = alt.Atoms.build(np.asarray(d.Bu), np.asarray(d.Bv) if method == "sdm" else None)
     Xj, wj, start, n = _start(init, Xn, w, d, atoms, alpha, Ybar, opts)
     config = opts.config()
     st = solve_frames(Xj, wj, atoms, alpha, beta, config, dtype=dtype,

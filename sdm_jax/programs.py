@@ -28,6 +28,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import jax
+import numpy as np
 from jax import export
 
 _log = logging.getLogger(__name__)
@@ -54,6 +55,16 @@ def _folder() -> Path | None:
 def _signature(tree, leaves, statics) -> str:
     avals = [repr(jax.typeof(leaf)) for leaf in leaves]
     return repr((str(tree), avals, sorted(statics.items()), jax.config.jax_enable_x64))
+
+
+def _leaf_key(a):
+    # shape and dtype straight from the array: repr(jax.typeof(a)) for every leaf of every call
+    # cost about 0.9 ms a call, much of a one-frame lift (docs/performance.md)
+    if isinstance(a, np.ndarray):
+        return a.shape, a.dtype.str
+    if isinstance(a, jax.Array):
+        return a.shape, a.dtype.str, a.weak_type
+    return repr(jax.typeof(a))
 
 
 def _on_one_device(leaves) -> bool:
@@ -85,7 +96,7 @@ class Persistent:
                              "parameters")
         self.jitted = jax.jit(fn, static_argnames=self.static)
         self.name = f"{fn.__module__}.{fn.__qualname__}"
-        self.loaded: dict[str, Callable] = {}
+        self.loaded: dict[tuple, Callable] = {}   # per argument key (_leaf_key)
         self.stored: dict[str, bool] = {}   # per signature: loaded or stored (False: plain jit)
         functools.update_wrapper(self, fn)
 
@@ -99,15 +110,17 @@ class Persistent:
         if (folder is None or any(isinstance(a, jax.core.Tracer) for a in leaves)
                 or not _on_one_device(leaves)):
             return self.jitted(*args, **statics)
-        sig = _signature(tree, leaves, statics)
-        call = self.loaded.get(sig)
+        key = (tree, tuple(map(_leaf_key, leaves)), repr(sorted(statics.items())),
+               jax.config.jax_enable_x64)
+        call = self.loaded.get(key)
         if call is None:
-            call = self._load(folder, sig, tree, leaves, statics)
+            call = self._load(folder, key, _signature(tree, leaves, statics), tree, leaves,
+                              statics)
         return call(*leaves)
 
-    def _load(self, folder, sig, tree, leaves, statics):
-        key = hashlib.sha256(f"{self.name} {sig} {_source_hash()}".encode()).hexdigest()
-        path = folder / f"{key[:40]}.jaxexport"
+    def _load(self, folder, key, sig, tree, leaves, statics):
+        digest = hashlib.sha256(f"{self.name} {sig} {_source_hash()}".encode()).hexdigest()
+        path = folder / f"{digest[:40]}.jaxexport"
         try:
             exp = export.deserialize(bytearray(path.read_bytes()))
         except (OSError, ValueError, ImportError):  # not stored yet, unreadable: trace, store
@@ -126,11 +139,11 @@ class Persistent:
                     return self.jitted(*jax.tree.unflatten(tree, xs), **statics)
 
                 with _lock:
-                    self.loaded[sig], self.stored[sig] = call, False
+                    self.loaded[key], self.stored[sig] = call, False
                 return call
         call = jax.jit(exp.call)
         with _lock:
-            self.loaded[sig], self.stored[sig] = call, True
+            self.loaded[key], self.stored[sig] = call, True
         return call
 
 

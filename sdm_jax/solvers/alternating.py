@@ -23,6 +23,7 @@ from typing import NamedTuple
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from sdm_jax.camera import complete_rotation
 from sdm_jax.objective import penalised
@@ -47,10 +48,12 @@ class Atoms(NamedTuple):
 
     @classmethod
     def build(cls, Bu, Bv=None):
-        """From ``(K, 3, P)`` (and ``(Kv, 3, P)`` or ``None``) atoms."""
+        """From ``(K, 3, P)`` (and ``(Kv, 3, P)`` or ``None``) atoms; NumPy atoms give NumPy
+        arrays, built on the host without dispatching anything."""
+        xp = np if isinstance(Bu, np.ndarray) else jnp
         K, _, P = Bu.shape
         Bu_f = Bu.reshape(K, 3 * P)
-        Bv_f = (jnp.zeros((0, 3 * P), Bu.dtype) if Bv is None
+        Bv_f = (xp.zeros((0, 3 * P), Bu.dtype) if Bv is None
                 else Bv.reshape(Bv.shape[0], 3 * P).astype(Bu.dtype))
         return cls(Bu_f, Bv_f, Bu_f.T @ Bu_f, Bv_f.T @ Bv_f)
 
@@ -210,7 +213,8 @@ def gauss_jordan_metric(beta, Gv):
     """``()`` bool: whether :func:`_metric` takes the Gauss-Jordan branch for this ``beta`` and
     dictionary Gram ``Gv`` ``(3P, 3P)`` (otherwise it calls LAPACK's ``eigh``, which the batch
     scheduler must not run from several threads at once; see :func:`~sdm_jax.lift.needs_lapack`)."""
-    return beta > 1e3 * jnp.finfo(Gv.dtype).eps * jnp.maximum(jnp.trace(Gv), 1.0)
+    xp = np if isinstance(Gv, np.ndarray) else jnp   # NumPy: decided on the host
+    return beta > 1e3 * xp.finfo(Gv.dtype).eps * xp.maximum(xp.trace(Gv), 1.0)
 
 
 def _metric(Gv_t, beta, Gv):
