@@ -158,9 +158,9 @@ def run(block: Callable, start: Callable, inputs: tuple, *, batch_size: int,
     (``benchmarks/lapack_threads_hang.py``).
 
     Args:
-      block: ``(state, *inputs) -> (state, done)`` on a batch of slots (jitted; runs a fixed
-        number of iterations, leaving finished rows unchanged; ``done`` ``(B,)`` bool says which
-        rows have finished).
+      block: ``(state, *inputs) -> (state, done)`` or ``(state, done, steps)`` on a batch of
+        slots (jitted; runs some iterations, leaving finished rows unchanged; ``done`` ``(B,)``
+        bool says which rows have finished, ``steps`` ``()`` how many iterations it ran).
       start: ``idx (n,) -> state`` NumPy pytree of the start states of frames ``idx``.
       inputs: tuple of NumPy arrays ``(F, ...)``, the per-frame data ``block`` reads.
       batch_size: slots per thread (at most); threads: engine threads (at most one per 16
@@ -169,6 +169,7 @@ def run(block: Callable, start: Callable, inputs: tuple, *, batch_size: int,
         are rounded up to a multiple of its device count); progress: show a tqdm bar (or
         advance ``bar``, an open one, by frames).
       stats: if a dict, receives ``slot_blocks`` (blocks times slots run, padding included),
+        ``slot_steps`` (iterations times slots, where ``block`` reports its ``steps``),
         ``blocks`` and ``threads``.
     Returns:
       the final state pytree, NumPy arrays with leading axis ``F`` in input order.
@@ -183,7 +184,7 @@ def run(block: Callable, start: Callable, inputs: tuple, *, batch_size: int,
     if own_bar:
         from tqdm.auto import tqdm
         bar = tqdm(total=F, desc=desc, unit="frame")
-    shared = {"out": None, "slot_blocks": 0, "blocks": 0}
+    shared = {"out": None, "slot_blocks": 0, "slot_steps": 0, "blocks": 0}
     errors = []
     lock = threading.Lock()
     # the first thread compiles the batch program alone; the others would compile it again
@@ -205,12 +206,13 @@ def run(block: Callable, start: Callable, inputs: tuple, *, batch_size: int,
         if not first:
             compiled.wait()
         while not errors:  # another thread failed: stop, the caller re-raises its error
-            new, done = jax.device_get(block(jax.tree.map(put, state), *map(put, xs)))
+            new, done, *steps = jax.device_get(block(jax.tree.map(put, state), *map(put, xs)))
             state = jax.tree.map(np.array, new)
             compiled.set()
             finished = np.flatnonzero(np.asarray(done) & (slot >= 0))
             with lock:
                 shared["slot_blocks"] += B
+                shared["slot_steps"] += B * int(steps[0]) if steps else 0
                 shared["blocks"] += 1
                 if shared["out"] is None:
                     shared["out"] = jax.tree.map(
@@ -266,8 +268,8 @@ def run(block: Callable, start: Callable, inputs: tuple, *, batch_size: int,
         if own_bar:
             bar.close()
     if stats is not None:
-        stats.update(slot_blocks=int(shared["slot_blocks"]), blocks=int(shared["blocks"]),
-                     threads=threads)
+        stats.update(slot_blocks=int(shared["slot_blocks"]), slot_steps=int(shared["slot_steps"]),
+                     blocks=int(shared["blocks"]), threads=threads)
     return shared["out"]
 
 

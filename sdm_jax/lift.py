@@ -86,7 +86,8 @@ class LiftOptions:
       ``x2d`` exactly as given.
     dtype: float32 (default) or float64 (needs ``jax_enable_x64``).
     batch_size: slots solved at once per engine thread (default: 256 on CPU, where smaller
-      batches refill sooner, 4096 on accelerators); block: outer iterations between refills.
+      batches refill sooner, 4096 on accelerators); block: outer iterations between refills
+      (a single frame runs to its end in one program call).
     n_starts: cameras tried by ``init="multistart"``; n_bases: atoms chosen by ``"pmp"``.
     threads: engine threads (default: one per usable core on CPU, 1 on accelerators).
     mesh: ``None`` (the default device, engine threads), a :class:`jax.sharding.Mesh` or
@@ -344,17 +345,29 @@ def _pmp_frames(X, w, Bu, mean, parents, n_bases):
 
 @persistent(static_argnames=("n_steps", "unit"))
 def _sdm_block(state, X, w, atoms, alpha, beta, config, n_steps, unit):
+    """Up to ``n_steps`` steps of every slot, stopping as soon as every slot has stopped:
+    ``(state, done (B,), steps ())``."""
     # unit weights: S is the centring operator, applied as a mean subtraction (S = None)
     S = None if unit else jax.vmap(residual_operator)(w)
-    state = jax.vmap(alt.run_block, in_axes=(0, 0, None if unit else 0) + (None,) * 5)(
-        state, X, S, atoms, alpha, beta, config, n_steps)
-    return state, jax.vmap(lambda s: alt.terminate(s, config)[0])(state)
+    one = jax.vmap(alt.step_unless_done, in_axes=(0, 0, None if unit else 0) + (None,) * 4)
+    done = jax.vmap(lambda s: alt.terminate(s, config)[0])
+
+    def body(carry):
+        i, s = carry
+        return i + 1, one(s, X, S, atoms, alpha, beta, config)
+
+    steps, state = jax.lax.while_loop(lambda c: (c[0] < n_steps) & ~jnp.all(done(c[1])), body,
+                                      (jnp.zeros((), jnp.int32), state))
+    return state, done(state), steps
 
 
 @persistent
 def _finish(state, atoms, config):
     sol = jax.vmap(lambda s: alt.postprocess(s, atoms, config))(state)
     return sol.Y, sol.result, jax.vmap(complete_rotation)(sol.R)
+
+
+_ONE_FRAME_STEPS = LiftOptions.max_iter   # a block's steps when one frame is lifted
 
 
 def needs_lapack(atoms: alt.Atoms, beta, config: alt.Config) -> bool:
@@ -409,15 +422,19 @@ def solve_frames(Xn, w, atoms: alt.Atoms, alpha, beta, config: alt.Config, *, dt
                              cv=start[2][idx].astype(dtype))
         return st
 
+    # one frame: one program call to the end (the block stops when the frame does), not a
+    # host round trip every `block` steps
+    n_steps = _ONE_FRAME_STEPS if Xn.shape[0] == 1 else block
+
     def run(state, X, w):
-        return _sdm_block(state, X, w, atoms, alpha, beta, config, block, unit)
+        return _sdm_block(state, X, w, atoms, alpha, beta, config, n_steps, unit)
 
     own = {}
     out = engine.run(run, starts, (np.asarray(Xn, dtype), np.asarray(w, dtype)),
                      batch_size=batch_size, threads=threads, mesh=mesh, progress=progress,
                      bar=bar, stats=own, desc="lift")
     if stats is not None:
-        stats.update(slot_iterations=own["slot_blocks"] * block,
+        stats.update(slot_iterations=own["slot_steps"],
                      frame_iterations=int(out.iterations.sum()), blocks=own["blocks"],
                      threads=own["threads"])
     return out

@@ -101,7 +101,7 @@ def _blocks_to_the_end(X, w, atoms, a, b, cfg, unit):
     # device, and jit compiles committed arguments into a program of their own (8 s here)
     state = jax.tree.map(lambda r: np.repeat(np.asarray(r)[None], X.shape[0], 0), row)
     for _ in range(cfg.max_iter):
-        state, done = blk(state, X, w, atoms, a, b, cfg, BLOCK, unit)
+        state, done, _ = blk(state, X, w, atoms, a, b, cfg, BLOCK, unit)
         state = jax.tree.map(np.asarray, state)
         if bool(np.all(done)):
             return state

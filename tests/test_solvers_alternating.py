@@ -126,7 +126,7 @@ def test_outer_objective_never_increases():
                              alt.init(atoms, jnp.float64, cfg))
         prev = 0.5 * np.sum(np.asarray(X) ** 2, axis=(1, 2))          # f at codes 0
         for k in range(1, 26):
-            state, _ = block(state, X, w, atoms, jnp.float64(0.1), jnp.float64(1.0),
+            state, _, _ = block(state, X, w, atoms, jnp.float64(0.1), jnp.float64(1.0),
                              cfg.replace(max_iter=k), 10, True)
             # on the host, as the engine passes it: the block's outputs are committed to their
             # device, and committed arguments compile a program of their own

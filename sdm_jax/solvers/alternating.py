@@ -454,18 +454,20 @@ def postprocess(state: State, atoms: Atoms, config: Config) -> Solution:
                     state.objective, state.iterations, result)
 
 
+def step_unless_done(state: State, X, S, atoms: Atoms, alpha, beta, config: Config) -> State:
+    """One :func:`step`, or ``state`` unchanged (frozen) when :func:`terminate` stops it."""
+    new = step(state, X, S, atoms, alpha, beta, config)
+    keep = ~terminate(state, config)[0]
+    return jax.tree.map(lambda a, b: jnp.where(keep, a, b), new, state)
+
+
 def run_block(state: State, X, S, atoms: Atoms, alpha, beta, config: Config, n_steps: int):
-    """Up to ``n_steps`` (static) :func:`step` s; a frame that :func:`terminate` stops is left
-    unchanged (frozen). The batch engine runs blocks and swaps finished frames out between them,
-    so a batch never waits for its slowest frame; ``n_steps`` fixed also makes this the unrolled
-    computation that reverse-mode differentiation follows."""
-
-    def body(_, s):
-        new = step(s, X, S, atoms, alpha, beta, config)
-        keep = ~terminate(s, config)[0]
-        return jax.tree.map(lambda a, b: jnp.where(keep, a, b), new, s)
-
-    return jax.lax.fori_loop(0, n_steps, body, state)
+    """``n_steps`` (static) :func:`step_unless_done` s. ``n_steps`` fixed makes this the
+    unrolled computation that reverse-mode differentiation follows
+    (:class:`~sdm_jax.adjoint.Unrolled`); the batch engine's blocks stop early instead
+    (:func:`sdm_jax.lift.solve_frames`)."""
+    return jax.lax.fori_loop(
+        0, n_steps, lambda _, s: step_unless_done(s, X, S, atoms, alpha, beta, config), state)
 
 
 def solve(X, S, atoms: Atoms, alpha, beta, config: Config | None = None, state: State | None = None):
