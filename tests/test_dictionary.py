@@ -90,6 +90,16 @@ def _start_layers(P, seed=0, hidden=8):
             rng.normal(size=(hidden, 6)), rng.normal(size=6))
 
 
+def test_astype_converts_only_when_the_dtype_differs():
+    d = _d()
+    assert d.astype(d.Bu.dtype) is d      # no conversion dispatched for every lift call
+    with jax.enable_x64(True):
+        e = d.astype(jnp.float64)
+        assert e.Bu.dtype == e.Bv.dtype == jnp.float64
+        assert (e.skeleton, e.metadata) == (d.skeleton, d.metadata)
+        np.testing.assert_array_equal(np.asarray(e.Bu), np.asarray(d.Bu))
+
+
 def test_camera_start_round_trips_and_survives_copies(tmp_path):
     d = _d().with_camera_start(_start_layers(7), {"trained_on": "test"})
     assert d.metadata["camera_start"] == {"trained_on": "test"}

@@ -108,6 +108,28 @@ def _blocks_to_the_end(X, w, atoms, a, b, cfg, unit):
     raise AssertionError("frames still running after max_iter blocks")
 
 
+def test_a_block_stops_when_every_slot_has():
+    """The block program runs at most ``BLOCK`` steps and returns as soon as every slot has
+    stopped, saying how many steps it ran: with ``max_iter = 3`` (traced) every frame stops
+    after three, and a batch that has stopped runs none and comes back unchanged. (The program
+    of test_refilling_equals_batches_run_to_the_end.)"""
+    blk = importlib.import_module("sdm_jax.lift")._sdm_block
+    with jax.enable_x64(True):
+        X, w, atoms, cfg, a, b = _engine_problem("unit")
+        X, w = X[:BATCH], w[:BATCH]
+        row = alt.init(atoms, jnp.float64, cfg)
+        start = jax.tree.map(lambda r: np.repeat(np.asarray(r)[None], BATCH, 0), row)
+        state, done, steps = jax.tree.map(
+            np.asarray, blk(start, X, w, atoms, a, b, cfg.replace(max_iter=3), BLOCK, True))
+        assert int(steps) == 3 < BLOCK and done.all()
+        np.testing.assert_array_equal(state.iterations, 3)
+        again, done, steps = jax.tree.map(
+            np.asarray, blk(state, X, w, atoms, a, b, cfg.replace(max_iter=3), BLOCK, True))
+        assert int(steps) == 0 and done.all()
+        for x, y in zip(again, state):
+            np.testing.assert_array_equal(x, y)
+
+
 def test_unit_weight_path_equals_explicit_S():
     """Unit weights take a kernel that never forms ``S`` (centring by mean subtraction); it must
     follow the explicit-``S`` kernel given all-one weights (the two batch-16 programs the engine

@@ -43,6 +43,24 @@ def test_batch_equals_frame_by_frame(problem):
             np.testing.assert_allclose(one.rotation[0], batch.rotation[f], atol=1e-7)
 
 
+def test_one_frame_is_one_block_call(problem, monkeypatch):
+    """One frame runs to its end in one call of the block program, not a call (and a host round
+    trip) every ``block`` steps. (The programs of test_batch_equals_frame_by_frame.)"""
+    lift_module = importlib.import_module("sdm_jax.lift")
+    block, calls = lift_module._sdm_block, []
+
+    def counted(*args, **kwargs):
+        calls.append(1)
+        return block(*args, **kwargs)
+
+    monkeypatch.setattr(lift_module, "_sdm_block", counted)
+    with jax.enable_x64(True):
+        one = lift(problem["X"][0], _dict(problem), alpha=0.05, beta=0.5, dtype="float64",
+                   **TIGHT)
+    assert int(one.iterations[0]) > lift_module.LiftOptions.block and one.converged[0]
+    assert len(calls) == 1
+
+
 def test_matches_numpy_reference(problem):
     """An independent float64 NumPy implementation of Algorithm 1 gives the same answer
     (``anderson=0``: the plain alternation the reference implements; the accelerated loop may

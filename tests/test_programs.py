@@ -53,6 +53,22 @@ def test_a_new_wrapper_loads_the_stored_program_without_tracing(cache_dir):
     assert len(traces) == 3 and len(list(cache_dir.glob("*.jaxexport"))) == 3
 
 
+def test_a_loaded_program_is_found_by_shape_and_dtype(cache_dir):
+    """Within a process a loaded program is looked up by its arguments' shapes and dtypes: new
+    values reuse it, another dtype of the same shape is another program, and a device array
+    of a stored signature loads that program from disk instead of tracing it."""
+    f, traces = _counted()
+    p = programs.Persistent(f, ("n", "flip"))
+    x, y = np.arange(4.0, dtype=np.float32), np.ones((2, 3), np.float32)
+    p(x, y, 2, False)
+    np.testing.assert_array_equal(p(x + 1, y, 2, False), 2 * (x + 1) + 6)
+    assert len(traces) == 1
+    out = p(np.arange(4, dtype=np.int32), y, 2, False)
+    assert len(traces) == 2 and out.dtype == np.float32
+    np.testing.assert_array_equal(p(jnp.asarray(x), y, 2, False), 2 * x + 6)
+    assert len(traces) == 2 and len(list(cache_dir.glob("*.jaxexport"))) == 2
+
+
 def test_a_changed_package_source_is_a_different_program(cache_dir, monkeypatch):
     f, traces = _counted()
     x, y = np.arange(4.0, dtype=np.float32), np.ones((2, 3), np.float32)

@@ -50,6 +50,22 @@ def coef():
                                                                           cu0, CFG))
 
 
+def test_atoms_from_numpy_stay_on_the_host():
+    """``Atoms.build`` of NumPy atoms gives NumPy arrays (lift builds them so on every call,
+    dispatching nothing) equal to the JAX path's, and the Gauss-Jordan test agrees on both."""
+    _, Bu, Bv, _ = _lift_dictionary(3)
+    Bu, Bv = Bu.astype(np.float32), Bv.astype(np.float32)     # as lift passes them
+    host, dev = alt.Atoms.build(Bu, Bv), alt.Atoms.build(jnp.asarray(Bu), jnp.asarray(Bv))
+    sr = alt.Atoms.build(Bu)
+    assert all(isinstance(a, np.ndarray) for a in (*host, *sr)) and sr.Bv.shape == (0, 3 * P_LIFT)
+    for h, d in zip(host, dev):
+        np.testing.assert_allclose(h, np.asarray(d), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(host.Gu, host.Bu.T @ host.Bu)
+    for beta in (0.0, 1e-12, 1.0):
+        assert bool(alt.gauss_jordan_metric(np.float32(beta), host.Gv)) == bool(
+            alt.gauss_jordan_metric(jnp.float32(beta), dev.Gv))
+
+
 def test_coefficient_step_is_exact(coef):
     rng = np.random.default_rng(0)
     with jax.enable_x64(True):
