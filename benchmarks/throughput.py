@@ -332,7 +332,7 @@ def case_waste(n, batch_size, block, dictionary="repro", init="auto"):
     import jax.numpy as jnp
 
     from sdm_jax import engine
-    from sdm_jax.lift import solve_frames
+    from sdm_jax.lift import LiftOptions, solve_frames
     from sdm_jax.solvers import alternating as alt
     d = _dictionary(dictionary)
     x, _ = frames(n)
@@ -344,6 +344,7 @@ def case_waste(n, batch_size, block, dictionary="repro", init="auto"):
     stats = {}
     w = np.ones((n, 17), np.float32)
     start = _start_state(Xn, d, init, atoms)
+    block = LiftOptions(block=block).checked().block
     run = lambda: solve_frames(Xn, w, atoms, a, b, cfg, dtype=np.float32, batch_size=batch_size,
                                block=block, start=start, stats=stats, threads=1)
     run()
@@ -462,7 +463,8 @@ def main(argv=None):
     ap.add_argument("--with-100k", action="store_true")
     ap.add_argument("--sizes", type=int, nargs="*", default=[1000, 10000])
     ap.add_argument("--batch-size", type=int, default=1024)
-    ap.add_argument("--block", type=int, default=10)
+    ap.add_argument("--block", type=int, default=None,
+                    help="outer iterations between refills (default: lift's, LiftOptions)")
     ap.add_argument("--numpy-batch-frames", type=int, default=1000)
     ap.add_argument("--numpy-frame-frames", type=int, default=20)
     ap.add_argument("--stream-frames", type=int, default=0,

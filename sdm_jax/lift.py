@@ -87,7 +87,8 @@ class LiftOptions:
     dtype: float32 (default) or float64 (needs ``jax_enable_x64``).
     batch_size: slots solved at once per engine thread (default: 256 on CPU, where smaller
       batches refill sooner, 4096 on accelerators); block: outer iterations between refills
-      (a single frame runs to its end in one program call).
+      (default: 3 on CPU, where a finished frame's slot then idles for at most two steps, 10
+      on accelerators; a single frame runs to its end in one program call).
     n_starts: cameras tried by ``init="multistart"``; n_bases: atoms chosen by ``"pmp"``.
     threads: engine threads (default: one per usable core on CPU, 1 on accelerators).
     mesh: ``None`` (the default device, engine threads), a :class:`jax.sharding.Mesh` or
@@ -109,7 +110,7 @@ class LiftOptions:
     normalize: bool = True
     dtype: object = None
     batch_size: int | None = None
-    block: int = 10
+    block: int | None = None
     n_starts: int = 8
     n_bases: int = 10
     threads: int | None = None
@@ -125,12 +126,14 @@ class LiftOptions:
                 raise ValueError(f"{name} must be a finite number >= 0, got {v}")
         if self.rotation not in ROTATIONS:
             raise ValueError(f"unknown rotation {self.rotation!r}; use one of {ROTATIONS}")
-        batch = self.batch_size
-        if batch is None:
-            batch = 256 if jax.default_backend() == "cpu" else 4096
+        cpu = jax.default_backend() == "cpu"
+        batch = (256 if cpu else 4096) if self.batch_size is None else self.batch_size
+        # blocks of 3 on CPU: 14-24 % more frames/s than 10 at the learned start's 10 outer
+        # iterations a frame (docs/performance.md); accelerators keep 10 (not measured there)
+        block = (3 if cpu else 10) if self.block is None else self.block
         return dataclasses.replace(
             self, batch_size=positive_int(batch, "batch_size"),
-            block=positive_int(self.block, "block"),
+            block=positive_int(block, "block"),
             n_starts=positive_int(self.n_starts, "n_starts"),
             n_bases=positive_int(self.n_bases, "n_bases"),
             threads=(engine.default_threads() if self.threads is None

@@ -45,7 +45,7 @@ def test_naive_slot_iterations_hand_example():
 # Kv = 8, P = 10, float64, batch bucket 16, lift's default block): on 2 cores each new solver
 # program costs 10-15 s of compiling, so these tests reuse those instead of making their own.
 K, KV, P = 16, 8, 10
-BATCH, BLOCK = 16, LiftOptions.block
+BATCH, BLOCK = 16, LiftOptions().checked().block   # the default block on this backend
 
 
 def _atoms(seed):
@@ -110,21 +110,22 @@ def _blocks_to_the_end(X, w, atoms, a, b, cfg, unit):
 
 def test_a_block_stops_when_every_slot_has():
     """The block program runs at most ``BLOCK`` steps and returns as soon as every slot has
-    stopped, saying how many steps it ran: with ``max_iter = 3`` (traced) every frame stops
-    after three, and a batch that has stopped runs none and comes back unchanged. (The program
-    of test_refilling_equals_batches_run_to_the_end.)"""
+    stopped, saying how many steps it ran: with ``max_iter = BLOCK - 1`` (traced) every frame
+    stops one step early, and a batch that has stopped runs none and comes back unchanged.
+    (The program of test_refilling_equals_batches_run_to_the_end.)"""
     blk = importlib.import_module("sdm_jax.lift")._sdm_block
     with jax.enable_x64(True):
         X, w, atoms, cfg, a, b = _engine_problem("unit")
         X, w = X[:BATCH], w[:BATCH]
         row = alt.init(atoms, jnp.float64, cfg)
         start = jax.tree.map(lambda r: np.repeat(np.asarray(r)[None], BATCH, 0), row)
+        k = BLOCK - 1
         state, done, steps = jax.tree.map(
-            np.asarray, blk(start, X, w, atoms, a, b, cfg.replace(max_iter=3), BLOCK, True))
-        assert int(steps) == 3 < BLOCK and done.all()
-        np.testing.assert_array_equal(state.iterations, 3)
+            np.asarray, blk(start, X, w, atoms, a, b, cfg.replace(max_iter=k), BLOCK, True))
+        assert int(steps) == k and done.all()
+        np.testing.assert_array_equal(state.iterations, k)
         again, done, steps = jax.tree.map(
-            np.asarray, blk(state, X, w, atoms, a, b, cfg.replace(max_iter=3), BLOCK, True))
+            np.asarray, blk(state, X, w, atoms, a, b, cfg.replace(max_iter=k), BLOCK, True))
         assert int(steps) == 0 and done.all()
         for x, y in zip(again, state):
             np.testing.assert_array_equal(x, y)

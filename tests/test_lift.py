@@ -57,7 +57,7 @@ def test_one_frame_is_one_block_call(problem, monkeypatch):
     with jax.enable_x64(True):
         one = lift(problem["X"][0], _dict(problem), alpha=0.05, beta=0.5, dtype="float64",
                    **TIGHT)
-    assert int(one.iterations[0]) > lift_module.LiftOptions.block and one.converged[0]
+    assert int(one.iterations[0]) > lift_module.LiftOptions().checked().block and one.converged[0]
     assert len(calls) == 1
 
 

@@ -11,6 +11,7 @@ from scipy.spatial.transform import Rotation
 
 from sdm_jax import Dictionary, lift, sdm_objective
 from sdm_jax.camera import residual_operator
+from sdm_jax.lift import LiftOptions
 from sdm_jax.solvers import alternating as alt
 from sdm_jax.solvers.sparse import lasso_kkt_violation
 from tests._problems import planted_frames, unit_atoms
@@ -143,7 +144,7 @@ def test_outer_objective_never_increases():
         prev = 0.5 * np.sum(np.asarray(X) ** 2, axis=(1, 2))          # f at codes 0
         for k in range(1, 26):
             state, _, _ = block(state, X, w, atoms, jnp.float64(0.1), jnp.float64(1.0),
-                             cfg.replace(max_iter=k), 10, True)
+                             cfg.replace(max_iter=k), LiftOptions().checked().block, True)
             # on the host, as the engine passes it: the block's outputs are committed to their
             # device, and committed arguments compile a program of their own
             state = jax.tree.map(np.asarray, state)
