@@ -128,8 +128,9 @@ class LiftOptions:
             raise ValueError(f"unknown rotation {self.rotation!r}; use one of {ROTATIONS}")
         cpu = jax.default_backend() == "cpu"
         batch = (256 if cpu else 4096) if self.batch_size is None else self.batch_size
-        # blocks of 3 on CPU: 14-24 % more frames/s than 10 at the learned start's 10 outer
-        # iterations a frame (docs/performance.md); accelerators keep 10 (not measured there)
+        # a frame that stops inside a block holds its slot to the block's end: short blocks
+        # on CPU, where a round trip is cheap (docs/performance.md, "Blocks of 3");
+        # accelerators keep 10, not measured there
         block = (3 if cpu else 10) if self.block is None else self.block
         return dataclasses.replace(
             self, batch_size=positive_int(batch, "batch_size"),
@@ -348,8 +349,10 @@ def _pmp_frames(X, w, Bu, mean, parents, n_bases):
 
 @persistent(static_argnames=("n_steps", "unit"))
 def _sdm_block(state, X, w, atoms, alpha, beta, config, n_steps, unit):
-    """Up to ``n_steps`` steps of every slot, stopping as soon as every slot has stopped:
-    ``(state, done (B,), steps ())``."""
+    """Up to ``n_steps`` steps of every slot, stopping as soon as every slot has stopped.
+
+    ``state``: :class:`~alt.State` with a leading slot axis ``B``; ``X`` ``(B, 2, P)``; ``w``
+    ``(B, P)``. Returns ``(state, done (B,) bool, steps () int32)``."""
     # unit weights: S is the centring operator, applied as a mean subtraction (S = None)
     S = None if unit else jax.vmap(residual_operator)(w)
     one = jax.vmap(alt.step_unless_done, in_axes=(0, 0, None if unit else 0) + (None,) * 4)

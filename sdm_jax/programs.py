@@ -58,8 +58,8 @@ def _signature(tree, leaves, statics) -> str:
 
 
 def _leaf_key(a):
-    # shape and dtype straight from the array: repr(jax.typeof(a)) for every leaf of every call
-    # cost about 0.9 ms a call, much of a one-frame lift (docs/performance.md)
+    # shape and dtype straight from the array: the repr of every leaf's type on every call was
+    # a sizeable share of a one-frame lift (docs/performance.md)
     if isinstance(a, np.ndarray):
         return a.shape, a.dtype.str
     if isinstance(a, jax.Array):

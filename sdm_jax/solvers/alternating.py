@@ -455,7 +455,8 @@ def postprocess(state: State, atoms: Atoms, config: Config) -> Solution:
 
 
 def step_unless_done(state: State, X, S, atoms: Atoms, alpha, beta, config: Config) -> State:
-    """One :func:`step`, or ``state`` unchanged (frozen) when :func:`terminate` stops it."""
+    """One :func:`step` of one frame, or ``state`` unchanged (frozen) when :func:`terminate`
+    stops it. Arguments as for :func:`step`: ``X`` ``(2, P)``, ``S`` ``(P, P)`` or ``None``."""
     new = step(state, X, S, atoms, alpha, beta, config)
     keep = ~terminate(state, config)[0]
     return jax.tree.map(lambda a, b: jnp.where(keep, a, b), new, state)
