@@ -17,7 +17,7 @@ import socket
 import tempfile
 import time
 from collections.abc import Iterable, Iterator
-from functools import lru_cache, partial
+from functools import lru_cache
 from typing import NamedTuple
 
 import jax
@@ -30,7 +30,7 @@ from sdm_jax import engine
 from sdm_jax._checks import as_array, check_cameras, nonneg_scalar, positive_int
 from sdm_jax.camera import complete_rotation, residual_operator
 from sdm_jax.dictionary import DEFAULT_INIT, Dictionary, resolve_hyperparameters
-from sdm_jax.programs import persistent
+from sdm_jax.programs import jit, persistent
 from sdm_jax.skeletons import get_skeleton
 from sdm_jax.solvers import alternating as alt
 from sdm_jax.solvers import temporal
@@ -330,24 +330,27 @@ def learned_cameras(Xn, w, layers, dtype=None):
     return U @ Vt
 
 
-@partial(jax.jit, static_argnames=("max_iter",))
+@jit(static_argnames=("max_iter",))
 def _convex_frames(X, w, Bu, lam, max_iter):
     return jax.vmap(lambda x, wi: convex_relaxation(x, Bu, lam, weights=wi,
                                                     max_iter=max_iter))(X, w)
 
 
-@jax.jit
+@jit
 def _convex_init_frames(X, w, Bu, lam):
     return jax.vmap(lambda x, wi: convex_init(x, Bu, lam, weights=wi))(X, w)
 
 
-@partial(jax.jit, static_argnames=("parents", "n_bases"))
+@jit(static_argnames=("parents", "n_bases"))
 def _pmp_frames(X, w, Bu, mean, parents, n_bases):
     return jax.vmap(lambda x, wi: pmp(x, Bu, parents, mean=mean, n_bases=n_bases,
                                       weights=wi))(X, w)
 
 
-@persistent(static_argnames=("n_steps", "unit"))
+# XLA CPU's loop emitters (sdm_jax.programs.compiler_options) compile the block faster, but
+# with per-joint weights they make a slot's rounding depend on its position in the batch, so
+# results would depend on the batch's composition and the threads' timing (docs/performance.md)
+@persistent(static_argnames=("n_steps", "unit"), options=lambda statics: statics["unit"])
 def _sdm_block(state, X, w, atoms, alpha, beta, config, n_steps, unit):
     """Up to ``n_steps`` steps of every slot, stopping as soon as every slot has stopped.
 
@@ -382,6 +385,15 @@ def needs_lapack(atoms: alt.Atoms, beta, config: alt.Config) -> bool:
     once (XLA CPU can deadlock; ``benchmarks/lapack_threads_hang.py``)."""
     return config.rotation != "exact" or (
         atoms.Bv.shape[0] > 0 and not bool(alt.gauss_jordan_metric(beta, atoms.Gv)))
+
+
+def _decided_metric(atoms: alt.Atoms, beta, config: alt.Config) -> alt.Config:
+    """``config`` with the ridge metric's branch decided on the host (:attr:`alt.Config.metric`):
+    the block program then holds that branch alone, and traces faster."""
+    if config.metric != "auto" or atoms.Bv.shape[0] == 0:
+        return config
+    fast = bool(alt.gauss_jordan_metric(np.asarray(beta), np.asarray(atoms.Gv)))
+    return config.replace(metric="gauss_jordan" if fast else "spectral")
 
 
 @lru_cache(maxsize=64)
@@ -419,6 +431,7 @@ def solve_frames(Xn, w, atoms: alt.Atoms, alpha, beta, config: alt.Config, *, dt
     alpha, beta = np.asarray(alpha, dtype), np.asarray(beta, dtype)
     if needs_lapack(atoms, beta, config):
         threads = 1
+    config = _decided_metric(atoms, beta, config)
     row = _start_row(atoms.Bu.shape[0], atoms.Bv.shape[0], np.dtype(dtype).name, config.anderson)
 
     def starts(idx):
@@ -836,7 +849,7 @@ SEQUENCE_START_TOL = 1e-4
 SEQUENCE_ANDERSON = 5
 
 
-@partial(jax.jit, static_argnames=("n_newton", "memory"))
+@jit(static_argnames=("n_newton", "memory"))
 def _temporal_solve(problem, atoms, R0, c0, weights, budget, n_newton=4,
                     memory=SEQUENCE_ANDERSON):
     st = temporal.solve(problem, atoms, R0, c0, weights, budget, n_newton, memory)

@@ -13,6 +13,9 @@ The stored programs are keyed on the function, the argument shapes, dtypes and t
 the static arguments, the JAX version, the backend and a hash of this package's source, so a
 changed solver never runs an old program. Without a compilation cache, under a trace, with
 arguments on several devices, or when exporting fails, the function runs as plain ``jax.jit``.
+
+Every program here, stored or not, is compiled with :func:`compiler_options` (on CPU, XLA's
+loop emitters instead of its newer MLIR fusion emitters: docs/performance.md, "Compilation").
 """
 
 from __future__ import annotations
@@ -34,6 +37,58 @@ from jax import export
 _log = logging.getLogger(__name__)
 _FOLDER = "sdm_jax_exports"
 _lock = threading.Lock()
+# XLA CPU's MLIR fusion emitters took a third longer to compile the solver's block (about 300
+# small fused kernels) than its older loop emitters, and the programs ran no faster
+# (docs/performance.md, "Compilation")
+_BACKEND_OPTIONS = {"cpu": {"xla_cpu_use_fusion_emitters": False}}
+
+
+@functools.cache
+def compiler_options(backend: str) -> dict | None:
+    """XLA options the package compiles its programs with on ``backend`` (``"cpu"``, ``"gpu"``,
+    ...; the default backend), or ``None``. Options this XLA does not know are dropped (one tiny
+    probe compile), so an XLA that renames one compiles with its defaults instead of failing."""
+    options = _BACKEND_OPTIONS.get(backend)
+    if options is None:
+        return None
+    try:
+        jax.jit(lambda x: x + 1, compiler_options=options).lower(np.float32(0)).compile()
+    except Exception as e:  # noqa: BLE001 - any refusal means: use XLA's defaults
+        _log.debug("XLA refused %s (%r); compiling with its defaults", options, e)
+        return None
+    return dict(options)
+
+
+class Jitted:
+    """``jax.jit(fn, **kwargs)`` with :func:`compiler_options` for the backend it runs on (the
+    default backend; one ``jax.jit`` per backend), or without them (``options=False``). Called
+    with traced arguments (inside another ``jit``, ``grad`` or ``vmap``) it is a plain
+    ``jax.jit``."""
+
+    def __init__(self, fn: Callable, options: bool = True, **kwargs):
+        self.fn, self.options, self.kwargs = fn, options, kwargs
+        self.by_backend: dict[str | None, Callable] = {}
+        functools.update_wrapper(self, fn)
+
+    def __call__(self, *args, **kwargs):
+        # under a trace this is a nested jit, which takes no compiler options
+        traced = any(isinstance(a, jax.core.Tracer) for a in jax.tree.leaves((args, kwargs)))
+        backend = None if traced or not self.options else jax.default_backend()
+        f = self.by_backend.get(backend)
+        if f is None:
+            f = jax.jit(self.fn, compiler_options=backend and compiler_options(backend),
+                        **self.kwargs)
+            with _lock:
+                self.by_backend[backend] = f
+        return f(*args, **kwargs)
+
+
+def jit(fn: Callable | None = None, **kwargs):
+    """:class:`Jitted` as a decorator, used like ``jax.jit`` (``@jit`` or
+    ``@jit(static_argnames=("n",))``)."""
+    if fn is None:
+        return functools.partial(jit, **kwargs)
+    return Jitted(fn, **kwargs)
 
 
 @functools.cache
@@ -84,17 +139,20 @@ class Persistent:
 
     The static arguments are ``fn``'s last parameters (passed by position or keyword). Calls
     with the same signature in one process reuse one loaded program (a ``jax.jit`` of its
-    ``call``).
+    ``call``). ``options(statics)`` says whether a call with those static arguments (a dict)
+    compiles with :func:`compiler_options` (default: always).
     """
 
-    def __init__(self, fn: Callable, static_argnames: tuple[str, ...] = ()):
+    def __init__(self, fn: Callable, static_argnames: tuple[str, ...] = (),
+                 options: Callable[[dict], bool] | None = None):
         self.fn, self.static = fn, tuple(static_argnames)
+        self.options = (lambda statics: True) if options is None else options
         self.signature = inspect.signature(fn)
         names = list(self.signature.parameters)
         if self.static and names[-len(self.static):] != list(self.static):
             raise ValueError(f"the static arguments {self.static} must be {fn.__name__}'s last "
                              "parameters")
-        self.jitted = jax.jit(fn, static_argnames=self.static)
+        self.jitted = {use: Jitted(fn, use, static_argnames=self.static) for use in (True, False)}
         self.name = f"{fn.__module__}.{fn.__qualname__}"
         self.loaded: dict[tuple, Callable] = {}   # per argument key (_leaf_key)
         self.stored: dict[str, bool] = {}   # per signature: loaded or stored (False: plain jit)
@@ -109,7 +167,7 @@ class Persistent:
         leaves, tree = jax.tree.flatten(args)
         if (folder is None or any(isinstance(a, jax.core.Tracer) for a in leaves)
                 or not _on_one_device(leaves)):
-            return self.jitted(*args, **statics)
+            return self.jitted[bool(self.options(statics))](*args, **statics)
         key = (tree, tuple(map(_leaf_key, leaves)), repr(sorted(statics.items())),
                jax.config.jax_enable_x64)
         call = self.loaded.get(key)
@@ -135,21 +193,25 @@ class Persistent:
             except Exception as e:  # noqa: BLE001 - an unexportable program runs as plain jit
                 _log.debug("%s not stored (%r): traced in every process", self.name, e)
 
+                jitted = self.jitted[bool(self.options(statics))]
+
                 def call(*xs):
-                    return self.jitted(*jax.tree.unflatten(tree, xs), **statics)
+                    return jitted(*jax.tree.unflatten(tree, xs), **statics)
 
                 with _lock:
                     self.loaded[key], self.stored[sig] = call, False
                 return call
-        call = jax.jit(exp.call)
+        options = compiler_options(jax.default_backend()) if self.options(statics) else None
+        call = jax.jit(exp.call, compiler_options=options)
         with _lock:
             self.loaded[key], self.stored[sig] = call, True
         return call
 
 
-def persistent(fn: Callable | None = None, *, static_argnames: tuple[str, ...] = ()):
+def persistent(fn: Callable | None = None, *, static_argnames: tuple[str, ...] = (),
+               options: Callable[[dict], bool] | None = None):
     """Decorator form of :class:`Persistent` (``@persistent`` or
     ``@persistent(static_argnames=("n",))``)."""
     if fn is None:
-        return functools.partial(persistent, static_argnames=static_argnames)
-    return Persistent(fn, static_argnames)
+        return functools.partial(persistent, static_argnames=static_argnames, options=options)
+    return Persistent(fn, static_argnames, options)

@@ -95,7 +95,9 @@ def test_refilling_equals_batches_run_to_the_end():
 
 def _blocks_to_the_end(X, w, atoms, a, b, cfg, unit):
     """The engine's block program (``BLOCK`` steps per block) run until every frame stops."""
-    blk = importlib.import_module("sdm_jax.lift")._sdm_block
+    lift_module = importlib.import_module("sdm_jax.lift")
+    blk = lift_module._sdm_block
+    cfg = lift_module._decided_metric(atoms, b, cfg)   # the program solve_frames runs
     row = alt.init(atoms, jnp.float64, cfg)
     # host (NumPy) arguments, as the engine passes them: a device array is committed to its
     # device, and jit compiles committed arguments into a program of their own (8 s here)

@@ -77,10 +77,14 @@ def test_matches_numpy_reference(problem):
 
 
 def test_float32_agrees_with_float64(problem):
+    """Plain alternation (``anderson=0``): the accelerated loop's path depends on rounding (a
+    proposal accepted or not), so on this non-convex problem float32 and float64 can end in
+    different local minima from the same start (docs/performance.md, "What makes it fast")."""
     d32 = _dict(problem, dtype=jnp.float32)
-    r32 = lift(problem["X"], d32, alpha=0.05, beta=0.5, max_iter=500, tol=1e-7)
+    r32 = lift(problem["X"], d32, alpha=0.05, beta=0.5, max_iter=500, tol=1e-7, anderson=0)
     with jax.enable_x64(True):
-        r64 = lift(problem["X"], _dict(problem), alpha=0.05, beta=0.5, dtype="float64", **TIGHT)
+        r64 = lift(problem["X"], _dict(problem), alpha=0.05, beta=0.5, dtype="float64",
+                   anderson=0, **TIGHT)
     assert r32.pose3d.dtype == np.float32 and r64.pose3d.dtype == np.float64
     # float32 stops at a relative objective change near its rounding level; the poses agree
     # to a small fraction of their size (stated tolerance: 1e-3 relative RMS)

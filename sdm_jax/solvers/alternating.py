@@ -62,6 +62,9 @@ class Atoms(NamedTuple):
         return self.Bu.shape[1] // 3
 
 
+_METRICS = ("auto", "gauss_jordan", "spectral")
+
+
 class Config(eqx.Module):
     """Solver settings (a pytree).
 
@@ -85,10 +88,16 @@ class Config(eqx.Module):
     # Anderson memory of the outer (camera) iteration; 0: plain alternation (Algorithm 1)
     anderson: int = eqx.field(static=True, default=3)
     fixed_inner: bool = eqx.field(static=True, default=False)
+    # the ridge metric's inverse (_metric): "auto" decides per call in the program (both
+    # branches traced and compiled); "gauss_jordan" or "spectral" when the caller has decided
+    # with gauss_jordan_metric already, as lift does on the host
+    metric: str = eqx.field(static=True, default="auto")
 
     def __check_init__(self):
         if self.rotation not in ("exact", "svd", "ls"):
             raise ValueError(f"unknown rotation {self.rotation!r}; use 'exact', 'svd' or 'ls'")
+        if self.metric not in _METRICS:
+            raise ValueError(f"unknown metric {self.metric!r}; use one of {_METRICS}")
 
     def replace(self, **changes) -> Config:
         """A copy with ``changes`` applied (field names as in the class)."""
@@ -217,17 +226,18 @@ def gauss_jordan_metric(beta, Gv):
     return beta > 1e3 * xp.finfo(Gv.dtype).eps * xp.maximum(xp.trace(Gv), 1.0)
 
 
-def _metric(Gv_t, beta, Gv):
+def _metric(Gv_t, beta, Gv, kind: str = "auto"):
     """``(M, Ainv)``: ``M = beta (Gv_t + beta I)^-1`` and ``(Gv_t + beta I)^+``, both ``(2P, 2P)``.
 
     Gauss-Jordan when ``beta`` is safely positive relative to the dictionary's scale (the usual
     case: fused vector work); the spectral :class:`RidgeFactor` (pseudo-inverse limit) otherwise,
-    e.g. ``beta = 0``. The test uses only the shared dictionary and ``beta``, so under ``vmap``
-    over frames it stays a real branch, not a select that would run both.
+    e.g. ``beta = 0``. With ``kind="auto"`` the test (:func:`gauss_jordan_metric`) runs in the
+    program; it uses only the shared dictionary and ``beta``, so under ``vmap`` over frames it
+    stays a real branch, not a select that would run both. ``"gauss_jordan"`` or ``"spectral"``
+    (:attr:`Config.metric`) builds that branch alone: a smaller program, traced faster.
     """
     m = Gv_t.shape[0]
     eye = jnp.eye(m, dtype=Gv_t.dtype)
-    fast_ok = gauss_jordan_metric(beta, Gv)
 
     def fast(Gv_t):
         Ainv = spd_inverse(Gv_t + beta * eye)
@@ -237,7 +247,11 @@ def _metric(Gv_t, beta, Gv):
         f = RidgeFactor(Gv_t, beta)
         return (f.U * f.metric) @ f.U.T, (f.U * f.inv) @ f.U.T
 
-    return jax.lax.cond(fast_ok, fast, exact, Gv_t)
+    if kind == "gauss_jordan":
+        return fast(Gv_t)
+    if kind == "spectral":
+        return exact(Gv_t)
+    return jax.lax.cond(gauss_jordan_metric(beta, Gv), fast, exact, Gv_t)
 
 
 def working_set_size(config: Config, num_joints: int) -> int:
@@ -320,7 +334,7 @@ def coefficient_step(X, S, R, atoms: Atoms, alpha, beta, cu0, config: Config):
     Au = lambda c: _apply_S(_rmul(R, (c @ atoms.Bu).reshape(3, P)), S).reshape(-1)   # (K,)->(2P,)
     AuT = lambda r: atoms.Bu @ _rmul(R.T, _apply_St(r.reshape(2, P), S)).reshape(-1)  # (2P,)->(K,)
     if atoms.Bv.shape[0] > 0:
-        M, Ainv = _metric(projected_gram(atoms.Gv, R, S), beta, atoms.Gv)
+        M, Ainv = _metric(projected_gram(atoms.Gv, R, S), beta, atoms.Gv, config.metric)
         metric = lambda r: _matvec(M, r)
     else:
         M = None
