@@ -99,21 +99,17 @@ def map_chunks(fn: Callable, arrays, chunk: int, mesh: Mesh | None = None):
 
 
 class _Queue:
-    """Frame indices handed out in order to the engine's threads (thread-safe)."""
+    """Frame indices ``(n,)`` handed out in order, to one engine thread."""
 
-    def __init__(self, n):
-        self.n, self.next = n, 0
-        self.lock = threading.Lock()
+    def __init__(self, indices):
+        self.indices, self.next = np.asarray(indices), 0
 
     def take(self, k):
-        with self.lock:
-            lo = self.next
-            self.next = min(self.n, lo + k)
-            return np.arange(lo, self.next)
+        lo, self.next = self.next, min(self.indices.size, self.next + k)
+        return self.indices[lo:self.next]
 
     def remaining(self):
-        with self.lock:
-            return self.n - self.next
+        return self.indices.size - self.next
 
 
 def _in_callers_context(fn):
@@ -152,10 +148,13 @@ def run(block: Callable, start: Callable, inputs: tuple, *, batch_size: int,
 
     A finished frame's slot is handed to the next waiting frame, and the batch shrinks once the
     queue is empty. With ``threads > 1`` that many threads each run their own batch of slots,
-    refilled from one shared queue; a batch row's arithmetic does not depend on the other rows,
-    so the result equals one thread's. Programs with batched LAPACK calls must run with
-    ``threads=1``: XLA CPU can deadlock when two threads run them at once
-    (``benchmarks/lapack_threads_hang.py``).
+    refilled from their own share of the frames (thread ``t`` takes frames ``t, t + threads,
+    ...``). A batch row's arithmetic does not depend on the other rows, but it can depend on the
+    batch size (another program, rounded differently), and which frames a thread still runs when
+    its batch shrinks depends only on its share: so the result does not depend on the threads'
+    timing, and a repeated run gives the same result (docs/performance.md, "Multi-core").
+    Programs with batched LAPACK calls must run with ``threads=1``: XLA CPU can deadlock when two
+    threads run them at once (``benchmarks/lapack_threads_hang.py``).
 
     Args:
       block: ``(state, *inputs) -> (state, done)`` or ``(state, done, steps)`` on a batch of
@@ -179,7 +178,7 @@ def run(block: Callable, start: Callable, inputs: tuple, *, batch_size: int,
     n_dev = 1 if mesh is None else mesh.devices.size
     threads = 1 if mesh is not None else max(1, min(int(threads), -(-F // 16)))
     put = placer(mesh)
-    queue = _Queue(F)
+    queues = [_Queue(np.arange(t, F, threads)) for t in range(threads)]
     own_bar = progress and bar is None
     if own_bar:
         from tqdm.auto import tqdm
@@ -191,7 +190,8 @@ def run(block: Callable, start: Callable, inputs: tuple, *, batch_size: int,
     compiled = threading.Event()
     B0 = multiple(bucket(-(-F // threads), batch_size), n_dev)
 
-    def work(first):
+    def work(t):
+        first, queue = t == 0, queues[t]
         B = B0
         # shrinking a batch of 64 to 16 would compile one more program to save less
         floor = 16 if B >= 256 else B
@@ -243,9 +243,9 @@ def run(block: Callable, start: Callable, inputs: tuple, *, batch_size: int,
                     xs = [x[keep] for x in xs]
                     B = nb
 
-    def guarded(first):
+    def guarded(t):
         try:
-            work(first)
+            work(t)
         except BaseException as e:  # noqa: BLE001 - re-raised in the caller's thread
             errors.append(e)
         finally:
@@ -253,11 +253,11 @@ def run(block: Callable, start: Callable, inputs: tuple, *, batch_size: int,
 
     try:
         if threads == 1:
-            work(True)
+            work(0)
         else:
             target = _in_callers_context(guarded)
-            pool = [threading.Thread(target=target, args=(i == 0,), daemon=True)
-                    for i in range(threads)]
+            pool = [threading.Thread(target=target, args=(t,), daemon=True)
+                    for t in range(threads)]
             for t in pool:
                 t.start()
             for t in pool:

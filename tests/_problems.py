@@ -85,3 +85,15 @@ def write_tiny_cmu(path, frames: int = 16):
     seqs["test/walking/d"] = full * np.nan
     np.savez(path, **{k: v.astype(np.float32) for k, v in seqs.items()})
     return path
+
+
+def example_frames(frames: int, seed: int = 0) -> np.ndarray:
+    """``(frames, 2, 15)`` float32 2D joints (pixels): the shipped CMU walking example tiled,
+    each copy moved by 1-pixel noise so that no two frames are equal."""
+    from importlib import resources
+
+    ref = resources.files("sdm_jax") / "assets" / "example_cmu_walking.npz"
+    with resources.as_file(ref) as p, np.load(p) as f:
+        x = f["x2d"].astype(np.float64)
+    x = np.concatenate([x] * (-(-frames // len(x))))[:frames]
+    return (x + np.random.default_rng(seed).normal(0.0, 1.0, x.shape)).astype(np.float32)

@@ -17,7 +17,7 @@ from scipy.spatial.transform import Rotation
 from sdm_jax import Dictionary, engine, lift
 from sdm_jax.lift import LiftOptions, concat_results, lift_stream, solve_frames
 from sdm_jax.solvers import alternating as alt
-from tests._problems import unit_atoms
+from tests._problems import example_frames, unit_atoms
 
 lift_module = importlib.import_module("sdm_jax.lift")  # the module; sdm_jax.lift is the function
 
@@ -169,7 +169,7 @@ def test_beta_zero_uses_pseudo_inverse_branch():
 
 @pytest.mark.parametrize("weights", ["unit", "random"])
 def test_threads_sharing_the_queue_equal_one_thread(weights):
-    """Three threads with their own batches, refilled from one queue, give each frame the
+    """Three threads with their own batches, each refilled from its share of the frames, give each frame the
     result one thread gives at the same batch size: a batch row's arithmetic does not depend on
     the other rows. Also checks that the caller's ``enable_x64`` (thread-local in JAX) reaches
     the worker threads. (Against per-frame solves, batch 16 instead of 64 moves flat frames'
@@ -190,6 +190,42 @@ def test_threads_sharing_the_queue_equal_one_thread(weights):
     np.testing.assert_allclose(three.objective, one.objective, rtol=1e-12)
     np.testing.assert_allclose(three.cu, one.cu, rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(three.R, one.R, rtol=1e-10, atol=1e-12)
+
+
+def test_each_thread_refills_from_its_own_share_of_the_frames():
+    """Thread ``t`` of ``T`` runs frames ``t, t + T, ...`` and no others, whatever the threads'
+    timing: which frames are still running when a thread's batch shrinks (another program,
+    rounded differently) then depends on the frames alone, so a repeated run repeats every
+    result. The block is a stand-in that finishes frame ``i`` after ``i % 5 + 1`` steps."""
+    import threading
+    seen, lock = {}, threading.Lock()
+
+    def block(state, frame):
+        with lock:
+            seen.setdefault(threading.current_thread().name, set()).update(frame.tolist())
+        steps = state["steps"] + 1
+        return {"steps": steps}, steps >= frame % 5 + 1
+
+    F, T = 203, 3
+    out = engine.run(block, lambda idx: {"steps": np.zeros(idx.size, np.int64)},
+                     (np.arange(F),), batch_size=16, threads=T)
+    np.testing.assert_array_equal(out["steps"], np.arange(F) % 5 + 1)
+    shares = sorted(sorted(frames) for frames in seen.values())
+    assert shares == [list(range(t, F, T)) for t in range(T)]
+
+
+@pytest.mark.slow
+def test_a_repeated_lift_with_threads_gives_the_same_result():
+    """``lift`` with two engine threads, the shipped dictionary and float32, run three times on
+    600 frames (batches of 256 that shrink to 64 and 16 at the end): the same result every time.
+    With one queue shared by the threads, 44-48 of 1,000 Human3.6M frames came out different on
+    every repeat (docs/performance.md, "Multi-core")."""
+    x = example_frames(600)
+    d = Dictionary.default("sdm")
+    runs = [lift(x, d, threads=2) for _ in range(3)]
+    for r in runs[1:]:
+        np.testing.assert_array_equal(r.pose3d, runs[0].pose3d)
+        np.testing.assert_array_equal(r.iterations, runs[0].iterations)
 
 
 def _test_dictionary():
