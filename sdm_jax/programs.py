@@ -14,8 +14,9 @@ the static arguments, the JAX version, the backend and a hash of this package's 
 changed solver never runs an old program. Without a compilation cache, under a trace, with
 arguments on several devices, or when exporting fails, the function runs as plain ``jax.jit``.
 
-Every program here, stored or not, is compiled with :func:`compiler_options` (on CPU, XLA's
-loop emitters instead of its newer MLIR fusion emitters: docs/performance.md, "Compilation").
+Programs made here (:func:`jit`, :func:`persistent`), stored or not, are compiled with
+:func:`compiler_options` unless they say otherwise (on CPU: XLA's loop emitters instead of its
+newer MLIR fusion emitters; docs/performance.md, "Compilation").
 """
 
 from __future__ import annotations
@@ -37,8 +38,8 @@ from jax import export
 _log = logging.getLogger(__name__)
 _FOLDER = "sdm_jax_exports"
 _lock = threading.Lock()
-# XLA CPU's MLIR fusion emitters took a third longer to compile the solver's block (about 300
-# small fused kernels) than its older loop emitters, and the programs ran no faster
+# XLA CPU's MLIR fusion emitters took about 1.4x as long as its older loop emitters to compile
+# the solver's block (about 300 small fused kernels), for programs that ran as fast
 # (docs/performance.md, "Compilation")
 _BACKEND_OPTIONS = {"cpu": {"xla_cpu_use_fusion_emitters": False}}
 

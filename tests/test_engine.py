@@ -93,6 +93,23 @@ def test_refilling_equals_batches_run_to_the_end():
     np.testing.assert_array_equal(out.R, ref.R)
 
 
+@pytest.mark.parametrize("weights", ["unit", "random"])
+def test_a_permuted_batch_gives_every_frame_the_same_bits(weights):
+    """A frame's arithmetic does not depend on its slot: the block program run on a batch in
+    another order gives every frame the same bits, with unit and with per-joint weights. (XLA
+    CPU's loop emitters break this with weights, hence ``_sdm_block``'s compiler options for
+    unit weights only; docs/performance.md, "Compilation".)"""
+    with jax.enable_x64(True):
+        X, w, atoms, cfg, a, b = _engine_problem(weights)
+        X, w = X[:BATCH], w[:BATCH]
+        perm = np.roll(np.arange(BATCH), 5)
+        unit = weights == "unit"
+        ref = _blocks_to_the_end(X, w, atoms, a, b, cfg, unit=unit)
+        out = _blocks_to_the_end(X[perm], w[perm], atoms, a, b, cfg, unit=unit)
+    for r, o in zip(ref, out):
+        np.testing.assert_array_equal(o[np.argsort(perm)], r)
+
+
 def _blocks_to_the_end(X, w, atoms, a, b, cfg, unit):
     """The engine's block program (``BLOCK`` steps per block) run until every frame stops."""
     lift_module = importlib.import_module("sdm_jax.lift")

@@ -69,6 +69,31 @@ def test_a_loaded_program_is_found_by_shape_and_dtype(cache_dir):
     assert len(traces) == 2 and len(list(cache_dir.glob("*.jaxexport"))) == 2
 
 
+def test_compiler_options_an_xla_does_not_know_are_dropped(monkeypatch):
+    """The CPU's options are accepted by this XLA; an option it does not know gives ``None``
+    (XLA's defaults) instead of failing every program; a backend without options gives
+    ``None``. (``__wrapped__``: the function behind its per-backend cache.)"""
+    assert programs.compiler_options.__wrapped__("cpu") == {"xla_cpu_use_fusion_emitters": False}
+    monkeypatch.setitem(programs._BACKEND_OPTIONS, "cpu", {"xla_cpu_no_such_option": True})
+    assert programs.compiler_options.__wrapped__("cpu") is None
+    assert programs.compiler_options.__wrapped__("tpu") is None
+
+
+def test_jitted_takes_the_options_at_top_level_and_none_under_a_trace():
+    """``programs.jit`` compiles with the backend's options when called directly and is a plain
+    nested ``jit`` under ``grad`` or ``vmap`` (JAX refuses options on a nested jit); without
+    options (``options=False``) it never asks for them."""
+    f = programs.jit(lambda x, n: jnp.sin(x) * n, static_argnames=("n",))
+    x = jnp.linspace(0.0, 1.0, 5)
+    np.testing.assert_allclose(f(x, 2), 2 * np.sin(np.linspace(0.0, 1.0, 5)), rtol=1e-6)
+    np.testing.assert_allclose(jax.grad(lambda x: f(x, 2).sum())(x), 2 * np.cos(x), rtol=1e-6)
+    np.testing.assert_allclose(jax.vmap(lambda x: f(x, 3))(x), 3 * np.sin(x), rtol=1e-6)
+    assert set(f.by_backend) == {jax.default_backend(), None}
+    plain = programs.Jitted(lambda x: x + 1, options=False)
+    plain(x)
+    assert set(plain.by_backend) == {None}
+
+
 def test_a_changed_package_source_is_a_different_program(cache_dir, monkeypatch):
     f, traces = _counted()
     x, y = np.arange(4.0, dtype=np.float32), np.ones((2, 3), np.float32)

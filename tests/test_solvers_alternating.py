@@ -90,6 +90,27 @@ def test_coefficient_step_is_exact(coef):
             assert viol < 1e-7
 
 
+def test_a_decided_metric_is_the_branch_auto_takes():
+    """``Config.metric="gauss_jordan"`` / ``"spectral"`` (lift decides on the host) build one
+    branch of the ridge metric: each equals what ``"auto"`` computes where its test picks that
+    branch (beta 0.7, and beta 0 where only the spectral form is defined), and an unknown name
+    is refused."""
+    rng = np.random.default_rng(5)
+    with jax.enable_x64(True):
+        _, _, X, atoms = _random_frame(rng)
+        R = jnp.asarray(np.linalg.qr(rng.normal(size=(3, 3)))[0][:2])
+        step = jax.jit(lambda beta, cfg: alt.coefficient_step(
+            jnp.asarray(X), None, R, atoms, 0.05, beta, jnp.zeros(atoms.Bu.shape[0]), cfg),
+            static_argnums=1)
+        for beta, kind in ((0.7, "gauss_jordan"), (0.0, "spectral")):
+            assert bool(alt.gauss_jordan_metric(beta, np.asarray(atoms.Gv))) == (kind != "spectral")
+            auto, decided = step(beta, alt.Config()), step(beta, alt.Config(metric=kind))
+            for a, d in zip(auto[:2], decided[:2]):
+                np.testing.assert_allclose(np.asarray(d), np.asarray(a), rtol=1e-9, atol=1e-12)
+    with pytest.raises(ValueError, match="unknown metric 'cholesky'"):
+        alt.Config(metric="cholesky")
+
+
 @pytest.mark.parametrize("weighted", [False, True])
 def test_working_set_lasso_reaches_the_full_lasso(weighted):
     """With K far above the working set (2P + 8 = 26 of 150 atoms), repeated coefficient steps
