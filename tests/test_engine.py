@@ -185,10 +185,10 @@ def test_beta_zero_uses_pseudo_inverse_branch():
 
 
 @pytest.mark.parametrize("weights", ["unit", "random"])
-def test_threads_sharing_the_queue_equal_one_thread(weights):
-    """Three threads with their own batches, each refilled from its share of the frames, give each frame the
-    result one thread gives at the same batch size: a batch row's arithmetic does not depend on
-    the other rows. Also checks that the caller's ``enable_x64`` (thread-local in JAX) reaches
+def test_threads_with_their_own_shares_equal_one_thread(weights):
+    """Three threads with their own batches, each refilled from its share of the frames, give
+    each frame the result one thread gives at the same batch size: a batch row's arithmetic
+    does not depend on the other rows. Also checks that the caller's ``enable_x64`` (thread-local in JAX) reaches
     the worker threads. (Against per-frame solves, batch 16 instead of 64 moves flat frames'
     codes by up to 1e-3 at objectives equal to 3e-7, as in float32 at tol 1e-6; hence the
     comparison at equal batch size.)"""
