@@ -77,8 +77,8 @@ class Jitted:
         backend = None if traced or not self.options else jax.default_backend()
         f = self.by_backend.get(backend)
         if f is None:
-            f = jax.jit(self.fn, compiler_options=backend and compiler_options(backend),
-                        **self.kwargs)
+            options = None if backend is None else compiler_options(backend)
+            f = jax.jit(self.fn, compiler_options=options, **self.kwargs)
             with _lock:
                 self.by_backend[backend] = f
         return f(*args, **kwargs)
