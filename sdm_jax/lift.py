@@ -31,9 +31,9 @@ from sdm_jax._checks import as_array, check_cameras, nonneg_scalar, positive_int
 from sdm_jax.camera import complete_rotation, residual_operator
 from sdm_jax.dictionary import DEFAULT_INIT, Dictionary, resolve_hyperparameters
 from sdm_jax.programs import jit, persistent
-from sdm_jax.skeletons import get_skeleton
+from sdm_jax.skeletons import bone_matrix, bone_proportions, get_skeleton
 from sdm_jax.solvers import alternating as alt
-from sdm_jax.solvers import temporal
+from sdm_jax.solvers import bones, temporal
 from sdm_jax.solvers.convex import convex_init, convex_relaxation
 from sdm_jax.solvers.pmp import pmp
 from sdm_jax.solvers.rotation import shape_camera
@@ -98,6 +98,16 @@ class LiftOptions:
       each process a contiguous share of the frames (``np.array_split``) to lift on its own
       devices; gather: then every process gets every frame's result (``True``) or only its
       share (``False``).
+    bone_prior: ``None`` (the default: the SDM alone), ``"sequence"`` or ``(P - 1,)`` bone
+      proportions (:func:`~sdm_jax.skeletons.bone_proportions` of mocap, or a subject's bone
+      lengths in any unit). With a prior, each frame's SDM solution is refined under the
+      objective plus ``bone_weight/2 sum_b (|bone_b| - l_b)^2`` (:mod:`sdm_jax.solvers.bones`),
+      ``l`` the proportions times the frame's summed bone length. ``"sequence"`` estimates the
+      proportions from the SDM solutions themselves (their median, left/right symmetric), per
+      person: all frames, or each label of ``lift``'s ``bone_groups``. Needs the dictionary's
+      skeleton and ``method`` ``"sdm"`` or ``"sr"``.
+    bone_weight: the prior's weight (normalised units), chosen on a validation subject
+      (docs/accuracy-gap.md, section 5d).
     """
 
     max_iter: int = 1000
@@ -116,6 +126,8 @@ class LiftOptions:
     threads: int | None = None
     mesh: object = None
     gather: bool = True
+    bone_prior: object = None
+    bone_weight: float = 3.0
 
     def checked(self) -> LiftOptions:
         """A copy with every field validated and the ``None`` defaults resolved."""
@@ -126,6 +138,19 @@ class LiftOptions:
                 raise ValueError(f"{name} must be a finite number >= 0, got {v}")
         if self.rotation not in ROTATIONS:
             raise ValueError(f"unknown rotation {self.rotation!r}; use one of {ROTATIONS}")
+        if not (np.isfinite(self.bone_weight) and self.bone_weight > 0):
+            raise ValueError(f"bone_weight must be a finite number > 0, got {self.bone_weight}")
+        prior = self.bone_prior
+        if isinstance(prior, str):
+            if prior != "sequence":
+                raise ValueError(f"unknown bone_prior {prior!r}; use None, 'sequence' or an "
+                                 "array of bone proportions")
+        elif prior is not None:
+            prior = as_array(prior, "bone_prior")
+            if prior.ndim != 1 or np.any(prior <= 0):
+                raise ValueError(f"bone_prior must be a 1-D array of positive bone proportions "
+                                 f"or lengths, got shape {prior.shape}")
+            prior = tuple(float(v) for v in prior / prior.sum())
         cpu = jax.default_backend() == "cpu"
         batch = (256 if cpu else 4096) if self.batch_size is None else self.batch_size
         # a frame that stops inside a block holds its slot to the block's end: short blocks
@@ -142,7 +167,8 @@ class LiftOptions:
             working_set=(None if self.working_set is None
                          else _nonneg_int(self.working_set, "working_set")),
             anderson=_nonneg_int(self.anderson, "anderson"), dtype=_resolve_dtype(self.dtype),
-            mesh=engine.resolve_mesh(self.mesh), gather=bool(self.gather))
+            mesh=engine.resolve_mesh(self.mesh), gather=bool(self.gather), bone_prior=prior,
+            bone_weight=float(self.bone_weight))
 
     def config(self) -> alt.Config:
         return alt.Config(max_iter=int(self.max_iter), tol=float(self.tol),
@@ -565,7 +591,7 @@ def _plan_init(init, method, dictionary, F):
 
 def lift(x2d, dictionary: Dictionary, *, alpha: float | None = None, beta: float | None = None,
          method: str = "sdm", init=DEFAULT_INIT, weights=None, options: LiftOptions | None = None,
-         progress: bool = False, **option_overrides) -> LiftResult:
+         progress: bool = False, bone_groups=None, **option_overrides) -> LiftResult:
     """Lift 2D joints to 3D with the SDM (or a baseline).
 
     Args:
@@ -595,8 +621,11 @@ def lift(x2d, dictionary: Dictionary, *, alpha: float | None = None, beta: float
       options: :class:`LiftOptions` (solver and batching settings); ``option_overrides``: any
         of its fields as keywords (``max_iter=300``, ``dtype=jnp.float64``, ...), applied on top.
       progress: show a progress bar.
+      bone_groups: ``(F,)`` labels (any hashable values): frames with the same label are one
+        person, for ``bone_prior="sequence"`` (default: all frames are one person).
     Returns:
       :class:`LiftResult` (NumPy arrays; a leading axis of 1 is kept for a single frame input).
+      With a ``bone_prior``, ``objective`` includes the bone term.
     Raises:
       ValueError: bad shapes, NaN/inf, unknown options (before anything is traced);
       TypeError: called under ``jax.grad`` / ``jit`` / ``vmap`` (use
@@ -617,6 +646,11 @@ def lift(x2d, dictionary: Dictionary, *, alpha: float | None = None, beta: float
         raise ValueError("method='sdm' needs a dictionary with a deformation part Bv; this one is "
                          "an SR dictionary (use method='sr')")
     init, Ybar = _plan_init(init, method, dictionary, X.shape[0])
+    prior = _plan_bone_prior(opts, method, dictionary, bone_groups, X.shape[0])
+    if prior is not None:
+        res = lift(X, dictionary, alpha=alpha, beta=beta, method=method, init=init, weights=w,
+                   options=dataclasses.replace(opts, bone_prior=None), progress=progress)
+        return _with_bone_prior(res, X, w, dictionary, alpha, beta, method, opts, *prior)
     if opts.mesh is not None and _mesh_processes(opts.mesh) != [jax.process_index()]:
         return _lift_across_processes(X, w, dictionary, alpha, beta, method, init, opts,
                                       progress)
@@ -644,6 +678,79 @@ def lift(x2d, dictionary: Dictionary, *, alpha: float | None = None, beta: float
                                    tuple(st), opts.batch_size)
     return _result(Y, Q, st.R, st.cu, st.cv, st.objective, st.iterations, st.converged, code,
                    scale, centre, dtype)
+
+
+def _plan_bone_prior(opts: LiftOptions, method, dictionary, groups, F):
+    """``None`` without a prior, else ``(skeleton, proportions, groups)``: proportions
+    ``(P - 1,)`` or ``"sequence"``, groups ``(F,)`` int labels."""
+    if opts.bone_prior is None:
+        if groups is not None:
+            raise ValueError("bone_groups applies only with bone_prior='sequence'")
+        return None
+    if method not in ("sdm", "sr"):
+        raise ValueError(f"bone_prior applies to method 'sdm' or 'sr', not {method!r}")
+    if dictionary.skeleton == "unknown":
+        raise ValueError("bone_prior needs the dictionary's skeleton (its bones); this "
+                         "dictionary has none")
+    sk = get_skeleton(dictionary.skeleton)
+    if opts.mesh is not None and not opts.gather and len(_mesh_processes(opts.mesh)) > 1:
+        raise ValueError("bone_prior over several processes needs gather=True")
+    props = opts.bone_prior
+    if not isinstance(props, str) and len(props) != sk.num_joints - 1:
+        raise ValueError(f"bone_prior has {len(props)} entries; skeleton {sk.name!r} has "
+                         f"{sk.num_joints - 1} bones (sdm_jax.skeletons.bone_matrix's order)")
+    if groups is None:
+        labels = np.zeros(F, np.int64)
+    else:
+        if props != "sequence":
+            raise ValueError("bone_groups applies only with bone_prior='sequence'")
+        g = np.asarray(groups)
+        if g.shape != (F,):
+            raise ValueError(f"bone_groups must have one label per frame, shape ({F},), got "
+                             f"{g.shape}")
+        labels = np.unique(g, return_inverse=True)[1].reshape(F)
+    return sk, props, labels
+
+
+@jit(static_argnames=("unit",))
+def _bone_frames(X, w, R, cu, cv, props, atoms, alpha, beta, D, weight, step, unit):
+    def one(x, wi, r, u, v, p):
+        S = None if unit else residual_operator(wi)
+        return bones.refine(x, S, r, u, v, atoms, alpha, beta, D, p, weight, step)
+    return jax.vmap(one)(X, w, R, cu, cv, props)
+
+
+def _with_bone_prior(res: LiftResult, X, w, dictionary, alpha, beta, method, opts: LiftOptions,
+                     sk, props, labels) -> LiftResult:
+    """``res`` (an SDM or SR lift of ``X`` ``(F, 2, P)``) refined under the bone prior."""
+    dtype, F = opts.dtype, X.shape[0]
+    d = dictionary.astype(dtype)
+    atoms = alt.Atoms.build(np.asarray(d.Bu), np.asarray(d.Bv) if method == "sdm" else None)
+    D = bone_matrix(sk)
+    if isinstance(props, str):
+        ok = res.result != alt.RESULTS.nonfinite
+        per = np.empty((F, D.shape[1]))
+        for g in np.unique(labels):
+            sel = labels == g
+            keep = sel & ok
+            # a person with no finite solve keeps its frames (the refine leaves them as they are)
+            per[sel] = (bone_proportions(res.pose3d[keep], sk) if keep.any()
+                        else np.full(D.shape[1], 1.0 / D.shape[1]))
+    else:
+        per = np.broadcast_to(np.asarray(props), (F, D.shape[1]))
+    Xn = ((X - res.centre[:, :, None]) / res.scale[:, None, None]).astype(dtype)
+    step = bones.initial_step(atoms, D, beta, opts.bone_weight)
+    unit = bool(np.all(w == 1))
+    scalars = [jnp.asarray(v, dtype) for v in (alpha, beta, opts.bone_weight, step)]
+    fn = lambda *a: _bone_frames(*a, atoms, scalars[0], scalars[1], D.astype(dtype), scalars[2],
+                                 scalars[3], unit)
+    R, cu, cv, obj = engine.map_chunks(
+        fn, (Xn, w.astype(dtype), res.rotation, res.coef_sparse, res.coef_dense,
+             per.astype(dtype)), opts.batch_size)
+    Y = jax.vmap(alt.shape, in_axes=(None, 0, 0))(atoms, cu, cv)
+    Q = jax.vmap(complete_rotation)(R)
+    return _result(np.asarray(Y), np.asarray(Q), R, cu, cv, obj, res.iterations, res.converged,
+                   res.result, res.scale, res.centre, dtype)
 
 
 def _lift_across_processes(X, w, dictionary, alpha, beta, method, init, opts: LiftOptions,

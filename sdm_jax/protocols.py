@@ -437,8 +437,11 @@ def evaluate(protocol, dictionary, method: str = "sdm", alpha: float | None = No
         (alpha is not None) + (beta is not None)]
     alpha, beta = resolve_hyperparameters(dictionary, alpha, beta)
     t_lift = time.perf_counter()
+    # a sequence is one person: the bone prior's proportions are estimated per sequence
+    prior = (lift_options or {}).get("bone_prior")
+    groups = ps.keys if isinstance(prior, str) and prior == "sequence" else None
     res = lift(x2d, dictionary, alpha=alpha, beta=beta, method=method, init=init,
-               progress=progress, **(lift_options or {}))
+               progress=progress, bone_groups=groups, **(lift_options or {}))
     t_lift = time.perf_counter() - t_lift
     root = sk.root
     pred = _root_centre(np.asarray(res.pose3d_camera, np.float64), root)

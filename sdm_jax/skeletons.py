@@ -254,4 +254,59 @@ def from_coco17(keypoints, scores, dst):
     return x2d, weights
 
 
-__all__ = ["SKELETONS", "Skeleton", "convert", "correspondence", "from_coco17", "get_skeleton"]
+# -- bones ------------------------------------------------------------------------------------
+def bone_matrix(skeleton) -> np.ndarray:
+    """``(P, P - 1)`` float: column ``b`` is ``e_child - e_parent`` of bone ``b``, so ``Y @ D``
+    (``Y`` ``(3, P)``) are the bone vectors. Bones are ordered by their child joint (every
+    joint but the root, in joint order)."""
+    sk = get_skeleton(skeleton)
+    children = [j for j, p in enumerate(sk.parents) if p >= 0]
+    D = np.zeros((sk.num_joints, len(children)))
+    for b, j in enumerate(children):
+        D[j, b], D[sk.parents[j], b] = 1.0, -1.0
+    return D
+
+
+def mirrored_bones(skeleton) -> np.ndarray:
+    """``(P - 1,)`` int: each bone's left/right counterpart (itself for centre bones), in
+    :func:`bone_matrix`'s order."""
+    sk = get_skeleton(skeleton)
+    perm = sk.mirror_permutation()
+    children = [j for j, p in enumerate(sk.parents) if p >= 0]
+    return np.array([children.index(perm[j]) if sk.parents[perm[j]] == perm[sk.parents[j]]
+                     else b for b, j in enumerate(children)])
+
+
+def bone_lengths(poses, skeleton) -> np.ndarray:
+    """``(F, P - 1)`` bone lengths of ``(F, 3, P)`` (or ``(3, P)``: ``(P - 1,)``) poses, in their
+    unit, in :func:`bone_matrix`'s order."""
+    D = bone_matrix(skeleton)
+    Y = as_array(poses, "poses", finite=False)   # a failed frame has NaN bones, not an error
+    if Y.ndim not in (2, 3) or Y.shape[-2:] != (3, D.shape[0]):
+        raise ValueError(f"poses must be (F, 3, {D.shape[0]}) or (3, {D.shape[0]}) for skeleton "
+                         f"{get_skeleton(skeleton).name!r}, got {Y.shape}")
+    return np.linalg.norm(Y @ D, axis=-2)
+
+
+def bone_proportions(poses, skeleton, *, symmetric: bool = True) -> np.ndarray:
+    """A body's proportions: each bone's share of the summed bone length, ``(P - 1,)``, summing
+    to 1 (scale-free, so any unit and any weak-perspective scale give the same shares).
+
+    The median share over the frames of ``(F, 3, P)`` poses (non-finite or all-zero frames
+    left out); ``symmetric`` averages each left/right pair (:func:`mirrored_bones`). From
+    mocap of a population it is an anthropometric prior; from one person's lifted frames it
+    estimates that person's proportions (:class:`sdm_jax.LiftOptions` ``bone_prior``).
+    """
+    L = np.atleast_2d(bone_lengths(poses, skeleton))
+    total = L.sum(axis=1, keepdims=True)
+    ok = np.isfinite(total[:, 0]) & (total[:, 0] > 0)
+    if not ok.any():
+        raise ValueError("bone_proportions: no frame with finite, non-zero bones")
+    share = np.median(L[ok] / total[ok], axis=0)
+    if symmetric:
+        share = 0.5 * (share + share[mirrored_bones(skeleton)])
+    return share / share.sum()
+
+
+__all__ = ["SKELETONS", "Skeleton", "bone_lengths", "bone_matrix", "bone_proportions", "convert",
+           "correspondence", "from_coco17", "get_skeleton", "mirrored_bones"]

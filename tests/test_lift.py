@@ -290,3 +290,72 @@ def test_the_cached_start_is_alt_init_on_the_host():
             assert isinstance(a, np.ndarray) and not a.flags.writeable
             assert a.dtype == b.dtype
             np.testing.assert_array_equal(a, np.asarray(b))
+
+
+# -- the bone prior ---------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def walking():
+    from tests._problems import example_frames
+
+    return example_frames(32), Dictionary.default("sdm")
+
+
+def _proportions(res):
+    from sdm_jax.skeletons import bone_lengths
+
+    L = bone_lengths(res.pose3d, "cmu15")
+    return L / L.sum(axis=1, keepdims=True)
+
+
+def test_sequence_bone_prior_pulls_every_frame_to_one_set_of_proportions(walking):
+    from sdm_jax.skeletons import bone_proportions
+
+    x, d = walking
+    plain = lift(x, d)
+    res = lift(x, d, bone_prior="sequence")
+    target = bone_proportions(plain.pose3d, "cmu15")
+    assert res.pose3d.shape == plain.pose3d.shape and np.all(np.isfinite(res.pose3d))
+    before = np.abs(_proportions(plain) - target).mean()
+    after = np.abs(_proportions(res) - target).mean()
+    assert after < 0.75 * before
+    # it refines the SDM solution: the 2D fit stays close (normalised units)
+    r = np.einsum("fij,fjp->fip", res.rotation, res.pose3d) - (x - res.centre[:, :, None])
+    r0 = np.einsum("fij,fjp->fip", plain.rotation, plain.pose3d) - (x - plain.centre[:, :, None])
+    rms = lambda a: np.sqrt(np.mean((a - a.mean(axis=2, keepdims=True)) ** 2))
+    assert rms(r) < 2.0 * rms(r0) + 0.01 * np.ptp(x[:, 1], axis=1).mean()
+    np.testing.assert_array_equal(res.iterations, plain.iterations)
+
+
+def test_given_proportions_and_groups(walking):
+    from sdm_jax.skeletons import bone_proportions
+
+    x, d = walking
+    plain = lift(x, d)
+    props = bone_proportions(plain.pose3d, "cmu15")
+    # given proportions equal to the sequence's estimate: the same refinement
+    np.testing.assert_allclose(lift(x, d, bone_prior=props).pose3d,
+                               lift(x, d, bone_prior="sequence").pose3d, rtol=1e-5, atol=1e-3)
+    # two people, each its own estimate: the same as lifting each alone
+    two = np.concatenate([x[:16], x[16:]])
+    both = lift(two, d, bone_prior="sequence", bone_groups=np.repeat(["a", "b"], 16))
+    alone = lift(x[16:], d, bone_prior="sequence")
+    np.testing.assert_allclose(both.pose3d[16:], alone.pose3d, rtol=1e-5, atol=1e-3)
+
+
+def test_bone_prior_refusals(walking, problem):
+    x, d = walking
+    for kw, match in [({"bone_prior": "sometimes"}, "unknown bone_prior"),
+                      ({"bone_prior": np.ones(3)}, "14 bones"),
+                      ({"bone_prior": -np.ones(14)}, "positive bone proportions"),
+                      ({"bone_prior": np.full(14, np.nan)}, "bone_prior"),
+                      ({"bone_prior": "sequence", "bone_weight": 0.0}, "bone_weight"),
+                      ({"bone_prior": "sequence", "method": "convex"}, "method 'sdm' or 'sr'"),
+                      ({"bone_groups": np.zeros(32)}, "only with bone_prior='sequence'"),
+                      ({"bone_prior": np.ones(14), "bone_groups": np.zeros(32)},
+                       "only with bone_prior='sequence'"),
+                      ({"bone_prior": "sequence", "bone_groups": np.zeros(5)},
+                       "one label per frame")]:
+        with pytest.raises(ValueError, match=match):
+            lift(x, d, **kw)
+    with pytest.raises(ValueError, match="skeleton"):
+        lift(problem["X"], _dict(problem), bone_prior="sequence")

@@ -7,7 +7,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sdm_jax.skeletons import SKELETONS, convert, correspondence, from_coco17, get_skeleton
+from scipy.spatial.transform import Rotation
+
+from sdm_jax.skeletons import (SKELETONS, bone_lengths, bone_matrix, bone_proportions, convert,
+                               correspondence, from_coco17, get_skeleton, mirrored_bones)
 
 BODY = ("h36m17", "humaneva15", "cmu15")
 
@@ -154,3 +157,53 @@ def test_from_coco17_bad_input():
         from_coco17(kp, sc[:, :3], "cmu15")
     with pytest.raises(ValueError, match="body skeleton"):
         from_coco17(kp, sc, "coco17")
+
+
+# -- bones ------------------------------------------------------------------------------------
+@pytest.mark.parametrize("name", sorted(SKELETONS))
+def test_bone_matrix_and_mirror(name):
+    sk = get_skeleton(name)
+    D = bone_matrix(name)
+    assert D.shape == (sk.num_joints, sk.num_joints - 1)
+    np.testing.assert_array_equal(D.sum(axis=0), 0.0)      # each column: child minus parent
+    m = mirrored_bones(name)
+    np.testing.assert_array_equal(m[m], np.arange(m.size))   # an involution
+    # a mirrored bone joins the mirrored joints
+    perm, kids = sk.mirror_permutation(), [j for j, p in enumerate(sk.parents) if p >= 0]
+    for b, j in enumerate(kids):
+        assert kids[m[b]] == perm[j] or m[b] == b
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 10_000), scale=st.floats(0.01, 100.0))
+def test_bone_proportions_ignore_scale_rotation_and_translation(seed, scale):
+    rng = np.random.default_rng(seed)
+    Y = rng.normal(size=(5, 3, 17))
+    Q = Rotation.random(random_state=rng).as_matrix()
+    moved = scale * np.einsum("ij,fjp->fip", Q, Y) + rng.normal(size=(1, 3, 1))
+    for sym in (True, False):
+        a = bone_proportions(Y, "h36m17", symmetric=sym)
+        np.testing.assert_allclose(bone_proportions(moved, "h36m17", symmetric=sym), a,
+                                   rtol=1e-9)
+        np.testing.assert_allclose(a.sum(), 1.0)
+    a = bone_proportions(Y, "h36m17")
+    np.testing.assert_allclose(a, a[mirrored_bones("h36m17")])
+
+
+def test_bone_lengths_and_proportions_of_a_known_pose():
+    Y = np.zeros((3, 15))
+    sk = get_skeleton("cmu15")
+    for j, p in enumerate(sk.parents):       # every bone of length j + 1, along x
+        if p >= 0:
+            Y[:, j] = Y[:, p] + [j + 1.0, 0.0, 0.0] if p < j else Y[:, j]
+    L = bone_lengths(Y, "cmu15")
+    kids = [j for j, p in enumerate(sk.parents) if p >= 0]
+    np.testing.assert_allclose(L, np.array(kids) + 1.0)
+    np.testing.assert_allclose(bone_proportions(Y, "cmu15", symmetric=False), L / L.sum())
+    # frames without finite bones are left out; none at all is refused
+    two = np.stack([Y, np.full_like(Y, np.nan)])
+    np.testing.assert_allclose(bone_proportions(two, "cmu15", symmetric=False), L / L.sum())
+    with pytest.raises(ValueError, match="no frame with finite"):
+        bone_proportions(np.zeros((2, 3, 15)), "cmu15")
+    with pytest.raises(ValueError, match=r"\(F, 3, 15\)"):
+        bone_lengths(np.zeros((2, 15, 3)), "cmu15")

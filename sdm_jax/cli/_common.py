@@ -10,7 +10,7 @@ from importlib import resources
 import numpy as np
 
 from sdm_jax.dictionary import DEFAULT_ALPHA, DEFAULT_BETA, DEFAULT_INIT
-from sdm_jax.lift import INITS
+from sdm_jax.lift import INITS, LiftOptions
 
 INIT_HELP = (f"starting cameras (default: {DEFAULT_INIT}, i.e. learned when the dictionary holds "
              "a start camera network (sdm learn-start), else mean when it records its mean "
@@ -60,6 +60,23 @@ def add_solver_weights(p, *, shipped_only: bool = False) -> None:
 
 def add_init(p) -> None:
     p.add_argument("--init", choices=INITS, default=DEFAULT_INIT, help=INIT_HELP)
+
+
+def add_bone_prior(p, person: str) -> None:
+    """``--bone-prior`` and ``--bone-weight`` (sdm_jax.LiftOptions' fields and default)."""
+    p.add_argument("--bone-prior", choices=("none", "sequence"), default="none",
+                   help="sequence: refine every frame under its person's bone proportions, "
+                        f"estimated from the SDM solutions of {person} (median, left/right "
+                        "symmetric; sdm_jax.solvers.bones); none: the SDM alone (default)")
+    p.add_argument("--bone-weight", type=float, default=LiftOptions.bone_weight,
+                   help=f"weight of the bone prior (default {LiftOptions.bone_weight:g})")
+
+
+def bone_options(args) -> dict:
+    """The ``lift`` options of ``--bone-prior`` / ``--bone-weight``."""
+    if args.bone_prior == "none":
+        return {}
+    return {"bone_prior": args.bone_prior, "bone_weight": args.bone_weight}
 
 
 def hyperparameter_source(dictionary, alpha, beta) -> str:

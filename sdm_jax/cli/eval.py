@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from sdm_jax.cli._common import add_init, add_solver_weights
+from sdm_jax.cli._common import add_bone_prior, add_init, add_solver_weights, bone_options
 
 PROTOCOLS = ("h36m", "humaneva", "cmu")
 METHODS = ("sdm", "sr", "convex", "pmp")
@@ -47,6 +47,7 @@ def register(subparsers) -> argparse.ArgumentParser:
                         "convex with lambda = alpha")
     add_solver_weights(p)
     add_init(p)
+    add_bone_prior(p, "each sequence (h36m and humaneva: subject and action; cmu: one take)")
     p.add_argument("--max-iter", type=int, default=None,
                    help="outer iterations (default: lift's, 1000)")
     p.add_argument("--tol", type=float, default=None,
@@ -91,6 +92,7 @@ def run(args) -> int:
                   else Dictionary.default("sdm" if args.method == "sdm" else "sr"))
     lift_options = {k: v for k, v in (("max_iter", args.max_iter), ("tol", args.tol))
                     if v is not None}
+    lift_options.update(bone_options(args))
     result = evaluate(args.protocol, dictionary, args.method, args.alpha, args.beta, args.init,
                       progress=not args.no_progress, lift_options=lift_options,
                       **build_options(args))
@@ -99,7 +101,9 @@ def run(args) -> int:
     init = args.init if start == args.init else f"{args.init} ({start})"
     print(f"sdm eval: {args.protocol}, {result['frames']} frames, {dictionary!r}, "
           f"method={args.method} init={init} alpha={s['alpha']:g} beta={s['beta']:g} "
-          f"({s['hyperparameters_source']})")
+          f"({s['hyperparameters_source']})"
+          + ("" if args.bone_prior == "none"
+             else f", bone prior {args.bone_prior} (weight {args.bone_weight:g})"))
     print(format_table(result))
     print(f"{result['frames']} frames, {result['wall_time_s']:.1f} s")
     if args.out is not None:

@@ -10,7 +10,13 @@ from pathlib import Path
 
 import numpy as np
 
-from sdm_jax.cli._common import add_init, add_solver_weights, hyperparameter_source
+from sdm_jax.cli._common import (
+    add_bone_prior,
+    add_init,
+    add_solver_weights,
+    bone_options,
+    hyperparameter_source,
+)
 from sdm_jax.lift import DEFAULT_SMOOTHNESS, REFERENCE_FPS
 
 LIFT_EPILOG = """\
@@ -54,6 +60,7 @@ def register(subparsers) -> argparse.ArgumentParser:
                    help="solver (default: sdm if the dictionary has a deformation part, else sr)")
     add_solver_weights(p)
     add_init(p)
+    add_bone_prior(p, "each person's frames (--people all: per person id; otherwise all frames)")
     p.add_argument("--min-score", type=float, default=0.3,
                    help="keypoints with a lower confidence are missing (default 0.3)")
     p.add_argument("--people", choices=("best", "all"), default="best",
@@ -146,6 +153,8 @@ def run(args) -> int:
             raise ValueError("--temporal lifts one person's video: use --people best")
         if args.fps is not None and not (np.isfinite(args.fps) and args.fps > 0):
             raise ValueError(f"--fps must be a positive number, got {args.fps:g}")
+        if args.bone_prior != "none":
+            raise ValueError("--bone-prior applies to per-frame lifting, not --temporal")
     if args.plot is not None:
         from sdm_jax.viz import ANIMATION_SUFFIXES, STILL_SUFFIXES, animation_writer
 
@@ -173,7 +182,10 @@ def run(args) -> int:
           "max_iter": args.max_iter, "progress": not args.quiet}
     t0 = time.perf_counter()
     if args.temporal is None:
-        res = lift(frames.x2d, d, weights=frames.weights, **kw)
+        bones = bone_options(args)
+        if bones and args.people == "all":
+            bones["bone_groups"] = frames.person
+        res = lift(frames.x2d, d, weights=frames.weights, **kw, **bones)
     else:
         coco = (args.format or guess_format(args.input)) == "coco"
         frames = _time_order(frames, coco)
@@ -185,6 +197,8 @@ def run(args) -> int:
             "people": args.people,
             "hyperparameters_source": hyperparameter_source(d, args.alpha, args.beta),
             "skipped": [list(s) for s in frames.skipped]}
+    if args.bone_prior != "none":
+        meta["bone_prior"] = {"prior": args.bone_prior, "weight": args.bone_weight}
     if args.temporal is not None:
         meta["temporal"] = {"smoothness": args.temporal, "fps": args.fps}
     poses = io.from_lift(frames, res, method=method, alpha=alpha, beta=beta, metadata=meta)

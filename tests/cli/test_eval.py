@@ -64,3 +64,17 @@ def test_eval_needs_allow_pickle_for_humaneva(data, capsys):
                str(data / "humaneva/data_3d_humaneva15.npz"), "--max-frames", "4"])
     assert rc == 2
     assert "allow_pickle" in capsys.readouterr().err
+
+
+def test_eval_with_the_sequence_bone_prior(data, tmp_path, capsys):
+    out = tmp_path / "r.json"
+    argv = ["eval", "--protocol", "h36m", *PROTOCOL_ARGS["h36m"](data), "--max-frames", FRAMES,
+            "--max-iter", 100, "--bone-prior", "sequence", "--bone-weight", "2.5", "--out", out,
+            "--no-progress"]
+    assert main([str(a) for a in argv]) == 0
+    text = capsys.readouterr().out
+    assert "bone prior sequence (weight 2.5)" in text and "Average" in text
+    r = json.loads(out.read_text())
+    assert r["settings"]["lift_options"] == {"max_iter": 100, "bone_prior": "sequence",
+                                             "bone_weight": 2.5}
+    assert r["frames"] == FRAMES and 5.0 < r["pa_mpjpe_mm"] < 150.0

@@ -13,7 +13,7 @@ from sdm_jax import Dictionary, io
 from sdm_jax.cli import lift as cli_lift
 from sdm_jax.cli import main
 from sdm_jax.metrics import pa_mpjpe
-from sdm_jax.skeletons import get_skeleton
+from sdm_jax.skeletons import bone_lengths, get_skeleton, mirrored_bones
 
 from .conftest import FRAMES
 
@@ -140,6 +140,26 @@ def test_lift_csv_equals_npz(array_inputs, npz_lifted, tmp_path, example):
     assert pa_mm(pc, example[1]) < 45.0
 
 
+def _asymmetry(poses) -> float:
+    """Mean relative left/right difference of the bone lengths of ``io.Poses`` (F, P, 3)."""
+    L = bone_lengths(np.swapaxes(poses.pose3d, 1, 2), "cmu15")
+    mirror = mirrored_bones("cmu15")
+    return float(np.mean(np.abs(L - L[:, mirror]) / (L + L[:, mirror])))
+
+
+def test_lift_with_the_sequence_bone_prior(sdm, array_inputs, npz_lifted, tmp_path, example):
+    out = tmp_path / "bones.npz"
+    proc = sdm("lift", array_inputs / "x.npz", "--out", out, "--bone-prior", "sequence",
+               "--bone-weight", "3")
+    assert f"wrote {out}" in proc.stdout
+    poses, plain = io.load(out), io.load(npz_lifted)
+    check_poses(poses, FRAMES)
+    assert poses.metadata["bone_prior"] == {"prior": "sequence", "weight": 3.0}
+    # the prior's proportions are left/right symmetric: the lifted bones become so too
+    assert _asymmetry(poses) < 0.75 * _asymmetry(plain)
+    assert pa_mm(poses, example[1]) < 45.0
+
+
 # -- refusals, in process ----------------------------------------------------------------------
 def run(argv):
     parser = argparse.ArgumentParser(prog="sdm")
@@ -154,6 +174,7 @@ def run(argv):
     (["--temporal", "-1"], "--temporal must be a number >= 0"),
     (["--temporal", "--people", "all"], "--people best"),
     (["--temporal", "--fps", "0"], "--fps must be a positive number"),
+    (["--temporal", "--bone-prior", "sequence"], "--bone-prior applies to per-frame lifting"),
 ])
 def test_bad_options_fail_before_lifting(coco_file, extra, match):
     with pytest.raises(ValueError, match=match):
