@@ -40,8 +40,15 @@ from sdm_jax.metrics import mpjpe, n_mpjpe, pa_mpjpe
 from sdm_jax.nn import SDMLayer
 from sdm_jax.objective import compose, sdm_objective, sr_objective
 from sdm_jax.protocols import build_protocol, evaluate
-from sdm_jax.skeletons import (SKELETONS, Skeleton, bone_lengths, bone_proportions, convert,
-                               from_coco17, get_skeleton)
+from sdm_jax.skeletons import (
+    SKELETONS,
+    Skeleton,
+    bone_lengths,
+    bone_proportions,
+    convert,
+    from_coco17,
+    get_skeleton,
+)
 from sdm_jax.solvers.convex import ConvexResult, convex_init, convex_relaxation, prox_spectral_norm
 from sdm_jax.solvers.pmp import PMPResult, pmp
 from sdm_jax.solvers.rotation import shape_camera

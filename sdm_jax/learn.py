@@ -42,6 +42,7 @@ import optax
 from sdm_jax._checks import as_array, nonneg_scalar, positive_int
 from sdm_jax.dictionary import Dictionary
 from sdm_jax.engine import resolve_mesh
+from sdm_jax.skeletons import bone_proportions, get_skeleton
 from sdm_jax.solvers.sparse import fista
 from sdm_jax.train import ADAM, epoch_batches, optimize
 
@@ -157,8 +158,6 @@ def _gpa(poses, n_iter: int, masks=None):
 
 def _skeleton_masks(skeleton, P):
     """(left, right, hips, neck) ``(P,)`` float masks from a known skeleton's semantic keys."""
-    from sdm_jax.skeletons import get_skeleton
-
     sk = get_skeleton(skeleton)
     if sk.num_joints != P:
         raise ValueError(f"skeleton {sk.name!r} has {sk.num_joints} joints, poses have {P}")
@@ -223,7 +222,9 @@ def prepare_training_poses(poses, *, n_align_iter: int = 5, reference=None, skel
       coordinate (``sqrt(||D_m||_F^2 / (3P)) = 1``; lift's 2D normalisation, the mean of the two
       row stds of the centred 2D joints, matches this in expectation over random views), rotated
       onto the canonical mean shape. ``info`` is JSON-serialisable: the recipe, the input scale
-      statistics (input units) and the mean shape, for the dictionary's metadata.
+      statistics (input units), the mean shape and, with a ``skeleton``, the poses' median
+      bone proportions (:func:`sdm_jax.skeletons.bone_proportions`; ``lift``'s
+      ``bone_prior="dictionary"``), for the dictionary's metadata.
     """
     arr = _check_poses(poses)
     positive_int(n_align_iter, "n_align_iter")
@@ -256,6 +257,8 @@ def prepare_training_poses(poses, *, n_align_iter: int = 5, reference=None, skel
         "input_scale_median": float(np.median(scales_np)),
         "mean_shape": np.round(np.asarray(mean_shape, np.float64), 6).tolist(),
     }
+    if skeleton is not None:
+        info["bone_proportions"] = np.round(bone_proportions(arr, skeleton), 6).tolist()
     return D, info
 
 

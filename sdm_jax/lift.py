@@ -98,14 +98,16 @@ class LiftOptions:
       each process a contiguous share of the frames (``np.array_split``) to lift on its own
       devices; gather: then every process gets every frame's result (``True``) or only its
       share (``False``).
-    bone_prior: ``None`` (the default: the SDM alone), ``"sequence"`` or ``(P - 1,)`` bone
-      proportions (:func:`~sdm_jax.skeletons.bone_proportions` of mocap, or a subject's bone
-      lengths in any unit). With a prior, each frame's SDM solution is refined under the
+    bone_prior: ``None`` (the default: the SDM alone), ``"sequence"``, ``"dictionary"`` or
+      ``(P - 1,)`` bone proportions (:func:`~sdm_jax.skeletons.bone_proportions` of mocap, or a
+      subject's bone lengths in any unit). With a prior, each frame's SDM solution is refined under the
       objective plus ``bone_weight/2 sum_b (|bone_b| - l_b)^2`` (:mod:`sdm_jax.solvers.bones`),
       ``l`` the proportions times the frame's summed bone length. ``"sequence"`` estimates the
       proportions from the SDM solutions themselves (their median, left/right symmetric), per
-      person: all frames, or each label of ``lift``'s ``bone_groups``. Needs the dictionary's
-      skeleton and ``method`` ``"sdm"`` or ``"sr"``.
+      person: all frames, or each label of ``lift``'s ``bone_groups``. ``"dictionary"`` takes
+      the proportions its training poses had (``metadata["normalisation"]["bone_proportions"]``,
+      recorded by :func:`~sdm_jax.learn.prepare_training_poses`): a population prior for
+      single images. Needs the dictionary's skeleton and ``method`` ``"sdm"`` or ``"sr"``.
     bone_weight: the prior's weight (normalised units), chosen on a validation subject
       (docs/accuracy-gap.md, section 5d).
     """
@@ -142,9 +144,9 @@ class LiftOptions:
             raise ValueError(f"bone_weight must be a finite number > 0, got {self.bone_weight}")
         prior = self.bone_prior
         if isinstance(prior, str):
-            if prior != "sequence":
-                raise ValueError(f"unknown bone_prior {prior!r}; use None, 'sequence' or an "
-                                 "array of bone proportions")
+            if prior not in ("sequence", "dictionary"):
+                raise ValueError(f"unknown bone_prior {prior!r}; use None, 'sequence', "
+                                 "'dictionary' or an array of bone proportions")
         elif prior is not None:
             prior = as_array(prior, "bone_prior")
             if prior.ndim != 1 or np.any(prior <= 0):
@@ -696,6 +698,14 @@ def _plan_bone_prior(opts: LiftOptions, method, dictionary, groups, F):
     if opts.mesh is not None and not opts.gather and len(_mesh_processes(opts.mesh)) > 1:
         raise ValueError("bone_prior over several processes needs gather=True")
     props = opts.bone_prior
+    if props == "dictionary":
+        props = dictionary.metadata.get("normalisation", {}).get("bone_proportions")
+        if props is None:
+            raise ValueError("bone_prior='dictionary': this dictionary records no bone proportions "
+                             "(metadata['normalisation']['bone_proportions'], written by sdm "
+                             "learn); pass bone_prior=sdm_jax.bone_proportions(training_3d, "
+                             "skeleton) instead")
+        props = dataclasses.replace(opts, bone_prior=props).checked().bone_prior
     if not isinstance(props, str) and len(props) != sk.num_joints - 1:
         raise ValueError(f"bone_prior has {len(props)} entries; skeleton {sk.name!r} has "
                          f"{sk.num_joints - 1} bones (sdm_jax.skeletons.bone_matrix's order)")

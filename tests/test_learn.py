@@ -26,6 +26,7 @@ from sdm_jax.learn import (
     project_atoms,
     reconstruction_error,
 )
+from sdm_jax.skeletons import bone_proportions
 from sdm_jax.solvers.sparse import lasso_kkt_violation
 
 P = 8
@@ -138,6 +139,10 @@ def test_skeleton_gives_the_body_frame():
     ref /= np.sqrt(np.mean(ref ** 2))
     np.testing.assert_allclose(np.asarray(info["mean_shape"]), ref, atol=0.02)
     assert info["frame_skeleton"] == "h36m17"
+    # the training poses' proportions, recorded for lift's bone_prior="dictionary"
+    np.testing.assert_allclose(info["bone_proportions"], bone_proportions(body, "h36m17"),
+                               atol=2e-3)
+    assert "bone_proportions" not in prepare_training_poses(Y)[1]
     with pytest.raises(ValueError, match="joints"):
         prepare_training_poses(Y, skeleton="cmu15")
 

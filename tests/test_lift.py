@@ -342,6 +342,20 @@ def test_given_proportions_and_groups(walking):
     np.testing.assert_allclose(both.pose3d[16:], alone.pose3d, rtol=1e-5, atol=1e-3)
 
 
+def test_the_dictionarys_recorded_proportions(walking):
+    x, d = walking
+    props = np.random.default_rng(0).uniform(0.5, 1.5, 14)
+    meta = d.metadata
+    recorded = d.with_metadata(normalisation={**meta["normalisation"],
+                                              "bone_proportions": props.tolist()})
+    np.testing.assert_array_equal(lift(x, recorded, bone_prior="dictionary").pose3d,
+                                  lift(x, d, bone_prior=props).pose3d)
+    bare = d.with_metadata(normalisation={k: v for k, v in meta["normalisation"].items()
+                                          if k != "bone_proportions"})
+    with pytest.raises(ValueError, match="records no bone proportions"):
+        lift(x, bare, bone_prior="dictionary")
+
+
 def test_bone_prior_refusals(walking, problem):
     x, d = walking
     for kw, match in [({"bone_prior": "sometimes"}, "unknown bone_prior"),

@@ -6,11 +6,19 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
 from scipy.spatial.transform import Rotation
 
-from sdm_jax.skeletons import (SKELETONS, bone_lengths, bone_matrix, bone_proportions, convert,
-                               correspondence, from_coco17, get_skeleton, mirrored_bones)
+from sdm_jax.skeletons import (
+    SKELETONS,
+    bone_lengths,
+    bone_matrix,
+    bone_proportions,
+    convert,
+    correspondence,
+    from_coco17,
+    get_skeleton,
+    mirrored_bones,
+)
 
 BODY = ("h36m17", "humaneva15", "cmu15")
 

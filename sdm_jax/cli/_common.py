@@ -64,10 +64,12 @@ def add_init(p) -> None:
 
 def add_bone_prior(p, person: str) -> None:
     """``--bone-prior`` and ``--bone-weight`` (sdm_jax.LiftOptions' fields and default)."""
-    p.add_argument("--bone-prior", choices=("none", "sequence"), default="none",
+    p.add_argument("--bone-prior", choices=("none", "sequence", "dictionary"), default="none",
                    help="sequence: refine every frame under its person's bone proportions, "
                         f"estimated from the SDM solutions of {person} (median, left/right "
-                        "symmetric; sdm_jax.solvers.bones); none: the SDM alone (default)")
+                        "symmetric; sdm_jax.solvers.bones); dictionary: under the proportions "
+                        "of the dictionary's training poses (recorded by sdm learn); none: the "
+                        "SDM alone (default)")
     p.add_argument("--bone-weight", type=float, default=LiftOptions.bone_weight,
                    help=f"weight of the bone prior (default {LiftOptions.bone_weight:g})")
 
