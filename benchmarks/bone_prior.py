@@ -14,7 +14,9 @@ ground-truth 2D, four studio cameras, with three priors:
 
 The weight of each prior is chosen on 2,000 frames of S8 (validation; mean-shape start) from
 ``WEIGHTS``; the chosen weights are then scored on the reproduction's 2,000 S9 test frames with
-the mean-shape and multistart (8 starts) starts. The shipped CMU default is also scored with and
+the mean-shape and multistart (8 starts) starts, and, for each ``--start-dictionary NAME=PATH``
+(dictionary NAME with a start network, ``sdm learn-start``), from its learned start. The shipped
+CMU default is also scored with and
 without the sequence prior at the package default weight (Human3.6M S9, HumanEva-I Validate C1,
 the CMU test split). Writes ``bone_prior.json``, ``.md`` and ``.png``. About 15 minutes on
 2 CPU cores.
@@ -60,27 +62,40 @@ def _score(ps, d, init, prior, weight, training):
 
 def main(argv=None) -> int:
     from sdm_jax import Dictionary, protocols
+    from sdm_jax.lift import BONE_WEIGHTS
     from sdm_jax.skeletons import bone_proportions
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--dictionary", action="append", required=True, metavar="NAME=PATH")
+    ap.add_argument("--start-dictionary", action="append", default=[], metavar="NAME=PATH",
+                    help="NAME's dictionary with a start network: S9 from its learned start")
     ap.add_argument("--data-root", type=Path, default=REPO.parent / "shared" / "data")
+    ap.add_argument("--frames", type=int, default=None,
+                    help="frames per set (default: 2,000; every HumanEva-I Validate frame)")
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" /
                     "bone_prior.json")
     args = ap.parse_args(argv)
     root = args.data_root
-    dics = {}
+    dics, starts = {}, {}
     for item in args.dictionary:
         name, _, path = item.partition("=")
         dics[name] = {"path": path, "dictionary": Dictionary.load(path)}
+    for item in args.start_dictionary:
+        name, _, path = item.partition("=")
+        if name not in dics:
+            raise SystemExit(f"--start-dictionary {name}: no --dictionary of that name")
+        starts[name] = path
     h36m = root / "h36m" / "positions_3d_10hz.npz"
     train = [protocols.build_h36m(h36m, subjects=[s], max_frames=500).gt3d
              for s in ("S1", "S5", "S6", "S7")]
     training = bone_proportions(np.concatenate(train), "h36m17")
-    s8 = rep.build_set("h36m", root, stride=1, max_frames=2000, subjects=["S8"])
-    s9 = rep.build_set("h36m", root, **rep.SETTINGS["h36m"]["test"])
+    n = args.frames or 2000
+    s8 = rep.build_set("h36m", root, stride=1, max_frames=n, subjects=["S8"])
+    s9 = rep.build_set("h36m", root, **{**rep.SETTINGS["h36m"]["test"], "max_frames": n})
     doc = {"command": "python benchmarks/bone_prior.py " + " ".join(
-               f"--dictionary {k}={v['path']}" for k, v in dics.items()),
+               [f"--dictionary {k}={v['path']}" for k, v in dics.items()]
+               + [f"--start-dictionary {k}={v}" for k, v in starts.items()]
+               + ([f"--frames {args.frames}"] if args.frames else [])),
            "date": datetime.date.today().isoformat(), "machine": platform.processor() or
            platform.machine(), "commit": _report.short_rev(REPO),
            "training_proportions": training.round(5).tolist(), "weights": list(WEIGHTS),
@@ -95,6 +110,12 @@ def main(argv=None) -> int:
         chosen = {p: min((r for r in val if r["prior"] == p),
                          key=lambda r: r["action_average_mm"])["weight"] for p in PRIORS}
         test = []
+        if name in starts:
+            ds = Dictionary.load(starts[name])
+            for prior in PRIORS:
+                test.append({**_score(s9, ds, "auto", prior, chosen[prior], training),
+                             "dictionary": starts[name]})
+                print(name, "S9", test[-1], flush=True)
         for init in ("mean", "multistart"):
             for prior in PRIORS:
                 test.append(_score(s9, d, init, prior, chosen[prior], training))
@@ -106,13 +127,11 @@ def main(argv=None) -> int:
     cross = []
     for label, ps in (("Human3.6M S9", s9),
                       ("HumanEva-I Validate C1", rep.build_set("humaneva", root, stride=1,
-                                                               max_frames=None,
+                                                               max_frames=args.frames,
                                                                allow_pickle=True)),
-                      ("CMU test", rep.build_set("cmu", root, stride=1, max_frames=2000))):
-        from sdm_jax.lift import LiftOptions
-
+                      ("CMU test", rep.build_set("cmu", root, stride=1, max_frames=n))):
         for prior in ("none", "sequence"):
-            row = _score(ps, shipped, "auto", prior, LiftOptions.bone_weight, training)
+            row = _score(ps, shipped, "auto", prior, BONE_WEIGHTS["sequence"], training)
             cross.append({"set": label, **row})
             print("shipped", cross[-1], flush=True)
     doc["shipped_default"] = {"repr": repr(shipped), "rows": cross}
@@ -132,14 +151,20 @@ def markdown(doc: dict) -> str:
         for r in e["validation_S8"]:
             lines.append(f"| {r['prior']} | {r['weight'] or '-'} | {r['action_average_mm']} "
                          f"({r['frame_mean_mm']}) |")
-        lines += ["", "Test, the reproduction's 2,000 S9 frames, at the weights chosen on S8:", "",
-                  "| prior | weight | mean-shape start | multistart |", "|---|---|---|---|"]
         by = {(r["prior"], r["init"]): r for r in e["test_S9"]}
+        inits = [i for i in ("mean", "multistart", "auto") if ("none", i) in by]
+        head = {"mean": "mean-shape start", "multistart": "multistart",
+                "auto": "learned start"}
+        lines += ["", "Test, the reproduction's 2,000 S9 frames, at the weights chosen on S8"
+                  + (f" (learned start: `{by[('none', 'auto')]['dictionary']}`)"
+                     if "auto" in inits else "") + ":", "",
+                  "| prior | weight | " + " | ".join(head[i] for i in inits) + " |",
+                  "|---|---|" + "---|" * len(inits)]
         for p in PRIORS:
-            m, s = by[(p, "mean")], by[(p, "multistart")]
-            lines.append(f"| {p} | {m['weight'] or '-'} | {m['action_average_mm']} "
-                         f"({m['frame_mean_mm']}) | {s['action_average_mm']} "
-                         f"({s['frame_mean_mm']}) |")
+            cells = [f"{by[(p, i)]['action_average_mm']} ({by[(p, i)]['frame_mean_mm']})"
+                     for i in inits]
+            lines.append(f"| {p} | {by[(p, 'mean')]['weight'] or '-'} | " + " | ".join(cells)
+                         + " |")
         lines.append("")
     sd = doc["shipped_default"]
     lines += [f"## The shipped default ({sd['repr']}), its own start", "",

@@ -40,6 +40,10 @@ from sdm_jax.solvers.rotation import shape_camera
 from sdm_jax.start import predict_one
 
 METHODS = ("sdm", "sr", "convex", "pmp")
+# The bone prior's default weights, chosen on Human3.6M S8 (docs/accuracy-gap.md, 5d): a
+# person's own proportions ("sequence") bear a firmer pull than a population's ("dictionary" or
+# an array), which are only near any one person's.
+BONE_WEIGHTS = {"sequence": 10.0, "population": 1.0}
 INITS = ("auto", "learned", "mean", "identity", "multistart", "convex")
 ROTATIONS = ("exact", "svd", "ls")
 
@@ -108,8 +112,8 @@ class LiftOptions:
       the proportions its training poses had (``metadata["normalisation"]["bone_proportions"]``,
       recorded by :func:`~sdm_jax.learn.prepare_training_poses`): a population prior for
       single images. Needs the dictionary's skeleton and ``method`` ``"sdm"`` or ``"sr"``.
-    bone_weight: the prior's weight (normalised units), chosen on a validation subject
-      (docs/accuracy-gap.md, section 5d).
+    bone_weight: the prior's weight (normalised units); ``None``: :data:`BONE_WEIGHTS`, by the
+      kind of prior.
     """
 
     max_iter: int = 1000
@@ -129,7 +133,7 @@ class LiftOptions:
     mesh: object = None
     gather: bool = True
     bone_prior: object = None
-    bone_weight: float = 3.0
+    bone_weight: float | None = None
 
     def checked(self) -> LiftOptions:
         """A copy with every field validated and the ``None`` defaults resolved."""
@@ -140,8 +144,10 @@ class LiftOptions:
                 raise ValueError(f"{name} must be a finite number >= 0, got {v}")
         if self.rotation not in ROTATIONS:
             raise ValueError(f"unknown rotation {self.rotation!r}; use one of {ROTATIONS}")
-        if not (np.isfinite(self.bone_weight) and self.bone_weight > 0):
-            raise ValueError(f"bone_weight must be a finite number > 0, got {self.bone_weight}")
+        weight = BONE_WEIGHTS["sequence" if self.bone_prior == "sequence" else "population"] \
+            if self.bone_weight is None else self.bone_weight
+        if not (np.isfinite(weight) and weight > 0):
+            raise ValueError(f"bone_weight must be a finite number > 0, got {weight}")
         prior = self.bone_prior
         if isinstance(prior, str):
             if prior not in ("sequence", "dictionary"):
@@ -170,7 +176,7 @@ class LiftOptions:
                          else _nonneg_int(self.working_set, "working_set")),
             anderson=_nonneg_int(self.anderson, "anderson"), dtype=_resolve_dtype(self.dtype),
             mesh=engine.resolve_mesh(self.mesh), gather=bool(self.gather), bone_prior=prior,
-            bone_weight=float(self.bone_weight))
+            bone_weight=float(weight))
 
     def config(self) -> alt.Config:
         return alt.Config(max_iter=int(self.max_iter), tol=float(self.tol),

@@ -332,8 +332,8 @@ def test_given_proportions_and_groups(walking):
     x, d = walking
     plain = lift(x, d)
     props = bone_proportions(plain.pose3d, "cmu15")
-    # given proportions equal to the sequence's estimate: the same refinement
-    np.testing.assert_allclose(lift(x, d, bone_prior=props).pose3d,
+    # given proportions equal to the sequence's estimate, at its weight: the same refinement
+    np.testing.assert_allclose(lift(x, d, bone_prior=props, bone_weight=10.0).pose3d,
                                lift(x, d, bone_prior="sequence").pose3d, rtol=1e-5, atol=1e-3)
     # two people, each its own estimate: the same as lifting each alone
     two = np.concatenate([x[:16], x[16:]])
@@ -354,6 +354,15 @@ def test_the_dictionarys_recorded_proportions(walking):
                                           if k != "bone_proportions"})
     with pytest.raises(ValueError, match="records no bone proportions"):
         lift(x, bare, bone_prior="dictionary")
+
+
+def test_bone_weight_defaults_by_kind():
+    from sdm_jax.lift import BONE_WEIGHTS, LiftOptions
+
+    assert LiftOptions(bone_prior="sequence").checked().bone_weight == BONE_WEIGHTS["sequence"]
+    for prior in ("dictionary", np.ones(14)):
+        assert LiftOptions(bone_prior=prior).checked().bone_weight == BONE_WEIGHTS["population"]
+    assert LiftOptions(bone_prior="sequence", bone_weight=2.0).checked().bone_weight == 2.0
 
 
 def test_bone_prior_refusals(walking, problem):

@@ -133,7 +133,7 @@ def test_a_solution_that_already_has_the_proportions_does_not_move(refine):
 
 
 def test_complete_atoms_reach_the_prior_and_keep_the_2d(refine):
-    """With a dense part spanning every pose (3P atoms, beta tiny; the default weight) and a start whose depths are
+    """With a dense part spanning every pose (3P atoms, beta tiny, weight 3) and a start whose depths are
     stretched (so that a pose with the prior's proportions and the same 2D exists), the refined
     pose has the prior's proportions and still fits the 2D."""
     rng = np.random.default_rng(7)

@@ -10,7 +10,7 @@ from importlib import resources
 import numpy as np
 
 from sdm_jax.dictionary import DEFAULT_ALPHA, DEFAULT_BETA, DEFAULT_INIT
-from sdm_jax.lift import INITS, LiftOptions
+from sdm_jax.lift import BONE_WEIGHTS, INITS
 
 INIT_HELP = (f"starting cameras (default: {DEFAULT_INIT}, i.e. learned when the dictionary holds "
              "a start camera network (sdm learn-start), else mean when it records its mean "
@@ -63,22 +63,33 @@ def add_init(p) -> None:
 
 
 def add_bone_prior(p, person: str) -> None:
-    """``--bone-prior`` and ``--bone-weight`` (sdm_jax.LiftOptions' fields and default)."""
+    """``--bone-prior`` and ``--bone-weight`` (sdm_jax.LiftOptions' fields; defaults:
+    sdm_jax.lift.BONE_WEIGHTS)."""
     p.add_argument("--bone-prior", choices=("none", "sequence", "dictionary"), default="none",
                    help="sequence: refine every frame under its person's bone proportions, "
                         f"estimated from the SDM solutions of {person} (median, left/right "
                         "symmetric; sdm_jax.solvers.bones); dictionary: under the proportions "
                         "of the dictionary's training poses (recorded by sdm learn); none: the "
                         "SDM alone (default)")
-    p.add_argument("--bone-weight", type=float, default=LiftOptions.bone_weight,
-                   help=f"weight of the bone prior (default {LiftOptions.bone_weight:g})")
+    p.add_argument("--bone-weight", type=float, default=None,
+                   help="weight of the bone prior (default: "
+                        f"{BONE_WEIGHTS['sequence']:g} for sequence, "
+                        f"{BONE_WEIGHTS['population']:g} for dictionary)")
+
+
+def bone_weight(args) -> float:
+    """The weight ``--bone-weight`` gives, or the default for ``--bone-prior``."""
+    if args.bone_weight is not None:
+        return args.bone_weight
+    return BONE_WEIGHTS["sequence" if args.bone_prior == "sequence" else "population"]
 
 
 def bone_options(args) -> dict:
     """The ``lift`` options of ``--bone-prior`` / ``--bone-weight``."""
     if args.bone_prior == "none":
         return {}
-    return {"bone_prior": args.bone_prior, "bone_weight": args.bone_weight}
+    return {"bone_prior": args.bone_prior} | (
+        {} if args.bone_weight is None else {"bone_weight": args.bone_weight})
 
 
 def hyperparameter_source(dictionary, alpha, beta) -> str:

@@ -6,7 +6,13 @@ import argparse
 import json
 from pathlib import Path
 
-from sdm_jax.cli._common import add_bone_prior, add_init, add_solver_weights, bone_options
+from sdm_jax.cli._common import (
+    add_bone_prior,
+    add_init,
+    add_solver_weights,
+    bone_options,
+    bone_weight,
+)
 
 PROTOCOLS = ("h36m", "humaneva", "cmu")
 METHODS = ("sdm", "sr", "convex", "pmp")
@@ -103,7 +109,7 @@ def run(args) -> int:
           f"method={args.method} init={init} alpha={s['alpha']:g} beta={s['beta']:g} "
           f"({s['hyperparameters_source']})"
           + ("" if args.bone_prior == "none"
-             else f", bone prior {args.bone_prior} (weight {args.bone_weight:g})"))
+             else f", bone prior {args.bone_prior} (weight {bone_weight(args):g})"))
     print(format_table(result))
     print(f"{result['frames']} frames, {result['wall_time_s']:.1f} s")
     if args.out is not None:

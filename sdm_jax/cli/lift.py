@@ -15,6 +15,7 @@ from sdm_jax.cli._common import (
     add_init,
     add_solver_weights,
     bone_options,
+    bone_weight,
     hyperparameter_source,
 )
 from sdm_jax.lift import DEFAULT_SMOOTHNESS, REFERENCE_FPS
@@ -198,7 +199,7 @@ def run(args) -> int:
             "hyperparameters_source": hyperparameter_source(d, args.alpha, args.beta),
             "skipped": [list(s) for s in frames.skipped]}
     if args.bone_prior != "none":
-        meta["bone_prior"] = {"prior": args.bone_prior, "weight": args.bone_weight}
+        meta["bone_prior"] = {"prior": args.bone_prior, "weight": bone_weight(args)}
     if args.temporal is not None:
         meta["temporal"] = {"smoothness": args.temporal, "fps": args.fps}
     poses = io.from_lift(frames, res, method=method, alpha=alpha, beta=beta, metadata=meta)

@@ -11,11 +11,11 @@ dictionary cannot bend to the exact lengths still fits the 2D. The targets are p
 times the summed bone length of the frame's SDM solution (:func:`targets`): PA-MPJPE and the
 weak-perspective camera are blind to scale, so the prior fixes shape, not size.
 
-:func:`refine` starts from an SDM solution and alternates, as Algorithm 1 does: proximal
-gradient on the codes for fixed ``R`` (the bone term is smooth but not quadratic, so there is
-no closed form; a step is accepted only under the quadratic upper bound, so ``F`` never
-increases), then the exact rotation step for the new ``Y`` (the bone term does not depend on
-``R``). Pure functions of one frame; batch with ``jax.vmap``.
+:func:`refine` starts from an SDM solution and alternates, as Algorithm 1 does: monotone
+accelerated proximal gradient on the codes for fixed ``R`` (the bone term is smooth but not
+quadratic, so there is no closed form; :func:`code_update` never lets ``F`` increase), then the
+exact rotation step for the new ``Y`` (the bone term does not depend on ``R``). Pure functions
+of one frame; batch with ``jax.vmap``.
 """
 
 from __future__ import annotations
@@ -27,8 +27,8 @@ import numpy as np
 from sdm_jax.solvers.alternating import Atoms, _apply_S, _rmul, objective, shape
 from sdm_jax.solvers.rotation import moments, rotation_step
 
-ROUNDS = 3          # code updates then rotation steps after the first code update
-ITERATIONS = 200    # proximal-gradient iterations per code update
+ROUNDS = 3          # rotation steps after the first code update, each followed by another
+ITERATIONS = 200    # MFISTA iterations per code update
 
 
 def lengths(Y, D):
@@ -76,12 +76,13 @@ def initial_step(atoms: Atoms, D, beta, weight) -> float:
 
 def code_update(X, S, R, cu, cv, atoms: Atoms, alpha, beta, D, target, weight, step,
                 iterations: int = ITERATIONS):
-    """Proximal gradient on ``(cu, cv)`` for fixed ``R`` (soft-thresholding on ``cu``).
+    """Monotone FISTA (Beck and Teboulle's MFISTA) on ``(cu, cv)`` for fixed ``R``
+    (soft-thresholding on ``cu``).
 
     A step is kept only if the smooth part lies under its quadratic model at that step size,
-    so ``F`` never increases; a rejected step halves the step size, an accepted one lets it
-    grow by a quarter. Arguments as :func:`prior_objective`; step: ``()`` initial step size;
-    iterations: static. Returns ``(cu, cv, step)``.
+    else the step size halves; of the proximal point and the previous iterate the one with the
+    lower ``F`` is kept, so ``F`` never increases. Arguments as :func:`prior_objective`; step:
+    ``()`` initial step size; iterations: static. Returns ``(cu, cv, step)``.
     """
     K = cu.shape[0]
 
@@ -92,20 +93,33 @@ def code_update(X, S, R, cu, cv, atoms: Atoms, alpha, beta, D, target, weight, s
         return (0.5 * jnp.sum(r * r) + 0.5 * beta * jnp.sum(c[K:] * c[K:])
                 + 0.5 * weight * jnp.sum(gap * gap))
 
+    def full(c, f):
+        return f + alpha * jnp.sum(jnp.abs(c[:K]))
+
     def prox(z, t):
         u = z[:K]
         return jnp.concatenate([jnp.sign(u) * jnp.maximum(jnp.abs(u) - t * alpha, 0.0), z[K:]])
 
     def body(_, carry):
-        c, t = carry
-        f, g = jax.value_and_grad(smooth)(c)
-        z = prox(c - t * g, t)
-        dz = z - c
-        ok = smooth(z) <= f + jnp.sum(g * dz) + 0.5 * jnp.sum(dz * dz) / t
-        return jnp.where(ok, z, c), jnp.where(ok, 1.25 * t, 0.5 * t)
+        x, Fx, y, tk, t = carry
+        f, g = jax.value_and_grad(smooth)(y)
+        z = prox(y - t * g, t)
+        dz = z - y
+        fz = smooth(z)
+        ok = fz <= f + jnp.sum(g * dz) + 0.5 * jnp.sum(dz * dz) / t
+        Fz = full(z, fz)
+        better = Fz <= Fx
+        x1, Fx1 = jnp.where(better, z, x), jnp.where(better, Fz, Fx)
+        tk1 = 0.5 * (1.0 + jnp.sqrt(1.0 + 4.0 * tk * tk))
+        y1 = x1 + (tk / tk1) * (z - x1) + ((tk - 1.0) / tk1) * (x1 - x)
+        keep = lambda new, old: jnp.where(ok, new, old)
+        return keep(x1, x), keep(Fx1, Fx), keep(y1, y), keep(tk1, tk), keep(t, 0.5 * t)
 
-    c, step = jax.lax.fori_loop(0, iterations, body, (jnp.concatenate([cu, cv]), step))
-    return c[:K], c[K:], step
+    c0 = jnp.concatenate([cu, cv])
+    one = jnp.ones((), c0.dtype)
+    x, _, _, _, step = jax.lax.fori_loop(0, iterations, body,
+                                         (c0, full(c0, smooth(c0)), c0, one, step))
+    return x[:K], x[K:], step
 
 
 def refine(X, S, R, cu, cv, atoms: Atoms, alpha, beta, D, proportions, weight, step,

@@ -1,0 +1,58 @@
+"""benchmarks/bone_prior.py and benchmarks/bone_diagnosis.py: quick runs on the real Human3.6M
+files (skip without ../shared; slow: they learn a K = 16 dictionary) write finite rows for every
+prior, a weight chosen from the grid, and the oracles."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from benchmarks import bone_diagnosis, bone_prior
+from sdm_jax.cli import main as sdm
+
+
+@pytest.fixture(scope="module")
+def small(shared_dir, tmp_path_factory):
+    data = shared_dir / "data" / "h36m" / "positions_3d_10hz.npz"
+    if not data.is_file():
+        pytest.skip("h36m/positions_3d_10hz.npz missing in the shared folder")
+    out = tmp_path_factory.mktemp("bones") / "h36m_k16.npz"
+    assert sdm(["learn", "--protocol", "h36m", "--data", str(data), "--subjects", "S1",
+                "--K", "16", "--steps", "30", "--quiet", "--out", str(out)]) == 0
+    return shared_dir / "data", out
+
+
+@pytest.mark.slow
+def test_bone_prior_quick_run(small, tmp_path):
+    root, dic = small
+    out = tmp_path / "bone_prior.json"
+    assert bone_prior.main(["--dictionary", f"small={dic}", "--data-root", str(root),
+                            "--frames", "16", "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    e = doc["dictionaries"]["small"]
+    assert {r["prior"] for r in e["validation_S8"]} == set(bone_prior.PRIORS)
+    assert set(e["chosen_weight"].values()) - {None} <= set(bone_prior.WEIGHTS)
+    assert {(r["prior"], r["init"]) for r in e["test_S9"]} == {
+        (p, i) for p in bone_prior.PRIORS for i in ("mean", "multistart")}
+    rows = e["validation_S8"] + e["test_S9"] + doc["shipped_default"]["rows"]
+    assert all(r["frames"] == 16 and 1.0 < r["action_average_mm"] < 300.0 for r in rows)
+    np.testing.assert_allclose(sum(doc["training_proportions"]), 1.0, atol=1e-4)
+    md = out.with_suffix(".md").read_text()
+    assert "| sequence |" in md and "Human3.6M S9" in md and out.with_suffix(".png").is_file()
+
+
+@pytest.mark.slow
+def test_bone_diagnosis_quick_run(small, tmp_path):
+    root, dic = small
+    out = tmp_path / "diag.json"
+    assert bone_diagnosis.main(["--dictionary", str(dic), "--data-root", str(root),
+                                "--frames", "16", "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["frames"] == 16 and doc["asymmetry_percent"]["truth"] < 1e-6
+    assert all(0.0 < v < 300.0 for v in doc["oracles_pa_mpjpe_mm"].values())
+    assert set(doc["proportions_from_training_mean_percent"]) == {"S1", "S5", "S6", "S7", "S8",
+                                                                  "S9"}
+    with pytest.raises(SystemExit, match="training subjects"):
+        bone_diagnosis.main(["--dictionary", str(dic), "--subject", "S5"])
