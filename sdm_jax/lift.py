@@ -144,8 +144,9 @@ class LiftOptions:
                 raise ValueError(f"{name} must be a finite number >= 0, got {v}")
         if self.rotation not in ROTATIONS:
             raise ValueError(f"unknown rotation {self.rotation!r}; use one of {ROTATIONS}")
-        weight = BONE_WEIGHTS["sequence" if self.bone_prior == "sequence" else "population"] \
-            if self.bone_weight is None else self.bone_weight
+        sequence = isinstance(self.bone_prior, str) and self.bone_prior == "sequence"
+        weight = (BONE_WEIGHTS["sequence" if sequence else "population"]
+                  if self.bone_weight is None else self.bone_weight)
         if not (np.isfinite(weight) and weight > 0):
             raise ValueError(f"bone_weight must be a finite number > 0, got {weight}")
         prior = self.bone_prior
