@@ -50,7 +50,8 @@ def test_bone_diagnosis_quick_run(small, tmp_path):
     assert bone_diagnosis.main(["--dictionary", str(dic), "--data-root", str(root),
                                 "--frames", "16", "--out", str(out)]) == 0
     doc = json.loads(out.read_text())
-    assert doc["frames"] == 16 and doc["asymmetry_percent"]["truth"] < 1e-6
+    # Human3.6M skeletons are symmetric (to float32 rounding of the mocap file)
+    assert doc["frames"] == 16 and doc["asymmetry_percent"]["truth"] < 0.01
     assert all(0.0 < v < 300.0 for v in doc["oracles_pa_mpjpe_mm"].values())
     assert set(doc["proportions_from_training_mean_percent"]) == {"S1", "S5", "S6", "S7", "S8",
                                                                   "S9"}
