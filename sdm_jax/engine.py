@@ -81,20 +81,32 @@ def _pad_rows(a: np.ndarray, n: int) -> np.ndarray:
     return a if a.shape[0] >= n else np.concatenate([a, np.repeat(a[:1], n - a.shape[0], 0)])
 
 
-def map_chunks(fn: Callable, arrays, chunk: int, mesh: Mesh | None = None):
+def map_chunks(fn: Callable, arrays, chunk: int, mesh: Mesh | None = None,
+               progress: str | None = None):
     """``fn`` (a jitted batched function) over ``arrays`` (tuple of ``(F, ...)`` NumPy arrays) in
     chunks of a fixed size ``bucket(F, chunk, 64)`` (the last padded), so repeated calls reuse
-    one compiled program; with a ``mesh`` each chunk is split over its devices. Returns
-    ``fn``'s output pytree as NumPy arrays with leading axis F."""
+    one compiled program; with a ``mesh`` each chunk is split over its devices; ``progress``: a
+    tqdm bar with that description. Returns ``fn``'s output pytree as NumPy arrays with leading
+    axis F."""
     F = arrays[0].shape[0]
     put = placer(mesh)
     B = multiple(bucket(F, chunk, smallest=64), 1 if mesh is None else mesh.devices.size)
     outs = []
-    for i in range(0, F, B):
-        part = [a[i:i + B] for a in arrays]
-        n = part[0].shape[0]
-        out = jax.device_get(fn(*(put(_pad_rows(p, B)) for p in part)))
-        outs.append(jax.tree.map(lambda a, n=n: np.asarray(a)[:n], out))
+    bar = None
+    if progress is not None:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=F, desc=progress, unit="frame")
+    try:
+        for i in range(0, F, B):
+            part = [a[i:i + B] for a in arrays]
+            n = part[0].shape[0]
+            out = jax.device_get(fn(*(put(_pad_rows(p, B)) for p in part)))
+            outs.append(jax.tree.map(lambda a, n=n: np.asarray(a)[:n], out))
+            if bar is not None:
+                bar.update(n)
+    finally:
+        if bar is not None:
+            bar.close()
     return jax.tree.map(lambda *a: np.concatenate(a), *outs)
 
 

@@ -104,8 +104,9 @@ class LiftOptions:
       share (``False``).
     bone_prior: ``None`` (the default: the SDM alone), ``"sequence"``, ``"dictionary"`` or
       ``(P - 1,)`` bone proportions (:func:`~sdm_jax.skeletons.bone_proportions` of mocap, or a
-      subject's bone lengths in any unit). With a prior, each frame's SDM solution is refined under the
-      objective plus ``bone_weight/2 sum_b (|bone_b| - l_b)^2`` (:mod:`sdm_jax.solvers.bones`),
+      subject's bone lengths in any unit). With a prior, each frame's SDM solution is refined
+      under the objective plus ``bone_weight/2 sum_b (|bone_b| - l_b)^2``
+      (:mod:`sdm_jax.solvers.bones`),
       ``l`` the proportions times the frame's summed bone length. ``"sequence"`` estimates the
       proportions from the SDM solutions themselves (their median, left/right symmetric), per
       person: all frames, or each label of ``lift``'s ``bone_groups``. ``"dictionary"`` takes
@@ -659,7 +660,8 @@ def lift(x2d, dictionary: Dictionary, *, alpha: float | None = None, beta: float
     if prior is not None:
         res = lift(X, dictionary, alpha=alpha, beta=beta, method=method, init=init, weights=w,
                    options=dataclasses.replace(opts, bone_prior=None), progress=progress)
-        return _with_bone_prior(res, X, w, dictionary, alpha, beta, method, opts, *prior)
+        return _with_bone_prior(res, X, w, dictionary, alpha, beta, method, opts, progress,
+                                *prior)
     if opts.mesh is not None and _mesh_processes(opts.mesh) != [jax.process_index()]:
         return _lift_across_processes(X, w, dictionary, alpha, beta, method, init, opts,
                                       progress)
@@ -738,7 +740,7 @@ def _bone_frames(X, w, R, cu, cv, props, atoms, alpha, beta, D, weight, step, un
 
 
 def _with_bone_prior(res: LiftResult, X, w, dictionary, alpha, beta, method, opts: LiftOptions,
-                     sk, props, labels) -> LiftResult:
+                     progress, sk, props, labels) -> LiftResult:
     """``res`` (an SDM or SR lift of ``X`` ``(F, 2, P)``) refined under the bone prior."""
     dtype, F = opts.dtype, X.shape[0]
     d = dictionary.astype(dtype)
@@ -763,7 +765,7 @@ def _with_bone_prior(res: LiftResult, X, w, dictionary, alpha, beta, method, opt
                                  scalars[3], unit)
     R, cu, cv, obj = engine.map_chunks(
         fn, (Xn, w.astype(dtype), res.rotation, res.coef_sparse, res.coef_dense,
-             per.astype(dtype)), opts.batch_size)
+             per.astype(dtype)), opts.batch_size, progress="bone prior" if progress else None)
     Y = jax.vmap(alt.shape, in_axes=(None, 0, 0))(atoms, cu, cv)
     Q = jax.vmap(complete_rotation)(R)
     return _result(np.asarray(Y), np.asarray(Q), R, cu, cv, obj, res.iterations, res.converged,
