@@ -175,6 +175,8 @@ def run(argv):
     (["--temporal", "--people", "all"], "--people best"),
     (["--temporal", "--fps", "0"], "--fps must be a positive number"),
     (["--temporal", "--bone-prior", "sequence"], "--bone-prior applies to per-frame lifting"),
+    # the shipped dictionary records no training proportions (docs/accuracy-gap.md 5d)
+    (["--bone-prior", "dictionary"], "records no bone proportions"),
 ])
 def test_bad_options_fail_before_lifting(coco_file, extra, match):
     with pytest.raises(ValueError, match=match):
