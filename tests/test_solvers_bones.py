@@ -18,7 +18,10 @@ from sdm_jax.solvers import bones
 from tests._problems import unit_atoms
 
 SKELETON = "humaneva15"   # 15 joints, 14 bones
-P, K, KV = 15, 12, 6
+# one dictionary shape for every test, a dense part spanning all poses (3P atoms), and one
+# iteration budget: every refine call below shares one compiled program
+P, K, KV = 15, 4, 45
+ITERATIONS = 3000
 D = bone_matrix(SKELETON)
 
 
@@ -101,35 +104,33 @@ def test_initial_step_bounds_the_curvature_for_unit_weights():
         def smooth(c):
             return (bones.prior_objective(X, None, R, c[:K], c[K:], atoms, 0.0, 1.0, Dj, target,
                                           5.0))
-        H = jax.hessian(smooth)(jnp.concatenate([jnp.asarray(cu), jnp.asarray(cv)]))
+        H = jax.jit(jax.hessian(smooth))(jnp.concatenate([jnp.asarray(cu), jnp.asarray(cv)]))
     assert np.linalg.eigvalsh(np.asarray(H))[-1] <= L * (1 + 1e-9)
 
 
 @pytest.fixture(scope="module")
 def refine():
     with jax.enable_x64(True):
-        fn = jax.jit(bones.refine, static_argnames=("rounds", "iterations"))
+        fn = jax.jit(lambda *a: bones.refine(*a, iterations=ITERATIONS))
     return fn
 
 
-def test_a_solution_that_already_has_the_proportions_does_not_move(refine):
-    """An SDM optimum whose own proportions are the prior: the bone term and its gradient are
-    zero there, so the refinement keeps the solution."""
-    _, Bu, Bv, X, R0, _, _ = _problem(5)
+def test_a_global_optimum_with_the_proportions_does_not_move(refine):
+    """A planted frame (X = R Y exactly, alpha = beta = 0) whose own proportions are the prior:
+    F is 0 there, its global minimum, and its gradient is zero, so the refinement keeps it."""
+    _, Bu, Bv, _, R, cu, cv = _problem(5)
     with jax.enable_x64(True):
         atoms = alt.Atoms.build(jnp.asarray(Bu), jnp.asarray(Bv))
-        cfg = alt.Config(max_iter=2000, tol=1e-14, inner_max_iter=5000, inner_tol=1e-14,
-                         anderson=0)
-        sol = alt.postprocess(alt.solve(jnp.asarray(X), None, atoms, 0.05, 1.0, cfg,
-                                        alt.init(atoms, jnp.float64, cfg, R0=jnp.asarray(R0))),
-                              atoms, cfg)
-        L = bones.lengths(sol.Y, jnp.asarray(D))
-        _, cu, cv, F = refine(jnp.asarray(X), None, sol.R, sol.cu, sol.cv, atoms, 0.05, 1.0,
-                              jnp.asarray(D), L / L.sum(), 10.0, bones.initial_step(
-                                  atoms, D, 1.0, 10.0))
-    np.testing.assert_allclose(np.asarray(cu), np.asarray(sol.cu), atol=1e-6)
-    np.testing.assert_allclose(np.asarray(cv), np.asarray(sol.cv), atol=1e-6)
-    np.testing.assert_allclose(float(F), float(sol.objective), rtol=1e-9)
+        Y = alt.shape(atoms, jnp.asarray(cu), jnp.asarray(cv))
+        X = jnp.asarray(R) @ Y
+        L = bones.lengths(Y, jnp.asarray(D))
+        R1, cu1, cv1, F = refine(X, None, jnp.asarray(R), jnp.asarray(cu), jnp.asarray(cv), atoms,
+                                 0.0, 0.0, jnp.asarray(D), L / L.sum(), 10.0,
+                                 bones.initial_step(atoms, D, 0.0, 10.0))
+    np.testing.assert_allclose(np.asarray(R1), R, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(cu1), cu, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(cv1), cv, atol=1e-9)
+    assert abs(float(F)) < 1e-18
 
 
 def test_complete_atoms_reach_the_prior_and_keep_the_2d(refine):
@@ -138,7 +139,7 @@ def test_complete_atoms_reach_the_prior_and_keep_the_2d(refine):
     pose has the prior's proportions and still fits the 2D."""
     rng = np.random.default_rng(7)
     Bv = np.eye(3 * P).reshape(3 * P, 3, P)
-    Bu = unit_atoms(rng, 2, P)
+    Bu = unit_atoms(rng, K, P)
     Q = Rotation.random(random_state=rng).as_matrix()
     Y_true = rng.normal(size=(3, P))
     X = Q[:2] @ Y_true
@@ -148,12 +149,12 @@ def test_complete_atoms_reach_the_prior_and_keep_the_2d(refine):
     with jax.enable_x64(True):
         atoms = alt.Atoms.build(jnp.asarray(Bu), jnp.asarray(Bv))
         step = bones.initial_step(atoms, D, 1e-6, 3.0)
-        R1, cu, cv, _ = refine(jnp.asarray(X), None, jnp.asarray(Q[:2]), jnp.zeros(2),
+        R1, cu, cv, _ = refine(jnp.asarray(X), None, jnp.asarray(Q[:2]), jnp.zeros(K),
                                jnp.asarray(Y0.reshape(-1)), atoms, 0.0, 1e-6, jnp.asarray(D),
-                               jnp.asarray(props), 3.0, step, iterations=3000)
+                               jnp.asarray(props), 3.0, step)
         Y1 = np.asarray(alt.shape(atoms, cu, cv))
     L0, L = np.linalg.norm(Y0 @ D, axis=0), np.linalg.norm(Y1 @ D, axis=0)
-    assert np.abs(L0 / L0.sum() - props).max() > 0.02          # the start is off
+    assert np.abs(L0 / L0.sum() - props).max() > 0.01          # the start is off
     assert np.abs(L / L.sum() - props).max() < 1e-5
     r = X - np.asarray(R1) @ Y1
     r -= r.mean(axis=1, keepdims=True)

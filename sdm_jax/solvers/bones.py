@@ -136,14 +136,18 @@ def refine(X, S, R, cu, cv, atoms: Atoms, alpha, beta, D, proportions, weight, s
       never above its value at the start; a non-finite start is returned unchanged.
     """
     target = targets(shape(atoms, cu, cv), D, proportions)
-    t = jnp.asarray(step, X.dtype)
-    R1, cu1, cv1 = R, cu, cv
-    for i in range(rounds + 1):
-        if i:
-            C, N = moments(X, shape(atoms, cu1, cv1), S)
-            R1 = rotation_step(C, N, R1)
-        cu1, cv1, t = code_update(X, S, R1, cu1, cv1, atoms, alpha, beta, D, target, weight, t,
-                                  iterations)
+
+    def round_(i, carry):
+        R1, cu1, cv1, t = carry
+        C, N = moments(X, shape(atoms, cu1, cv1), S)
+        # the first round updates the codes only; one loop body keeps the program small (its
+        # compile time, not its run time, is what unrolled rounds cost)
+        R1 = jnp.where(i > 0, rotation_step(C, N, R1), R1)
+        return (R1, *code_update(X, S, R1, cu1, cv1, atoms, alpha, beta, D, target, weight, t,
+                                 iterations))
+
+    R1, cu1, cv1, _ = jax.lax.fori_loop(0, rounds + 1, round_,
+                                        (R, cu, cv, jnp.asarray(step, X.dtype)))
     F = prior_objective(X, S, R1, cu1, cv1, atoms, alpha, beta, D, target, weight)
     ok = jnp.isfinite(F)
     return (jnp.where(ok, R1, R), jnp.where(ok, cu1, cu), jnp.where(ok, cv1, cv),
