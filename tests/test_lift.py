@@ -326,6 +326,8 @@ def test_sequence_bone_prior_pulls_every_frame_to_one_set_of_proportions(walking
     np.testing.assert_array_equal(res.iterations, plain.iterations)
 
 
+# slow: lifting 16 frames alone runs the solver in programs no other default test compiles
+@pytest.mark.slow
 def test_given_proportions_and_groups(walking):
     from sdm_jax.skeletons import bone_proportions
 

@@ -115,6 +115,10 @@ def refine():
     return fn
 
 
+# slow: the three tests of the whole refinement compile its program (10-20 s on 2 cores); the
+# default suite keeps the objective, the code step and the step size, and tests/test_lift.py
+# runs the refinement through lift
+@pytest.mark.slow
 def test_a_global_optimum_with_the_proportions_does_not_move(refine):
     """A planted frame (X = R Y exactly, alpha = beta = 0) whose own proportions are the prior:
     F is 0 there, its global minimum, and its gradient is zero, so the refinement keeps it."""
@@ -133,6 +137,7 @@ def test_a_global_optimum_with_the_proportions_does_not_move(refine):
     assert abs(float(F)) < 1e-18
 
 
+@pytest.mark.slow
 def test_complete_atoms_reach_the_prior_and_keep_the_2d(refine):
     """With a dense part spanning every pose (3P atoms, beta tiny, weight 3) and a start whose depths are
     stretched (so that a pose with the prior's proportions and the same 2D exists), the refined
@@ -161,6 +166,7 @@ def test_complete_atoms_reach_the_prior_and_keep_the_2d(refine):
     assert np.sqrt(np.mean(r * r)) < 1e-4 * np.sqrt(np.mean(X * X))
 
 
+@pytest.mark.slow
 def test_a_nonfinite_start_comes_back_unchanged(refine):
     _, Bu, Bv, X, R, cu, cv = _problem(9)
     X = X.copy()
