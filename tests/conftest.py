@@ -12,6 +12,9 @@ pytest-xdist workers, and separate ``jax.jit`` objects that build the same progr
 program compiled once; across runs (``python -m pytest`` then ``python -m pytest -m slow``, or
 the next local run) it skips compiling altogether. Entries are keyed by the program, the compile
 options and the JAX version, so a stale entry is never used.
+
+The default selection (``-m 'not slow'``) compiles at XLA's optimisation level 0 (below);
+``SDM_TEST_XLA_OPT=default`` runs it at the default level.
 """
 
 from __future__ import annotations
@@ -42,7 +45,27 @@ def _xla_cache_dir(config) -> Path | None:
     return Path(tempfile.gettempdir()) / f"sdm_jax-pytest-xla-{os.getuid()}"
 
 
+# The default selection's inputs are tiny, so its time is compiling, and LLVM's optimisation is
+# most of that: at level 0 the default suite took 203 s against 248 s (2-core CPU, cold cache,
+# 2026-12-24), its programs running up to 3-5x slower. The slow step (real data, notebooks:
+# long runs) and every user keep XLA's default level. The same HLO, the same semantics; a test
+# that passes at one level only is a test at its tolerance's edge.
+_DEFAULT_SELECTION_XLA_FLAGS = "--xla_backend_optimization_level=0"
+
+
+def _fast_compiles(config) -> None:
+    if os.environ.get("SDM_TEST_XLA_OPT", "").lower() == "default":
+        return
+    if (getattr(config.option, "markexpr", "") or "").strip() != "not slow":
+        return
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_backend_optimization_level" not in flags:
+        # before jax starts a backend; xdist workers and `sdm` subprocesses inherit it
+        os.environ["XLA_FLAGS"] = f"{flags} {_DEFAULT_SELECTION_XLA_FLAGS}".strip()
+
+
 def pytest_configure(config):
+    _fast_compiles(config)
     import jax
 
     if jax.config.jax_compilation_cache_dir:  # configured by the caller: left as it is

@@ -105,16 +105,19 @@ def test_unknown_method():
 
 
 def test_shape_camera_recovers_the_camera_of_a_template():
-    # known solution: X is an exact view of Y, so the cost's global minimum is the true camera
+    # known solution: X is an exact view of Y, so the cost's global minimum is the true camera.
+    # In float64: float32 rounding alone leaves up to 9e-4 of error on 8 of 40 such problems
+    # (the linear scale rounds stall at float32 resolution), which says nothing of the method
     rng = np.random.default_rng(3)
-    for _ in range(5):
-        X, Y = _problem(rng, noise=0.0)
-        Q = Rotation.random(random_state=rng).as_matrix()
-        X = (Q @ Y)[:2] + rng.normal(size=(2, 1))     # a 2D offset: S removes translation
-        R = np.asarray(_camera_w(jnp.asarray(X), jnp.asarray(Y), jnp.ones(15),
-                                 jnp.asarray(yaw_starts(8))))
-        np.testing.assert_allclose(R @ R.T, np.eye(2), atol=1e-5)
-        np.testing.assert_allclose(R, Q[:2], atol=1e-4)
+    with jax.enable_x64(True):
+        for _ in range(5):
+            X, Y = _problem(rng, noise=0.0)
+            Q = Rotation.random(random_state=rng).as_matrix()
+            X = (Q @ Y)[:2] + rng.normal(size=(2, 1))     # a 2D offset: S removes translation
+            R = np.asarray(_camera_w(*(jnp.asarray(a, jnp.float64)
+                                       for a in (X, Y, np.ones(15), yaw_starts(8)))))
+            np.testing.assert_allclose(R @ R.T, np.eye(2), atol=1e-12)
+            np.testing.assert_allclose(R, Q[:2], atol=1e-5)
 
 
 def _scale_free_cost(R, C, N):

@@ -66,13 +66,11 @@ def test_eval_needs_allow_pickle_for_humaneva(data, capsys):
     assert "allow_pickle" in capsys.readouterr().err
 
 
-def test_eval_with_the_sequence_bone_prior(data, tmp_path, capsys):
+def test_eval_with_the_sequence_bone_prior(sdm, data, tmp_path):
     out = tmp_path / "r.json"
-    argv = ["eval", "--protocol", "h36m", *PROTOCOL_ARGS["h36m"](data), "--max-frames", FRAMES,
-            "--max-iter", 100, "--bone-prior", "sequence", "--bone-weight", "2.5", "--out", out,
-            "--no-progress"]
-    assert main([str(a) for a in argv]) == 0
-    text = capsys.readouterr().out
+    text = sdm("eval", "--protocol", "h36m", *PROTOCOL_ARGS["h36m"](data), "--max-frames", FRAMES,
+               "--max-iter", 100, "--bone-prior", "sequence", "--bone-weight", "2.5", "--out",
+               out, "--no-progress").stdout
     assert "bone prior sequence (weight 2.5)" in text and "Average" in text
     r = json.loads(out.read_text())
     assert r["settings"]["lift_options"] == {"max_iter": 100, "bone_prior": "sequence",

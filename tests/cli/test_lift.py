@@ -147,12 +147,11 @@ def _asymmetry(poses) -> float:
     return float(np.mean(np.abs(L - L[:, mirror]) / (L + L[:, mirror])))
 
 
-# in process: tests/test_lift.py compiles the prior's program for these shapes already
-def test_lift_with_the_sequence_bone_prior(array_inputs, npz_lifted, tmp_path, example, capsys):
+def test_lift_with_the_sequence_bone_prior(sdm, array_inputs, npz_lifted, tmp_path, example):
     out = tmp_path / "bones.npz"
-    assert main(["lift", str(array_inputs / "x.npz"), "--out", str(out), "--bone-prior",
-                 "sequence", "--bone-weight", "3"]) == 0
-    assert f"wrote {out}" in capsys.readouterr().out
+    proc = sdm("lift", array_inputs / "x.npz", "--out", out, "--bone-prior", "sequence",
+               "--bone-weight", "3")
+    assert f"wrote {out}" in proc.stdout
     poses, plain = io.load(out), io.load(npz_lifted)
     check_poses(poses, FRAMES)
     assert poses.metadata["bone_prior"] == {"prior": "sequence", "weight": 3.0}
