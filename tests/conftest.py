@@ -46,10 +46,9 @@ def _xla_cache_dir(config) -> Path | None:
 
 
 # The default selection's inputs are tiny, so its time is compiling, and LLVM's optimisation is
-# most of that: at level 0 the default suite took 203 s against 248 s (2-core CPU, cold cache,
-# 2026-12-24), its programs running up to 3-5x slower. The slow step (real data, notebooks:
-# long runs) and every user keep XLA's default level. The same HLO, the same semantics; a test
-# that passes at one level only is a test at its tolerance's edge.
+# most of that (docs/development.md, "Test-suite wall time", has the timings). The slow step
+# (real data, notebooks: long runs) and every user keep XLA's default level. The same HLO, the
+# same semantics; a test that passes at one level only is a test at its tolerance's edge.
 _DEFAULT_SELECTION_XLA_FLAGS = "--xla_backend_optimization_level=0"
 
 
