@@ -39,7 +39,7 @@ sys.path.insert(0, str(REPO))
 from benchmarks import _report
 from benchmarks import reproduce as rep
 
-WEIGHTS = (1.0, 3.0, 10.0)
+WEIGHTS = (0.3, 1.0, 3.0, 10.0, 30.0)
 PRIORS = ("none", "sequence", "training")
 
 
