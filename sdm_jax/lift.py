@@ -43,7 +43,7 @@ METHODS = ("sdm", "sr", "convex", "pmp")
 # The bone prior's default weights, chosen on Human3.6M S8 (docs/accuracy-gap.md, 5d): a
 # person's own proportions ("sequence") bear a firmer pull than a population's ("dictionary" or
 # an array), which are only near any one person's.
-BONE_WEIGHTS = {"sequence": 10.0, "population": 1.0}
+BONE_WEIGHTS = {"sequence": 10.0, "population": 0.3}
 INITS = ("auto", "learned", "mean", "identity", "multistart", "convex")
 ROTATIONS = ("exact", "svd", "ls")
 
