@@ -16,7 +16,7 @@ by a relative margin). Reports the PA-MPJPE of the kept frames, of the solution 
 more (the same number of refinement steps as every candidate), and of an oracle that keeps the
 best candidate by its true error.
 
-Writes ``.json`` and ``.md``. About 6 minutes on 2 CPU cores for 2,000 frames.
+Writes ``.json``, ``.md`` and ``.png``. About 6 minutes on 2 CPU cores for 2,000 frames.
 """
 
 from __future__ import annotations
@@ -182,6 +182,7 @@ def main(argv=None) -> int:
         "lowest_objective": kept,
     }
     _report.write(doc, args.out, markdown)
+    _plot(doc, args.out.with_suffix(".png"))
     return 0
 
 
@@ -198,6 +199,30 @@ def markdown(doc: dict) -> str:
     lines += ["", "Each candidate alone, frame mean: " + ", ".join(
         f"{k} {v}" for k, v in doc["each candidate_pa_mpjpe_mm"].items()), ""]
     return "\n".join(lines)
+
+
+def _plot(doc: dict, path: Path) -> None:
+    """Bars: PA-MPJPE of the frames each rule keeps, the oracle last."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [(k, v) for k, v in doc["pa_mpjpe_mm"].items() if not k.startswith("oracle")]
+    rows += [(f"lowest objective, margin {m}", v["pa_mpjpe_mm"])
+             for m, v in doc["lowest_objective"].items()]
+    rows += [(k, v) for k, v in doc["pa_mpjpe_mm"].items() if k.startswith("oracle")]
+    fig, ax = plt.subplots(figsize=(7, 3.8))
+    y = np.arange(len(rows))[::-1]
+    ax.barh(y, [v for _, v in rows], color=["C0"] * (len(rows) - 1) + ["C2"])
+    ax.set_yticks(y, [k for k, _ in rows], fontsize=8)
+    lo = min(v for _, v in rows)
+    ax.set_xlim(lo - 2.0, max(v for _, v in rows) + 1.0)
+    ax.set_xlabel(f"PA-MPJPE, mm ({doc['frames']} frames, action average)")
+    ax.set_title("Limb depth flips kept by the model's objective", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
 
 
 if __name__ == "__main__":
