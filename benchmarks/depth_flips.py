@@ -6,10 +6,11 @@
 
 Each frame of one Human3.6M subject (ground-truth 2D, four studio cameras, evenly spaced
 frames) is lifted from the mean-shape start with the dictionary's recorded alpha/beta and the
-bone prior (``training``: the S1 S5 S6 S7 mean proportions at weight 1; ``sequence``: the
-frames' own, weight 10). Candidates: for every knee, foot, elbow and wrist, the solution with
-that bone's depth reflected about its parent joint (the subtree below it moving with it), which
-keeps every bone length and, under weak perspective, the 2D. Each candidate's codes are fitted
+bone prior (``training``: the S1 S5 S6 S7 mean proportions; ``sequence``: the frames' own),
+at ``lift``'s default weights (``sdm_jax.lift.BONE_WEIGHTS``). Candidates: for every knee,
+foot, elbow and wrist, the solution with that bone's depth reflected about its parent joint (the
+subtree below it moving with it), which keeps every bone length and, under weak perspective,
+the 2D. Each candidate's codes are fitted
 to its 3D (the same L1/L2 penalties, 300 FISTA steps), then refined under the bone prior like
 the solution itself, and the lowest prior objective is kept (optionally only when it is lower
 by a relative margin). Reports the PA-MPJPE of the kept frames, of the solution refined once
@@ -40,7 +41,7 @@ SKELETON = "h36m17"
 TRAIN = ("S1", "S5", "S6", "S7")
 FLIPPED = ("RKnee", "RFoot", "LKnee", "LFoot", "LElbow", "LWrist", "RElbow", "RWrist")
 MARGINS = (0.0, 0.01, 0.03)
-WEIGHTS = {"training": 1.0, "sequence": 10.0}
+PRIORS = ("training", "sequence")
 
 
 def _subtree(parents, j):
@@ -58,6 +59,7 @@ def main(argv=None) -> int:
 
     from sdm_jax import Dictionary, lift, metrics, protocols
     from sdm_jax.camera import complete_rotation
+    from sdm_jax.lift import BONE_WEIGHTS
     from sdm_jax.protocols import _root_centre, _to_dictionary_skeleton
     from sdm_jax.skeletons import bone_matrix, bone_proportions
     from sdm_jax.solvers import alternating as alt
@@ -68,7 +70,7 @@ def main(argv=None) -> int:
     ap.add_argument("--dictionary", required=True)
     ap.add_argument("--subject", default="S8")
     ap.add_argument("--frames", type=int, default=2000)
-    ap.add_argument("--prior", choices=sorted(WEIGHTS), default="training")
+    ap.add_argument("--prior", choices=PRIORS, default="training")
     ap.add_argument("--data-root", type=Path, default=REPO.parent / "shared" / "data")
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" /
                     "depth_flips.json")
@@ -82,7 +84,7 @@ def main(argv=None) -> int:
     alpha, beta = d.hyperparameters["alpha"], d.hyperparameters["beta"]
     x2d, gt, sk = _to_dictionary_skeleton(ps, d)
     F, P = x2d.shape[0], x2d.shape[2]
-    weight = WEIGHTS[args.prior]
+    weight = BONE_WEIGHTS["sequence" if args.prior == "sequence" else "population"]
     acts = np.asarray(ps.actions)
 
     def errors(Y, R, scale):          # per-frame PA-MPJPE (mm) of normalised (F, 3, P) shapes
@@ -177,7 +179,7 @@ def main(argv=None) -> int:
                         "bone prior": average(errors(res.pose3d, res.rotation, res.scale)),
                         "bone prior, refined once more": average(pf[:, 0]),
                         "oracle: the best candidate by its true error": average(pf.min(1))},
-        "each candidate_pa_mpjpe_mm": dict(zip(["none", *FLIPPED],
+        "each_candidate_pa_mpjpe_mm": dict(zip(["none", *FLIPPED],
                                                np.round(pf.mean(0).astype(np.float64), 2).tolist(), strict=True)),
         "lowest_objective": kept,
     }
@@ -197,7 +199,7 @@ def markdown(doc: dict) -> str:
     lines += [f"| the lowest objective, relative margin {m} | {v['pa_mpjpe_mm']:.2f} | "
               f"{100 * v['switched_fraction']:.1f} % |" for m, v in doc["lowest_objective"].items()]
     lines += ["", "Each candidate alone, frame mean: " + ", ".join(
-        f"{k} {v}" for k, v in doc["each candidate_pa_mpjpe_mm"].items()), ""]
+        f"{k} {v}" for k, v in doc["each_candidate_pa_mpjpe_mm"].items()), ""]
     return "\n".join(lines)
 
 
