@@ -11,7 +11,7 @@ try:
 except PackageNotFoundError:  # running from a source tree that was not installed
     __version__ = "0.0.0+local"
 
-from sdm_jax import data, io, metrics
+from sdm_jax import data, depth, io, metrics
 from sdm_jax.adjoint import Implicit, Unrolled
 from sdm_jax.augment import definition_map, jitter_definitions, random_definition_maps
 from sdm_jax.dictionary import DEFAULT_ALPHA, DEFAULT_BETA, DEFAULT_INIT, Dictionary
@@ -28,6 +28,7 @@ from sdm_jax.lift import (
     LiftOptions,
     LiftResult,
     concat_results,
+    depth_logits,
     learned_cameras,
     lift,
     lift_parallel,
@@ -35,6 +36,7 @@ from sdm_jax.lift import (
     lift_stream,
     mean_shape,
     mean_shape_cameras,
+    uses_depth_order,
 )
 from sdm_jax.metrics import mpjpe, n_mpjpe, pa_mpjpe
 from sdm_jax.nn import SDMLayer
@@ -80,6 +82,8 @@ __all__ = [
     "convex_relaxation",
     "data",
     "definition_map",
+    "depth",
+    "depth_logits",
     "encode",
     "evaluate",
     "fit_start",
@@ -108,4 +112,5 @@ __all__ = [
     "shape_camera",
     "solve_differentiable",
     "sr_objective",
+    "uses_depth_order",
 ]

@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sdm_jax._checks import as_array
+from sdm_jax.depth import check as check_depth_layers
 from sdm_jax.start import check_layers, rotate_layers
 
 FORMAT = "sdm_jax.dictionary/1"
@@ -45,6 +46,9 @@ class Dictionary(eqx.Module):
       camera_start: ``None``, or the learned start camera network ``(W0, b0, ..., Wn, bn)``
         float32 arrays, from ``(3P,)`` features to six outputs (:mod:`sdm_jax.start`), which
         ``lift(init="learned")`` uses (and ``init="auto"`` when present).
+      depth_order: ``None``, or the depth-order network ``(W0, b0, ..., Wn, bn)`` float32
+        arrays, from ``(3P,)`` features to ``P - 1`` bone logits (:mod:`sdm_jax.depth`), which
+        ``lift(depth_order="auto")`` applies after the solve.
     """
 
     Bu: jnp.ndarray
@@ -52,13 +56,15 @@ class Dictionary(eqx.Module):
     skeleton: str = eqx.field(static=True)
     metadata_json: str = eqx.field(static=True, default="{}")
     camera_start: tuple | None = None
+    depth_order: tuple | None = None
 
     # -- construction -----------------------------------------------------------------------
     @classmethod
     def from_arrays(cls, Bu, Bv=None, *, skeleton: str = "unknown", metadata: dict | None = None,
-                    dtype=None, camera_start=None) -> Dictionary:
-        """Validate and build a dictionary from array-likes of shape ``(K, 3, P)`` (and an
-        optional start network, :func:`sdm_jax.start.check_layers`)."""
+                    dtype=None, camera_start=None, depth_order=None) -> Dictionary:
+        """Validate and build a dictionary from array-likes of shape ``(K, 3, P)`` (and optional
+        start and depth-order networks, :func:`sdm_jax.start.check_layers`,
+        :func:`sdm_jax.depth.check`)."""
         Bu = as_array(Bu, "Bu", ndim=3)
         if Bu.shape[1] != 3 or Bu.shape[0] < 1:
             raise ValueError(f"Bu must have shape (K, 3, P) with K >= 1, got {Bu.shape}")
@@ -81,8 +87,12 @@ class Dictionary(eqx.Module):
         if camera_start is not None:
             camera_start = tuple(jnp.asarray(a, jnp.float32)
                                  for a in check_layers(camera_start, Bu.shape[2]))
+        if depth_order is not None:
+            depth_order = tuple(jnp.asarray(a, jnp.float32)
+                                for a in check_depth_layers(depth_order, Bu.shape[2]))
         return cls(Bu=jnp.asarray(Bu, dtype), Bv=None if Bv is None else jnp.asarray(Bv, dtype),
-                   skeleton=str(skeleton), metadata_json=text, camera_start=camera_start)
+                   skeleton=str(skeleton), metadata_json=text, camera_start=camera_start,
+                   depth_order=depth_order)
 
     # -- properties -------------------------------------------------------------------------
     @property
@@ -113,13 +123,14 @@ class Dictionary(eqx.Module):
         return Dictionary(Bu=self.Bu.astype(dtype),
                           Bv=None if self.Bv is None else self.Bv.astype(dtype),
                           skeleton=self.skeleton, metadata_json=self.metadata_json,
-                          camera_start=self.camera_start)
+                          camera_start=self.camera_start, depth_order=self.depth_order)
 
     def rotated(self, Q) -> Dictionary:
         """Every atom (and a stored ``normalisation.mean_shape``) premultiplied by ``Q`` (3, 3).
 
         The model is unchanged up to the camera: ``R (Q Y)`` with ``R Q`` as the new camera.
-        A start network is rotated with it, so it predicts the new frame's cameras.
+        A start network is rotated with it, so it predicts the new frame's cameras; a
+        depth-order network judges camera-frame depth and is kept as it is.
         """
         Q = jnp.asarray(as_array(Q, "Q", ndim=2), self.Bu.dtype)
         if Q.shape != (3, 3):
@@ -133,7 +144,8 @@ class Dictionary(eqx.Module):
         start = (None if self.camera_start is None else
                  tuple(jnp.asarray(a) for a in rotate_layers(self.camera_start, np.asarray(Q))))
         return Dictionary(Bu=rot(self.Bu), Bv=rot(self.Bv), skeleton=self.skeleton,
-                          metadata_json=json.dumps(meta, sort_keys=True), camera_start=start)
+                          metadata_json=json.dumps(meta, sort_keys=True), camera_start=start,
+                          depth_order=self.depth_order)
 
     @property
     def hyperparameters(self) -> dict:
@@ -166,7 +178,7 @@ class Dictionary(eqx.Module):
         meta.update(updates)
         return Dictionary(Bu=self.Bu, Bv=self.Bv, skeleton=self.skeleton,
                           metadata_json=json.dumps(meta, sort_keys=True),
-                          camera_start=self.camera_start)
+                          camera_start=self.camera_start, depth_order=self.depth_order)
 
     def with_camera_start(self, layers, info: dict | None = None) -> Dictionary:
         """A copy holding the start network ``layers`` (:mod:`sdm_jax.start`; ``None`` removes
@@ -176,7 +188,19 @@ class Dictionary(eqx.Module):
         if layers is not None and info is not None:
             meta["camera_start"] = dict(info)
         return Dictionary.from_arrays(self.Bu, self.Bv, skeleton=self.skeleton, metadata=meta,
-                                      dtype=self.Bu.dtype, camera_start=layers)
+                                      dtype=self.Bu.dtype, camera_start=layers,
+                                      depth_order=self.depth_order)
+
+    def with_depth_order(self, layers, info: dict | None = None) -> Dictionary:
+        """A copy holding the depth-order network ``layers`` (:mod:`sdm_jax.depth`; ``None``
+        removes it), with ``info`` recorded in ``metadata["depth_order"]``."""
+        meta = self.metadata
+        meta.pop("depth_order", None)
+        if layers is not None and info is not None:
+            meta["depth_order"] = dict(info)
+        return Dictionary.from_arrays(self.Bu, self.Bv, skeleton=self.skeleton, metadata=meta,
+                                      dtype=self.Bu.dtype, camera_start=self.camera_start,
+                                      depth_order=layers)
 
     def __repr__(self) -> str:  # equinox's repr prints whole arrays
         kv = "None" if self.Bv is None else f"{self.Kv}"
@@ -191,8 +215,9 @@ class Dictionary(eqx.Module):
                   "skeleton": np.array(self.skeleton), "metadata": np.array(self.metadata_json)}
         if self.Bv is not None:
             arrays["Bv"] = np.asarray(self.Bv, np.float64)
-        for i, a in enumerate(self.camera_start or ()):
-            arrays[f"camera_start_{i}"] = np.asarray(a, np.float32)
+        for name in ("camera_start", "depth_order"):
+            for i, a in enumerate(getattr(self, name) or ()):
+                arrays[f"{name}_{i}"] = np.asarray(a, np.float32)
         with open(path, "wb") as fh:  # np.savez would append ".npz" to other suffixes
             np.savez(fh, **arrays)
         return path
@@ -214,12 +239,14 @@ class Dictionary(eqx.Module):
                 Bv = f["Bv"] if "Bv" in keys else None
                 skeleton = str(f["skeleton"]) if "skeleton" in keys else "unknown"
                 meta_text = str(f["metadata"]) if "metadata" in keys else "{}"
-                n_start = sum(k.startswith("camera_start_") for k in keys)
-                names = [f"camera_start_{i}" for i in range(n_start)]
-                if not set(names) <= keys:
-                    raise ValueError(f"{path}: the camera_start arrays are not numbered 0.."
-                                     f"{n_start - 1}: {sorted(k for k in keys if 'camera' in k)}")
-                start = tuple(f[k] for k in names) if n_start else None
+                nets = {}
+                for net in ("camera_start", "depth_order"):
+                    n = sum(k.startswith(f"{net}_") for k in keys)
+                    names = [f"{net}_{i}" for i in range(n)]
+                    if not set(names) <= keys:
+                        raise ValueError(f"{path}: the {net} arrays are not numbered 0.."
+                                         f"{n - 1}: {sorted(k for k in keys if net in k)}")
+                    nets[net] = tuple(f[k] for k in names) if n else None
         except ValueError as exc:
             if "allow_pickle" in str(exc) or "Object arrays" in str(exc):
                 raise ValueError(f"{path}: holds pickled objects; sdm_jax dictionaries are "
@@ -235,7 +262,7 @@ class Dictionary(eqx.Module):
             raise ValueError(f"{path}: metadata is not valid JSON ({exc})") from None
         try:
             return cls.from_arrays(Bu, Bv, skeleton=skeleton, metadata=meta, dtype=dtype,
-                                   camera_start=start)
+                                   **nets)
         except ValueError as exc:
             raise ValueError(f"{path}: {exc}") from None
 

@@ -31,10 +31,11 @@ from pathlib import Path
 
 import numpy as np
 
+from sdm_jax import depth
 from sdm_jax._checks import positive_int
 from sdm_jax.camera import camera_angle_deg, kabsch_cameras
 from sdm_jax.dictionary import Dictionary, resolve_hyperparameters
-from sdm_jax.lift import learned_cameras, mean_shape
+from sdm_jax.lift import depth_logits, learned_cameras, mean_shape
 from sdm_jax.protocols import PROTOCOLS, ProtocolSet, build_protocol, build_virtual
 from sdm_jax.recipes import FINETUNE_RECIPES
 from sdm_jax.skeletons import convert
@@ -504,6 +505,8 @@ def finetune(dictionary: Dictionary, data, *, protocol: str | None = None, camer
     # the start network predicts cameras in the atoms' frame, which fine-tuning keeps
     tuned = tuned.with_camera_start(dictionary.camera_start,
                                     dictionary.metadata.get("camera_start"))
+    # the depth-order network reads only the 2D, so it stays valid for any atoms
+    tuned = tuned.with_depth_order(dictionary.depth_order, dictionary.metadata.get("depth_order"))
     how = "learned" if train_hyper else "kept"
     tuned = tuned.with_hyperparameters(
         alpha_ft, beta_ft,
@@ -525,8 +528,9 @@ def fit_start(dictionary: Dictionary, data, *, protocol: str, subjects=None,
               views_per_pose: int = START_VIEWS, distance_m="recipe",
               max_frames: int | None = None, allow_pickle: bool = False,
               allow_test_subjects: bool = False, progress: bool = False,
-              **fit_options) -> tuple[Dictionary, dict]:
-    """Train a start camera network (:mod:`sdm_jax.start`) for ``dictionary`` from 3D alone.
+              depth_order: bool = True, **fit_options) -> tuple[Dictionary, dict]:
+    """Train a start camera network (:mod:`sdm_jax.start`) for ``dictionary`` from 3D alone,
+    and with it a depth-order network (:mod:`sdm_jax.depth`) on the same views.
 
     Training 2D: the training subjects' 3D poses seen by random virtual cameras
     (:func:`training_frames` with ``cameras="virtual"``, ``views_per_pose`` views each, seeded by
@@ -542,12 +546,17 @@ def fit_start(dictionary: Dictionary, data, *, protocol: str, subjects=None,
       distance_m: ``"recipe"`` (the protocol's :data:`~sdm_jax.recipes.VIRTUAL_DISTANCE_M`),
         ``None`` (orthographic) or ``(low, high)`` metres (pinhole cameras).
       max_frames: at most this many training views, evenly spaced.
+      depth_order: also train the depth-order network on the same views
+        (:data:`sdm_jax.depth.FIT_DEFAULTS`, with ``fit_options`` but ``hidden`` applied);
+        ``False`` keeps the dictionary's (if any).
       fit_options: :func:`sdm_jax.start.fit`'s settings (``steps``, ``hidden``, ``seed``, ...).
     Returns:
       ``(dictionary with camera_start, info)``; ``info`` (also in the output's
       ``metadata["camera_start"]``) records the data and settings, and the network's median
       camera error on up to 2,000 of the training views (``training_camera_error_deg``,
-      degrees).
+      degrees); with ``depth_order``, ``info["depth_order"]`` (also
+      ``metadata["depth_order"]``) records that network's fit and its sign accuracy on those
+      views (``training_sign_accuracy``).
     """
     rec = finetune_recipe(protocol)
     subjects = rec["train_subjects"] if subjects is None else subjects
@@ -581,7 +590,22 @@ def fit_start(dictionary: Dictionary, data, *, protocol: str, subjects=None,
             "final_loss": float(res.history[-1]), "wall_s": round(res.wall_s, 1),
             "training_camera_error_deg": round(err, 2),
             "made_by": "sdm learn-start"}
-    return dictionary.with_camera_start(res.layers, info), info
+    out = dictionary.with_camera_start(res.layers, info)
+    if not depth_order:
+        return out, info
+    # the same steps, batches, step size, dropout and seed as the start network; its own widths
+    dopts = {**depth.FIT_DEFAULTS, **{k: v for k, v in fit_options.items() if k != "hidden"},
+             "seed": int(opts["seed"])}
+    dres = depth.fit(x2d, gt3d, dictionary.skeleton, progress=progress, **dopts)
+    lg = depth_logits(x2d[pick], np.ones((pick.size, x2d.shape[2])), dres.layers)
+    acc = float(np.mean((lg > 0) == (depth.depth_labels(gt3d[pick], dictionary.skeleton) > 0)))
+    dinfo = {"views": int(train.num_frames), "subjects": info["subjects"],
+             "distance_m": info["distance_m"],
+             "fit": {k: (list(v) if isinstance(v, tuple) else v) for k, v in dopts.items()},
+             "final_loss": float(dres.history[-1]), "wall_s": round(dres.wall_s, 1),
+             "training_sign_accuracy": round(acc, 4), "made_by": "sdm learn-start"}
+    info = {**info, "depth_order": dinfo}
+    return out.with_depth_order(dres.layers, dinfo), info
 
 
 __all__ = ["FINETUNE_RECIPES", "TEST_SUBJECTS", "FinetuneReport", "check_subjects", "evenly",

@@ -26,7 +26,7 @@ import numpy as np
 from jax.experimental import multihost_utils
 from jax.sharding import Mesh
 
-from sdm_jax import engine
+from sdm_jax import depth, engine
 from sdm_jax._checks import as_array, check_cameras, nonneg_scalar, positive_int
 from sdm_jax.camera import complete_rotation, residual_operator
 from sdm_jax.dictionary import DEFAULT_INIT, Dictionary, resolve_hyperparameters
@@ -115,6 +115,12 @@ class LiftOptions:
       single images. Needs the dictionary's skeleton and ``method`` ``"sdm"`` or ``"sr"``.
     bone_weight: the prior's weight (normalised units); ``None``: :data:`BONE_WEIGHTS`, by the
       kind of prior.
+    depth_order: ``"auto"`` (the default: with ``method="sdm"``, when the dictionary holds a
+      depth-order network, :mod:`sdm_jax.depth`), ``True`` (required; ``"sdm"`` or ``"sr"``) or
+      ``False``: after the solve (and the bone prior), flip the bones whose depth sign the
+      network contradicts (:func:`sdm_jax.depth.correct`; 2D and bone lengths unchanged, so
+      ``pose3d`` is then no longer exactly ``B c``). depth_threshold: its confidence threshold;
+      ``None``: :data:`sdm_jax.depth.THRESHOLD`.
     """
 
     max_iter: int = 1000
@@ -135,6 +141,8 @@ class LiftOptions:
     gather: bool = True
     bone_prior: object = None
     bone_weight: float | None = None
+    depth_order: object = "auto"
+    depth_threshold: float | None = None
 
     def checked(self) -> LiftOptions:
         """A copy with every field validated and the ``None`` defaults resolved."""
@@ -161,6 +169,12 @@ class LiftOptions:
                 raise ValueError(f"bone_prior must be a 1-D array of positive bone proportions "
                                  f"or lengths, got shape {prior.shape}")
             prior = tuple(float(v) for v in prior / prior.sum())
+        if not (self.depth_order == "auto" or isinstance(self.depth_order, bool)):
+            raise ValueError(f"depth_order must be 'auto', True or False, got "
+                             f"{self.depth_order!r}")
+        threshold = depth.THRESHOLD if self.depth_threshold is None else self.depth_threshold
+        if not (np.isfinite(threshold) and 0.0 <= threshold < 1.0):
+            raise ValueError(f"depth_threshold must be in [0, 1), got {threshold}")
         cpu = jax.default_backend() == "cpu"
         batch = (256 if cpu else 4096) if self.batch_size is None else self.batch_size
         # a frame that stops inside a block holds its slot to the block's end: short blocks
@@ -178,7 +192,7 @@ class LiftOptions:
                          else _nonneg_int(self.working_set, "working_set")),
             anderson=_nonneg_int(self.anderson, "anderson"), dtype=_resolve_dtype(self.dtype),
             mesh=engine.resolve_mesh(self.mesh), gather=bool(self.gather), bone_prior=prior,
-            bone_weight=float(weight))
+            bone_weight=float(weight), depth_threshold=float(threshold))
 
     def config(self) -> alt.Config:
         return alt.Config(max_iter=int(self.max_iter), tol=float(self.tol),
@@ -657,6 +671,11 @@ def lift(x2d, dictionary: Dictionary, *, alpha: float | None = None, beta: float
                          "an SR dictionary (use method='sr')")
     init, Ybar = _plan_init(init, method, dictionary, X.shape[0])
     prior = _plan_bone_prior(opts, method, dictionary, bone_groups, X.shape[0])
+    if _uses_depth_order(opts, method, dictionary):
+        res = lift(X, dictionary, alpha=alpha, beta=beta, method=method, init=init, weights=w,
+                   options=dataclasses.replace(opts, depth_order=False), progress=progress,
+                   bone_groups=bone_groups)
+        return _with_depth_order(res, X, w, dictionary, opts)
     if prior is not None:
         res = lift(X, dictionary, alpha=alpha, beta=beta, method=method, init=init, weights=w,
                    options=dataclasses.replace(opts, bone_prior=None), progress=progress)
@@ -729,6 +748,61 @@ def _plan_bone_prior(opts: LiftOptions, method, dictionary, groups, F):
                              f"{g.shape}")
         labels = np.unique(g, return_inverse=True)[1].reshape(F)
     return sk, props, labels
+
+
+def uses_depth_order(dictionary: Dictionary, method: str = "sdm", depth_order="auto") -> bool:
+    """Whether :func:`lift` with these settings corrects depth order (:mod:`sdm_jax.depth`);
+    raises ``ValueError`` where ``depth_order=True`` cannot be done."""
+    if depth_order is False:
+        return False
+    if depth_order == "auto":
+        return (method == "sdm" and dictionary.depth_order is not None
+                and dictionary.skeleton != "unknown")
+    if dictionary.depth_order is None:
+        raise ValueError("depth_order=True: this dictionary holds no depth-order network "
+                         "(Dictionary.depth_order, made by `sdm learn-start`)")
+    if method not in ("sdm", "sr"):
+        raise ValueError(f"depth_order applies to method 'sdm' or 'sr', not {method!r}")
+    if dictionary.skeleton == "unknown":
+        raise ValueError("depth_order needs the dictionary's skeleton (its bones); this "
+                         "dictionary has none")
+    return True
+
+
+def _uses_depth_order(opts: LiftOptions, method, dictionary) -> bool:
+    if not uses_depth_order(dictionary, method, opts.depth_order):
+        return False
+    if opts.mesh is not None and not opts.gather and len(_mesh_processes(opts.mesh)) > 1:
+        raise ValueError("depth_order over several processes needs gather=True (or "
+                         "depth_order=False)")
+    return True
+
+
+@persistent
+def _depth_logits(X, w, layers):
+    return jax.vmap(lambda x, wi: depth.logits(layers, x, wi))(X, w)
+
+
+def depth_logits(x2d, w, layers, dtype=None) -> np.ndarray:
+    """``(F, P - 1)`` bone logits of a depth-order network ``layers`` (:mod:`sdm_jax.depth`)
+    for 2D joints ``x2d`` ``(F, 2, P)`` with weights ``w`` ``(F, P)``, in fixed-size chunks."""
+    dtype = jnp.result_type(float) if dtype is None else dtype
+    layers = tuple(np.asarray(a, dtype) for a in layers)
+    fn = lambda X, wi: _depth_logits(X, wi, layers)
+    return np.asarray(engine.map_chunks(fn, (np.asarray(x2d, dtype), np.asarray(w, dtype)),
+                                        1024))
+
+
+def _with_depth_order(res: LiftResult, X, w, dictionary, opts: LiftOptions) -> LiftResult:
+    """``res`` with the bones its dictionary's depth-order network contradicts flipped."""
+    lg = depth_logits(X, w, dictionary.depth_order, opts.dtype)
+    Z, _ = depth.correct(res.pose3d_camera, lg, dictionary.skeleton, weights=w,
+                         threshold=opts.depth_threshold)
+    R = np.asarray(res.rotation, np.float64)
+    Q = np.concatenate([R, np.cross(R[:, 0], R[:, 1])[:, None]], axis=1)   # complete_rotation
+    Y = np.einsum("fji,fjp->fip", Q, Z)          # back to the body frame: Q^T Z
+    dt = res.pose3d.dtype
+    return res._replace(pose3d=Y.astype(dt), pose3d_camera=Z.astype(dt))
 
 
 @jit(static_argnames=("unit",))

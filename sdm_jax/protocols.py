@@ -419,7 +419,7 @@ def evaluate(protocol, dictionary, method: str = "sdm", alpha: float | None = No
       ``per_joint``, ``cdf``, ``frames``, ``converged_fraction``, ``mean_iterations``,
       ``settings`` and ``wall_time_s``.
     """
-    from sdm_jax.lift import lift  # imported late: lift pulls in the solver stack
+    from sdm_jax.lift import lift, uses_depth_order  # late: lift pulls in the solver stack
 
     t0 = time.perf_counter()
     if isinstance(protocol, str):
@@ -476,6 +476,8 @@ def evaluate(protocol, dictionary, method: str = "sdm", alpha: float | None = No
                      "dictionary": repr(dictionary),
                      "dictionary_skeleton": dictionary.skeleton, "eval_skeleton": sk.name,
                      "lift_options": dict(lift_options or {}),
+                     "depth_order_applied": uses_depth_order(
+                         dictionary, method, (lift_options or {}).get("depth_order", "auto")),
                      "mpjpe_scale": "prediction * Z_root / f (true root depth); 1 for cmu"},
         "lift_time_s": t_lift,
     })

@@ -52,7 +52,9 @@ def features(X, w):
     return jnp.concatenate([(Xc / jnp.maximum(s, 1e-12)).reshape(-1), w])
 
 
-def _mlp(layers, x):
+def mlp(layers, x):
+    """The network ``layers`` ``(W0, b0, ..., Wn, bn)`` (ReLU hidden layers, linear output) at
+    ``x`` ``(..., W0.shape[0])``."""
     h = x
     for i in range(0, len(layers) - 2, 2):
         h = jax.nn.relu(h @ layers[i] + layers[i + 1])
@@ -69,12 +71,13 @@ def _gram_schmidt(o):
 
 def predict_one(layers, X, w):
     """``(2, 3)`` camera of one frame ``X`` ``(2, P)`` with weights ``w`` ``(P,)``."""
-    return _gram_schmidt(_mlp(layers, features(X, w)))
+    return _gram_schmidt(mlp(layers, features(X, w)))
 
 
-def check_layers(layers, num_joints: int, what: str = "camera_start") -> tuple:
-    """``layers`` as a tuple of float arrays, validated: an MLP from ``3 P`` inputs to 6 outputs,
-    consecutive shapes matching, every value finite. Raises ``ValueError`` naming the problem."""
+def check_layers(layers, num_joints: int, what: str = "camera_start", outputs: int = 6) -> tuple:
+    """``layers`` as a tuple of float arrays, validated: an MLP from ``3 P`` inputs to
+    ``outputs`` outputs (6 for a start network), consecutive shapes matching, every value
+    finite. Raises ``ValueError`` naming the problem."""
     if not isinstance(layers, (tuple, list)) or len(layers) < 2 or len(layers) % 2:
         raise ValueError(f"{what} must be a sequence (W0, b0, ..., Wn, bn) of arrays, got "
                          f"{type(layers).__name__} of length "
@@ -91,8 +94,8 @@ def check_layers(layers, num_joints: int, what: str = "camera_start") -> tuple:
             raise ValueError(f"{what} layer {i // 2} holds NaN or inf")
         out += [W, b]
         width = W.shape[1]
-    if width != 6:
-        raise ValueError(f"{what} must end in 6 outputs (two camera rows), got {width}")
+    if width != outputs:
+        raise ValueError(f"{what} must end in {outputs} outputs, got {width}")
     return tuple(out)
 
 
@@ -116,7 +119,8 @@ class FitResult(NamedTuple):
     wall_s: float
 
 
-def _init_layers(key, sizes, dtype):
+def init_layers(key, sizes, dtype):
+    """He-initialised ``(W0, b0, ..., Wn, bn)`` for layer widths ``sizes`` (input first)."""
     layers = []
     for a, b in itertools.pairwise(sizes):
         key, k = jax.random.split(key)
@@ -131,7 +135,7 @@ def _loss(layers, batch, carry):
     return loss, loss, carry
 
 
-def _dropout_weights(rng, n: int, P: int, rate: float) -> np.ndarray:
+def dropout_weights(rng, n: int, P: int, rate: float) -> np.ndarray:
     """``(n, P)`` weights: ones, except that a ``rate`` fraction of the frames lose 1 to 3
     random joints (weight 0), as a detector's missing keypoints."""
     w = np.ones((n, P), np.float32)
@@ -180,8 +184,8 @@ def fit(x2d, gt3d, mean_shape, *, hidden=FIT_DEFAULTS["hidden"], steps: int = FI
     R = kabsch_cameras(gt3d, mean_shape).astype(np.float32)
     X = x2d.astype(np.float32)
     rng = np.random.default_rng(seed)
-    W = _dropout_weights(rng, N, P, float(dropout))
-    layers = _init_layers(jax.random.PRNGKey(seed), (3 * P, *hidden, 6), jnp.float32)
+    W = dropout_weights(rng, N, P, float(dropout))
+    layers = init_layers(jax.random.PRNGKey(seed), (3 * P, *hidden, 6), jnp.float32)
     schedule = optax.cosine_decay_schedule(float(learning_rate), steps)
     batches = ((X[i], W[i], R[i]) for i in epoch_batches(N, min(batch_size, N), rng))
     res = optimize(_loss, layers, ADAM, steps, learning_rate=schedule, batches=batches,

@@ -18,7 +18,7 @@ _predict = jax.jit(jax.vmap(start.predict_one, in_axes=(None, 0, 0)))
 
 
 def _layers(seed, P, hidden=(16,)):
-    return tuple(np.asarray(a) for a in start._init_layers(jax.random.PRNGKey(seed),
+    return tuple(np.asarray(a) for a in start.init_layers(jax.random.PRNGKey(seed),
                                                            (3 * P, *hidden, 6), jnp.float32))
 
 

@@ -84,6 +84,20 @@ def bone_weight(args) -> float:
     return BONE_WEIGHTS["sequence" if args.bone_prior == "sequence" else "population"]
 
 
+def add_depth_order(p) -> None:
+    """``--depth-order`` (sdm_jax.LiftOptions.depth_order)."""
+    p.add_argument("--depth-order", choices=("auto", "on", "off"), default="auto",
+                   help="flip the bones whose depth sign the dictionary's depth-order network "
+                        "contradicts (sdm_jax.depth; trained by sdm learn-start): auto (the "
+                        "default) when the dictionary holds one and the method is sdm, on "
+                        "(required), off")
+
+
+def depth_options(args) -> dict:
+    """The ``lift`` option of ``--depth-order`` (none for ``auto``, lift's default)."""
+    return {} if args.depth_order == "auto" else {"depth_order": args.depth_order == "on"}
+
+
 def bone_options(args) -> dict:
     """The ``lift`` options of ``--bone-prior`` / ``--bone-weight``."""
     if args.bone_prior == "none":

@@ -8,10 +8,12 @@ from pathlib import Path
 
 from sdm_jax.cli._common import (
     add_bone_prior,
+    add_depth_order,
     add_init,
     add_solver_weights,
     bone_options,
     bone_weight,
+    depth_options,
 )
 
 PROTOCOLS = ("h36m", "humaneva", "cmu")
@@ -54,6 +56,7 @@ def register(subparsers) -> argparse.ArgumentParser:
     add_solver_weights(p)
     add_init(p)
     add_bone_prior(p, "each sequence (h36m and humaneva: subject and action; cmu: one take)")
+    add_depth_order(p)
     p.add_argument("--max-iter", type=int, default=None,
                    help="outer iterations (default: lift's, 1000)")
     p.add_argument("--tol", type=float, default=None,
@@ -98,7 +101,7 @@ def run(args) -> int:
                   else Dictionary.default("sdm" if args.method == "sdm" else "sr"))
     lift_options = {k: v for k, v in (("max_iter", args.max_iter), ("tol", args.tol))
                     if v is not None}
-    lift_options.update(bone_options(args))
+    lift_options.update(bone_options(args) | depth_options(args))
     result = evaluate(args.protocol, dictionary, args.method, args.alpha, args.beta, args.init,
                       progress=not args.no_progress, lift_options=lift_options,
                       **build_options(args))
@@ -109,7 +112,8 @@ def run(args) -> int:
           f"method={args.method} init={init} alpha={s['alpha']:g} beta={s['beta']:g} "
           f"({s['hyperparameters_source']})"
           + ("" if args.bone_prior == "none"
-             else f", bone prior {args.bone_prior} (weight {bone_weight(args):g})"))
+             else f", bone prior {args.bone_prior} (weight {bone_weight(args):g})")
+          + (", depth order judged" if s["depth_order_applied"] else ""))
     print(format_table(result))
     print(f"{result['frames']} frames, {result['wall_time_s']:.1f} s")
     if args.out is not None:

@@ -65,6 +65,10 @@ def register(subparsers) -> argparse.ArgumentParser:
                         f"{FIT_DEFAULTS['dropout']:g})")
     p.add_argument("--seed", type=int, default=FIT_DEFAULTS["seed"],
                    help=f"seed of the cameras, weights and batches (default: {FIT_DEFAULTS['seed']})")
+    p.add_argument("--no-depth-order", action="store_true",
+                   help="do not train the depth-order network (by default it is trained on the "
+                        "same views and stored with the start network; sdm lift / sdm eval then "
+                        "flip the bones whose depth it contradicts)")
     p.add_argument("--allow-pickle", action="store_true",
                    help="allow reading pickled files (VideoPose3D / HumanEva); trusted files only")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -87,7 +91,8 @@ def run(args) -> int:
         views_per_pose=args.views, distance_m=distance, max_frames=args.max_frames,
         allow_pickle=args.allow_pickle, allow_test_subjects=args.allow_test_subjects,
         progress=not args.quiet, steps=args.steps, batch_size=args.batch_size,
-        learning_rate=args.lr, hidden=tuple(args.hidden), dropout=args.dropout, seed=args.seed)
+        learning_rate=args.lr, hidden=tuple(args.hidden), dropout=args.dropout, seed=args.seed,
+        depth_order=not args.no_depth_order)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     out.save(args.out)
     cams = ("orthographic" if info["distance_m"] is None
@@ -96,6 +101,10 @@ def run(args) -> int:
           f"{args.steps} steps, final loss {info['final_loss']:.4f} ({info['wall_s']:.0f} s)")
     print(f"camera error on the training views (median): "
           f"{info['training_camera_error_deg']:.1f} degrees")
+    if "depth_order" in info:
+        print(f"depth-order network: bone depth signs right on "
+              f"{100 * info['depth_order']['training_sign_accuracy']:.1f} % of the training "
+              f"views' bones ({info['depth_order']['wall_s']:.0f} s)")
     print(f"wrote {args.out}: {out!r} with a start camera network; sdm lift / sdm eval use it "
           "by default (--init auto)")
     return 0

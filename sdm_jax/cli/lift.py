@@ -12,10 +12,12 @@ import numpy as np
 
 from sdm_jax.cli._common import (
     add_bone_prior,
+    add_depth_order,
     add_init,
     add_solver_weights,
     bone_options,
     bone_weight,
+    depth_options,
     hyperparameter_source,
 )
 from sdm_jax.lift import DEFAULT_SMOOTHNESS, REFERENCE_FPS
@@ -62,6 +64,7 @@ def register(subparsers) -> argparse.ArgumentParser:
     add_solver_weights(p)
     add_init(p)
     add_bone_prior(p, "each person's frames (--people all: per person id; otherwise all frames)")
+    add_depth_order(p)
     p.add_argument("--min-score", type=float, default=0.3,
                    help="keypoints with a lower confidence are missing (default 0.3)")
     p.add_argument("--people", choices=("best", "all"), default="best",
@@ -156,6 +159,8 @@ def run(args) -> int:
             raise ValueError(f"--fps must be a positive number, got {args.fps:g}")
         if args.bone_prior != "none":
             raise ValueError("--bone-prior applies to per-frame lifting, not --temporal")
+        if args.depth_order == "on":
+            raise ValueError("--depth-order on applies to per-frame lifting, not --temporal")
     if args.plot is not None:
         from sdm_jax.viz import ANIMATION_SUFFIXES, STILL_SUFFIXES, animation_writer
 
@@ -186,7 +191,7 @@ def run(args) -> int:
         bones = bone_options(args)
         if bones and args.people == "all":
             bones["bone_groups"] = frames.person
-        res = lift(frames.x2d, d, weights=frames.weights, **kw, **bones)
+        res = lift(frames.x2d, d, weights=frames.weights, **kw, **bones, **depth_options(args))
     else:
         coco = (args.format or guess_format(args.input)) == "coco"
         frames = _time_order(frames, coco)

@@ -1,13 +1,16 @@
-"""``sdm learn-start`` through the installed console script: it trains a start camera network on
-a tiny CMU-layout file's virtual views, writes the dictionary with it and a readable camera
-error, and ``sdm lift`` with that dictionary starts from its cameras; bad requests fail
-cleanly."""
+"""``sdm learn-start`` through the installed console script: it trains a start camera network and
+a depth-order network on a tiny CMU-layout file's virtual views, writes the dictionary with them
+and readable training errors; ``sdm lift`` with that dictionary starts from its cameras, and
+``sdm lift`` / ``sdm eval --depth-order`` apply the depth judge; bad requests fail cleanly."""
 
 from __future__ import annotations
+
+import json
 
 import numpy as np
 import pytest
 
+import sdm_jax
 from sdm_jax import Dictionary, io
 from sdm_jax.cli import main
 from tests._problems import write_tiny_cmu
@@ -45,6 +48,37 @@ def test_learn_start_writes_the_network(with_start):
         pytest.approx(learned, abs=0.05)
     shipped = Dictionary.default("sdm")
     np.testing.assert_array_equal(np.asarray(d.Bu), np.asarray(shipped.Bu))  # atoms unchanged
+    signs = number_after("depth-order network: bone depth signs right on", proc.stdout)
+    assert d.depth_order is not None and d.depth_order[0].shape == (45, 256)
+    assert d.depth_order[-1].shape == (14,)                 # one logit per cmu15 bone
+    dinfo = d.metadata["depth_order"]
+    assert dinfo["views"] == 2 * 48 and dinfo["fit"]["steps"] == 50
+    assert dinfo["training_sign_accuracy"] * 100 == pytest.approx(signs, abs=0.05)
+    assert 50.0 < signs <= 100.0                            # better than a coin on its own views
+
+
+def test_lift_depth_order_on_and_off(sdm, with_start, tmp_path, example):
+    """``sdm lift --depth-order on`` flips bones of the ``off`` solution in depth only: the same
+    cameras, the same image rows and bone lengths; a dictionary without the network refuses
+    ``on``."""
+    _, out = with_start
+    x2d, _ = example
+    np.save(tmp_path / "x.npy", x2d.astype(np.float32))
+    runs = {}
+    for mode in ("on", "off"):
+        runs[mode] = tmp_path / f"{mode}.npz"
+        sdm("lift", tmp_path / "x.npy", "--dictionary", out, "--depth-order", mode,
+            "--out", runs[mode], "--quiet")
+    on, off = io.load(runs["on"]), io.load(runs["off"])
+    np.testing.assert_array_equal(on.rotation, off.rotation)
+    np.testing.assert_allclose(on.pose3d[:, :, :2], off.pose3d[:, :, :2], atol=1e-4)
+    bones = lambda p: sdm_jax.bone_lengths(np.swapaxes(p.pose3d, 1, 2), "cmu15")
+    np.testing.assert_allclose(bones(on), bones(off), rtol=1e-4, atol=1e-4)
+    moved = np.abs(on.pose3d[:, :, 2] - off.pose3d[:, :, 2]).max(axis=1) > 1e-3
+    assert 0 < moved.sum() < len(x2d)        # some frames flipped, not all
+    refused = sdm("lift", tmp_path / "x.npy", "--depth-order", "on", "--out",
+                  tmp_path / "r.npz", "--quiet", expect=2)
+    assert "holds no depth-order network" in refused.stderr
 
 
 # slow: three more lifts of the example (the default-suite lifts cover --init auto's wiring)
@@ -87,3 +121,21 @@ def test_learn_start_refusals(tiny_cmu, tmp_path, capsys):
     assert main(["lift", str(tmp_path / "x.npy"), "--dictionary", src, "--init", "learned",
                  "--out", str(tmp_path / "p.npz"), "--quiet"]) == 2
     assert "start camera network" in capsys.readouterr().err
+
+
+def test_eval_depth_order_on_and_off(sdm, with_start, tiny_cmu, tmp_path):
+    """``sdm eval --depth-order`` with the written network: ``auto`` (the default) and ``on``
+    apply it (said in the summary and the JSON), ``off`` does not, and the scores differ only
+    as far as the flips move joints."""
+    _, out = with_start
+    res = {}
+    for mode in ("auto", "on", "off"):
+        path = tmp_path / f"{mode}.json"
+        text = sdm("eval", "--protocol", "cmu", "--data", tiny_cmu, "--split", "train",
+                   "--dictionary", out, "--depth-order", mode, "--max-frames", 12,
+                   "--out", path, "--no-progress").stdout
+        res[mode] = json.loads(path.read_text())
+        assert ("depth order judged" in text) == (mode != "off")
+        assert res[mode]["settings"]["depth_order_applied"] == (mode != "off")
+        assert res[mode]["frames"] == 12 and 0.0 < res[mode]["pa_mpjpe_mm"] < 150.0
+    assert res["auto"]["pa_mpjpe_mm"] == res["on"]["pa_mpjpe_mm"]

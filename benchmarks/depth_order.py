@@ -1,0 +1,160 @@
+"""The learned depth-order judge (``lift(..., depth_order=)``, :mod:`sdm_jax.depth`) on Human3.6M.
+
+    python benchmarks/depth_order.py --dictionary D.npz [--frames 2000]
+        [--data-root ../shared/data] [--out benchmarks/results/depth_order.json]
+
+``D.npz``: a Human3.6M h36m17 dictionary holding a depth-order network trained on S1 S5 S6 S7
+only (``sdm learn-start --subjects S1 S5 S6 S7``; S8 is the validation subject here). Every
+lift uses the dictionary's recorded alpha/beta on ground-truth 2D from the four studio cameras,
+without a bone prior (``none``) or with the training-mean one (``training``: the proportions of
+S1 S5 S6 S7 at ``lift``'s default weight).
+
+The confidence threshold is chosen on 2,000 S8 frames (mean-shape start, training-mean prior)
+from ``THRESHOLDS``; then the reproduction's 2,000 S9 test frames are scored with the judge off
+and at that threshold, from the mean-shape start and from the learned start (when the
+dictionary holds a start network), with the priors ``none``, ``training`` and ``sequence``.
+Writes ``.json``, ``.md`` and ``.png``. About 5 minutes on 2 CPU cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from benchmarks import _report
+from benchmarks import reproduce as rep
+
+THRESHOLDS = (0.5, 0.8, 0.9, 0.95)
+PRIORS = ("none", "training", "sequence")
+
+
+def _score(ps, d, init, prior, threshold, training):
+    from sdm_jax.dictionary import resolve_hyperparameters
+
+    alpha, beta = resolve_hyperparameters(d, None, None)
+    opts = {"depth_order": threshold is not None}
+    if threshold is not None:
+        opts["depth_threshold"] = threshold
+    if prior != "none":
+        opts["bone_prior"] = training.tolist() if prior == "training" else prior
+    t = time.perf_counter()
+    r, _ = rep.run(ps, d, "sdm", alpha, beta, init, lift_options=opts)
+    return {"prior": prior, "threshold": threshold, "init": init,
+            "action_average_mm": round(r["action_average"]["pa_mpjpe_mm"], 2),
+            "frame_mean_mm": round(r["pa_mpjpe_mm"], 2), "frames": r["frames"],
+            "wall_s": round(time.perf_counter() - t, 1)}
+
+
+def main(argv=None) -> int:
+    from sdm_jax import Dictionary, protocols
+    from sdm_jax.skeletons import bone_proportions
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--dictionary", required=True, type=Path)
+    ap.add_argument("--data-root", type=Path, default=REPO.parent / "shared" / "data")
+    ap.add_argument("--frames", type=int, default=2000)
+    ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" /
+                    "depth_order.json")
+    args = ap.parse_args(argv)
+    d = Dictionary.load(args.dictionary)
+    if d.depth_order is None:
+        raise SystemExit(f"{args.dictionary}: no depth-order network (sdm learn-start makes one)")
+    trained_on = d.metadata.get("depth_order", {}).get("subjects")
+    if trained_on and "S8" in trained_on:
+        raise SystemExit(f"{args.dictionary}: its depth-order network was trained on S8, the "
+                         "validation subject here; train it on S1 S5 S6 S7")
+    root = args.data_root
+    h36m = root / "h36m" / "positions_3d_10hz.npz"
+    training = bone_proportions(np.concatenate(
+        [protocols.build_h36m(h36m, subjects=[s], max_frames=500).gt3d
+         for s in ("S1", "S5", "S6", "S7")]), "h36m17")
+    s8 = rep.build_set("h36m", root, stride=1, max_frames=args.frames, subjects=["S8"])
+    s9 = rep.build_set("h36m", root, **{**rep.SETTINGS["h36m"]["test"],
+                                        "max_frames": args.frames})
+    val = []
+    for prior in ("none", "training"):
+        for thr in (None, *THRESHOLDS):
+            val.append(_score(s8, d, "mean", prior, thr, training))
+            print("S8", val[-1], flush=True)
+    chosen = min((r for r in val if r["prior"] == "training" and r["threshold"] is not None),
+                 key=lambda r: r["action_average_mm"])["threshold"]
+    test = []
+    for init in ("mean", "auto") if d.camera_start is not None else ("mean",):
+        for prior in PRIORS:
+            for thr in (None, chosen):
+                test.append(_score(s9, d, init, prior, thr, training))
+                print("S9", test[-1], flush=True)
+    doc = {"command": f"python benchmarks/depth_order.py --dictionary {args.dictionary}"
+                      + ("" if args.frames == 2000 else f" --frames {args.frames}"),
+           "date": datetime.date.today().isoformat(), "commit": _report.short_rev(REPO),
+           "machine": platform.processor() or platform.machine(), "dictionary": repr(d),
+           "depth_order": d.metadata.get("depth_order"), "thresholds": list(THRESHOLDS),
+           "chosen_threshold": chosen, "validation_S8": val, "test_S9": test}
+    _report.write(doc, args.out, markdown)
+    _plot(doc, args.out.with_suffix(".png"))
+    return 0
+
+
+def markdown(doc: dict) -> str:
+    info = doc["depth_order"] or {}
+    lines = ["# The learned depth-order judge", "",
+             (f"`{doc['command']}` ({doc['date']}, commit {doc['commit']}, {doc['machine']}), "
+             f"{doc['dictionary']}; the network trained on {info.get('views', '?')} virtual views "
+             f"of {' '.join(info.get('subjects', []))}. PA-MPJPE, mm, action average (frame "
+             "mean in brackets), ground-truth 2D."), "",
+             "Validation, S8, mean-shape start, by confidence threshold (`-`: the judge off):",
+             "", "| prior | threshold | S8 |", "|---|---|---|"]
+    for r in doc["validation_S8"]:
+        lines.append(f"| {r['prior']} | {r['threshold'] or '-'} | {r['action_average_mm']} "
+                     f"({r['frame_mean_mm']}) |")
+    by = {(r["init"], r["prior"], r["threshold"]): r for r in doc["test_S9"]}
+    t = doc["chosen_threshold"]
+    head = {"mean": "mean-shape start", "auto": "learned start"}
+    lines += ["", f"Test, the reproduction's S9 frames, the judge off and at the S8 choice {t}:",
+              "", "| start | prior | off | on | change |", "|---|---|---|---|---|"]
+    for init in dict.fromkeys(r["init"] for r in doc["test_S9"]):
+        for p in PRIORS:
+            off, on = by[(init, p, None)], by[(init, p, t)]
+            lines.append(f"| {head[init]} | {p} | {off['action_average_mm']} "
+                         f"({off['frame_mean_mm']}) | {on['action_average_mm']} "
+                         f"({on['frame_mean_mm']}) | "
+                         f"{on['action_average_mm'] - off['action_average_mm']:+.2f} |")
+    return "\n".join(lines) + "\n"
+
+
+def _plot(doc: dict, path: Path) -> None:
+    """Bars: S9 PA-MPJPE with the judge off and on, per start and prior."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = doc["chosen_threshold"]
+    by = {(r["init"], r["prior"], r["threshold"]): r["action_average_mm"]
+          for r in doc["test_S9"]}
+    keys = [(i, p) for i in dict.fromkeys(r["init"] for r in doc["test_S9"]) for p in PRIORS]
+    x = np.arange(len(keys))
+    fig, ax = plt.subplots(figsize=(7.5, 3.6))
+    ax.bar(x - 0.2, [by[(i, p, None)] for i, p in keys], 0.4, label="judge off")
+    ax.bar(x + 0.2, [by[(i, p, t)] for i, p in keys], 0.4, label=f"judge on ({t})")
+    names = {"mean": "mean start", "auto": "learned start"}
+    ax.set_xticks(x, [f"{names[i]}\n{p}" for i, p in keys], fontsize=8)
+    ax.set_ylabel("PA-MPJPE, mm (S9, action average)")
+    ax.set_ylim(min(by.values()) - 4.0, max(by.values()) + 1.0)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
