@@ -2,6 +2,7 @@
 
     python benchmarks/depth_order.py --dictionary D.npz [--frames 2000]
         [--data-root ../shared/data] [--out benchmarks/results/depth_order.json]
+    python benchmarks/depth_order.py --shipped [--out benchmarks/results/depth_order_shipped.json]
 
 ``D.npz``: a Human3.6M h36m17 dictionary holding a depth-order network trained on S1 S5 S6 S7
 only (``sdm learn-start --subjects S1 S5 S6 S7``; S8 is the validation subject here). Every
@@ -14,6 +15,13 @@ from ``THRESHOLDS``; then the reproduction's 2,000 S9 test frames are scored wit
 and at that threshold, from the mean-shape start and from the learned start (when the
 dictionary holds a start network), with the priors ``none``, ``training`` and ``sequence``.
 Writes ``.json``, ``.md`` and ``.png``. About 5 minutes on 2 CPU cores.
+
+``--shipped``: the shipped CMU dictionary given a depth-order network trained on the CMU train
+split (:func:`sdm_jax.fit_start`, the CMU recipe: orthographic virtual views; only the depth
+network is kept, the shipped start network stays), each set of
+``benchmarks/cross_dataset.py`` (validation: CMU train, Human3.6M S8, HumanEva-I Train; test:
+CMU test, S9, HumanEva-I Validate) lifted with the judge off and on, from the learned start.
+Writes ``.json`` and ``.md``. About 5 minutes on 2 CPU cores.
 """
 
 from __future__ import annotations
@@ -54,17 +62,67 @@ def _score(ps, d, init, prior, threshold, training):
             "wall_s": round(time.perf_counter() - t, 1)}
 
 
+def shipped(root: Path, out: Path) -> int:
+    """The ``--shipped`` study (module docstring)."""
+    from benchmarks.cross_dataset import sets
+    from sdm_jax import Dictionary, evaluate, fit_start
+
+    d0 = Dictionary.default("sdm")
+    t = time.perf_counter()
+    trained, info = fit_start(d0, root / "cmu" / "positions_3d.npz", protocol="cmu")
+    d = d0.with_depth_order(trained.depth_order, info["depth_order"])
+    rows = []
+    for name, (role, protocol, build) in sets(root).items():
+        for on in (False, True):
+            r = evaluate(protocol, d, lift_options={"depth_order": on}, **build)
+            rows.append({"set": name, "role": role, "judge": on, "frames": r["frames"],
+                         "action_average_mm": round(r["action_average"]["pa_mpjpe_mm"], 2)})
+            print(rows[-1], flush=True)
+    doc = {"command": "python benchmarks/depth_order.py --shipped",
+           "date": datetime.date.today().isoformat(), "commit": _report.short_rev(REPO),
+           "machine": platform.processor() or platform.machine(), "dictionary": repr(d),
+           "depth_order": info["depth_order"], "rows": rows,
+           "wall_s": round(time.perf_counter() - t, 1)}
+    _report.write(doc, out, shipped_markdown)
+    return 0
+
+
+def shipped_markdown(doc: dict) -> str:
+    lines = ["# The shipped CMU dictionary with a depth-order network", "",
+             (f"`{doc['command']}` ({doc['date']}, commit {doc['commit']}, {doc['machine']}); "
+              f"the network trained on {doc['depth_order']['views']} orthographic virtual views "
+              "of the CMU train split. PA-MPJPE, action average, mm, learned start."), "",
+             "| set | role | frames | judge off | judge on |", "|---|---|---|---|---|"]
+    rows = doc["rows"]
+    for off, on in zip(rows[::2], rows[1::2], strict=True):
+        lines.append(f"| {off['set']} | {off['role']} | {off['frames']} | "
+                     f"{off['action_average_mm']} | {on['action_average_mm']} |")
+    for role in ("validation", "test"):
+        m = [np.mean([r["action_average_mm"] for r in rows if r["role"] == role and r["judge"]
+                      == on]) for on in (False, True)]
+        lines.append(f"| {role} mean | | | {m[0]:.2f} | {m[1]:.2f} |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv=None) -> int:
     from sdm_jax import Dictionary, protocols
     from sdm_jax.skeletons import bone_proportions
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--dictionary", required=True, type=Path)
+    ap.add_argument("--dictionary", type=Path)
+    ap.add_argument("--shipped", action="store_true",
+                    help="the shipped CMU dictionary with a depth-order network instead")
     ap.add_argument("--data-root", type=Path, default=REPO.parent / "shared" / "data")
     ap.add_argument("--frames", type=int, default=2000)
-    ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" /
-                    "depth_order.json")
+    ap.add_argument("--out", type=Path, default=None,
+                    help="default: benchmarks/results/depth_order.json (depth_order_shipped.json)")
     args = ap.parse_args(argv)
+    results = REPO / "benchmarks" / "results"
+    if args.shipped:
+        return shipped(args.data_root, args.out or results / "depth_order_shipped.json")
+    if args.dictionary is None:
+        raise SystemExit("give --dictionary D.npz or --shipped")
+    args.out = args.out or results / "depth_order.json"
     d = Dictionary.load(args.dictionary)
     if d.depth_order is None:
         raise SystemExit(f"{args.dictionary}: no depth-order network (sdm learn-start makes one)")

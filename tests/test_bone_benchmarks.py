@@ -1,6 +1,7 @@
-"""benchmarks/bone_prior.py and benchmarks/bone_diagnosis.py: quick runs on the real Human3.6M
-files (skip without ../shared; slow: they learn a K = 16 dictionary) write finite rows for every
-prior, a weight chosen from the grid, and the oracles."""
+"""benchmarks/bone_prior.py, benchmarks/bone_diagnosis.py and benchmarks/depth_order.py: quick
+runs on the real Human3.6M files (skip without ../shared; slow: they learn a K = 16 dictionary)
+write finite rows for every prior, a weight or threshold chosen from the grid, and the
+oracles."""
 
 from __future__ import annotations
 
@@ -9,7 +10,8 @@ import json
 import numpy as np
 import pytest
 
-from benchmarks import bone_diagnosis, bone_prior
+from benchmarks import bone_diagnosis, bone_prior, depth_order
+from sdm_jax import Dictionary
 from sdm_jax.cli import main as sdm
 
 
@@ -57,3 +59,32 @@ def test_bone_diagnosis_quick_run(small, tmp_path):
                                                                   "S9"}
     with pytest.raises(SystemExit, match="training subjects"):
         bone_diagnosis.main(["--dictionary", str(dic), "--subject", "S5"])
+
+
+@pytest.mark.slow
+def test_depth_order_quick_run(small, tmp_path):
+    root, dic = small
+    with_judge = tmp_path / "judged.npz"
+    assert sdm(["learn-start", "--protocol", "h36m", "--data",
+                str(root / "h36m" / "positions_3d_10hz.npz"), "--dictionary", str(dic),
+                "--subjects", "S1", "--max-frames", "400", "--steps", "30", "--quiet",
+                "--out", str(with_judge)]) == 0
+    out = tmp_path / "depth_order.json"
+    assert depth_order.main(["--dictionary", str(with_judge), "--data-root", str(root),
+                             "--frames", "16", "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["chosen_threshold"] in depth_order.THRESHOLDS
+    assert {(r["init"], r["prior"], r["threshold"]) for r in doc["test_S9"]} == {
+        (i, p, t) for i in ("mean", "auto") for p in depth_order.PRIORS
+        for t in (None, doc["chosen_threshold"])}
+    rows = doc["validation_S8"] + doc["test_S9"]
+    assert all(r["frames"] == 16 and 1.0 < r["action_average_mm"] < 300.0 for r in rows)
+    assert "| learned start | sequence |" in out.with_suffix(".md").read_text()
+    assert out.with_suffix(".png").is_file()
+    with pytest.raises(SystemExit, match="no depth-order network"):
+        depth_order.main(["--dictionary", str(dic), "--data-root", str(root)])
+    d = Dictionary.load(with_judge)
+    on_s8 = d.with_depth_order(d.depth_order, {**d.metadata["depth_order"], "subjects": ["S8"]})
+    with pytest.raises(SystemExit, match="trained on S8"):
+        depth_order.main(["--dictionary", str(on_s8.save(tmp_path / "s8.npz")),
+                          "--data-root", str(root)])

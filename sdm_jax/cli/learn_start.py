@@ -105,6 +105,9 @@ def run(args) -> int:
         print(f"depth-order network: bone depth signs right on "
               f"{100 * info['depth_order']['training_sign_accuracy']:.1f} % of the training "
               f"views' bones ({info['depth_order']['wall_s']:.0f} s)")
-    print(f"wrote {args.out}: {out!r} with a start camera network; sdm lift / sdm eval use it "
-          "by default (--init auto)")
+    nets = "a start camera network" + ("" if args.no_depth_order else
+                                        " and a depth-order network")
+    print(f"wrote {args.out}: {out!r} with {nets}; sdm lift / sdm eval use "
+          f"{'it' if args.no_depth_order else 'them'} by default (--init auto, --depth-order "
+          "auto)")
     return 0
