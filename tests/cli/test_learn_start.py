@@ -111,6 +111,9 @@ def test_learn_start_refusals(tiny_cmu, tmp_path, capsys):
     assert "--steps must be >= 1" in capsys.readouterr().err
     assert main(base + ["--distance-m", "far"]) == 2
     assert "--distance-m takes LOW HIGH" in capsys.readouterr().err
+    assert main(["lift", str(tmp_path / "x.npy"), "--temporal", "--depth-order", "on",
+                 "--out", str(tmp_path / "p.npz")]) == 2
+    assert "--depth-order on applies to per-frame lifting" in capsys.readouterr().err
     plain = Dictionary.from_arrays(np.ones((2, 3, 15)), np.ones((2, 3, 15)), skeleton="cmu15")
     no_mean = str(plain.save(tmp_path / "plain.npz"))
     assert main(base[:-4] + ["--dictionary", no_mean, "--out", str(tmp_path / "o.npz")]) == 2
