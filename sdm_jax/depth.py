@@ -26,10 +26,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from sdm_jax._checks import as_array, positive_int
 from sdm_jax.skeletons import bone_matrix, get_skeleton
-from sdm_jax.start import FitResult, check_layers, dropout_weights, features, init_layers, mlp
-from sdm_jax.train import ADAM, epoch_batches, optimize
+from sdm_jax.start import FitResult, check_layers, features, mlp, train_network, training_views
 
 #: The training settings of :func:`fit` (docs/accuracy-gap.md section 5e).
 FIT_DEFAULTS = {"hidden": (256, 256), "steps": 4000, "batch_size": 1024,
@@ -132,32 +130,14 @@ def fit(x2d, gt3d, skeleton, *, hidden=FIT_DEFAULTS["hidden"],
     Returns:
       :class:`~sdm_jax.start.FitResult`; ``layers`` float32.
     """
-    x2d = as_array(x2d, "x2d", ndim=3)
-    gt3d = as_array(gt3d, "gt3d", ndim=3)
-    N, _, P = x2d.shape
-    if x2d.shape[1] != 2 or gt3d.shape != (N, 3, P):
-        raise ValueError(f"x2d must be (N, 2, P) and gt3d (N, 3, P) with the same N and P, got "
-                         f"{x2d.shape} and {gt3d.shape}")
-    if get_skeleton(skeleton).num_joints != P:
-        raise ValueError(f"skeleton {get_skeleton(skeleton).name!r} has "
-                         f"{get_skeleton(skeleton).num_joints} joints, the views {P}")
-    if not (np.all(np.isfinite(x2d)) and np.all(np.isfinite(gt3d))):
-        raise ValueError("x2d and gt3d must be finite")
-    steps, batch_size = positive_int(steps, "steps"), positive_int(batch_size, "batch_size")
-    if not 0.0 <= float(dropout) < 1.0:
-        raise ValueError(f"dropout must be in [0, 1), got {dropout}")
-    hidden = tuple(positive_int(h, "hidden width") for h in hidden)
-    y = depth_labels(gt3d, skeleton)
-    X = x2d.astype(np.float32)
-    rng = np.random.default_rng(seed)
-    W = dropout_weights(rng, N, P, float(dropout))
-    layers = init_layers(jax.random.PRNGKey(seed), (3 * P, *hidden, P - 1), jnp.float32)
-    schedule = optax.cosine_decay_schedule(float(learning_rate), steps)
-    batches = ((X[i], W[i], y[i]) for i in epoch_batches(N, min(batch_size, N), rng))
-    res = optimize(_loss, layers, ADAM, steps, learning_rate=schedule, batches=batches,
-                   select="last", progress=progress, desc="depth order")
-    return FitResult(tuple(np.asarray(a, np.float32) for a in res.params),
-                     np.asarray(res.history), float(res.wall_s))
+    x2d, gt3d = training_views(x2d, gt3d)
+    sk = get_skeleton(skeleton)
+    if sk.num_joints != x2d.shape[2]:
+        raise ValueError(f"skeleton {sk.name!r} has {sk.num_joints} joints, the views "
+                         f"{x2d.shape[2]}")
+    return train_network(_loss, x2d, depth_labels(gt3d, sk), sk.num_joints - 1, hidden=hidden,
+                         steps=steps, batch_size=batch_size, learning_rate=learning_rate,
+                         dropout=dropout, seed=seed, progress=progress, desc="depth order")
 
 
 __all__ = ["FIT_DEFAULTS", "THRESHOLD", "check", "correct", "depth_labels", "fit", "logits"]

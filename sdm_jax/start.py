@@ -145,6 +145,49 @@ def dropout_weights(rng, n: int, P: int, rate: float) -> np.ndarray:
     return w
 
 
+def training_views(x2d, gt3d) -> tuple[np.ndarray, np.ndarray]:
+    """``x2d`` ``(N, 2, P)`` and ``gt3d`` ``(N, 3, P)`` as arrays, checked: matching shapes,
+    finite values. Raises ``ValueError`` naming the problem."""
+    x2d = as_array(x2d, "x2d", ndim=3)
+    gt3d = as_array(gt3d, "gt3d", ndim=3)
+    N, _, P = x2d.shape
+    if x2d.shape[1] != 2 or gt3d.shape != (N, 3, P):
+        raise ValueError(f"x2d must be (N, 2, P) and gt3d (N, 3, P) with the same N and P, got "
+                         f"{x2d.shape} and {gt3d.shape}")
+    if not (np.all(np.isfinite(x2d)) and np.all(np.isfinite(gt3d))):
+        raise ValueError("x2d and gt3d must be finite")
+    return x2d, gt3d
+
+
+def train_network(loss, x2d, targets, outputs: int, *, hidden, steps: int, batch_size: int,
+                  learning_rate: float, dropout: float, seed: int, progress: bool,
+                  desc: str) -> FitResult:
+    """The training loop of :func:`fit` and :func:`sdm_jax.depth.fit`: an MLP from
+    :func:`features` ``(3P,)`` to ``outputs``, Adam with a cosine-decayed step over shuffled
+    minibatches ``(X (B, 2, P), w (B, P), targets (B, ...))``, ``dropout`` of the views given 1
+    to 3 missing joints (:func:`dropout_weights`); ``loss(layers, batch, carry)`` as
+    :func:`sdm_jax.train.optimize` takes it.
+
+    Args:
+      x2d: ``(N, 2, P)`` checked views (:func:`training_views`); targets: ``(N, ...)`` float32.
+    """
+    steps, batch_size = positive_int(steps, "steps"), positive_int(batch_size, "batch_size")
+    if not 0.0 <= float(dropout) < 1.0:
+        raise ValueError(f"dropout must be in [0, 1), got {dropout}")
+    hidden = tuple(positive_int(h, "hidden width") for h in hidden)
+    N, _, P = x2d.shape
+    X = x2d.astype(np.float32)
+    rng = np.random.default_rng(seed)
+    W = dropout_weights(rng, N, P, float(dropout))
+    layers = init_layers(jax.random.PRNGKey(seed), (3 * P, *hidden, outputs), jnp.float32)
+    schedule = optax.cosine_decay_schedule(float(learning_rate), steps)
+    batches = ((X[i], W[i], targets[i]) for i in epoch_batches(N, min(batch_size, N), rng))
+    res = optimize(loss, layers, ADAM, steps, learning_rate=schedule, batches=batches,
+                   select="last", progress=progress, desc=desc)
+    return FitResult(tuple(np.asarray(a, np.float32) for a in res.params),
+                     np.asarray(res.history), float(res.wall_s))
+
+
 def fit(x2d, gt3d, mean_shape, *, hidden=FIT_DEFAULTS["hidden"], steps: int = FIT_DEFAULTS["steps"],
         batch_size: int = FIT_DEFAULTS["batch_size"],
         learning_rate: float = FIT_DEFAULTS["learning_rate"],
@@ -167,28 +210,10 @@ def fit(x2d, gt3d, mean_shape, *, hidden=FIT_DEFAULTS["hidden"], steps: int = FI
     Returns:
       :class:`FitResult`; ``layers`` float32.
     """
-    x2d = as_array(x2d, "x2d", ndim=3)
-    gt3d = as_array(gt3d, "gt3d", ndim=3)
-    N, _, P = x2d.shape
-    if x2d.shape[1] != 2 or gt3d.shape != (N, 3, P):
-        raise ValueError(f"x2d must be (N, 2, P) and gt3d (N, 3, P) with the same N and P, got "
-                         f"{x2d.shape} and {gt3d.shape}")
-    if P < 3:
-        raise ValueError(f"at least 3 joints are needed, got P={P}")
-    if not (np.all(np.isfinite(x2d)) and np.all(np.isfinite(gt3d))):
-        raise ValueError("x2d and gt3d must be finite")
-    steps, batch_size = positive_int(steps, "steps"), positive_int(batch_size, "batch_size")
-    if not 0.0 <= float(dropout) < 1.0:
-        raise ValueError(f"dropout must be in [0, 1), got {dropout}")
-    hidden = tuple(positive_int(h, "hidden width") for h in hidden)
+    x2d, gt3d = training_views(x2d, gt3d)
+    if x2d.shape[2] < 3:
+        raise ValueError(f"at least 3 joints are needed, got P={x2d.shape[2]}")
     R = kabsch_cameras(gt3d, mean_shape).astype(np.float32)
-    X = x2d.astype(np.float32)
-    rng = np.random.default_rng(seed)
-    W = dropout_weights(rng, N, P, float(dropout))
-    layers = init_layers(jax.random.PRNGKey(seed), (3 * P, *hidden, 6), jnp.float32)
-    schedule = optax.cosine_decay_schedule(float(learning_rate), steps)
-    batches = ((X[i], W[i], R[i]) for i in epoch_batches(N, min(batch_size, N), rng))
-    res = optimize(_loss, layers, ADAM, steps, learning_rate=schedule, batches=batches,
-                   select="last", progress=progress, desc="camera start")
-    return FitResult(tuple(np.asarray(a, np.float32) for a in res.params),
-                     np.asarray(res.history), float(res.wall_s))
+    return train_network(_loss, x2d, R, 6, hidden=hidden, steps=steps, batch_size=batch_size,
+                         learning_rate=learning_rate, dropout=dropout, seed=seed,
+                         progress=progress, desc="camera start")
