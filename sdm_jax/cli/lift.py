@@ -145,7 +145,7 @@ def run(args) -> int:
     from sdm_jax import io
     from sdm_jax.data.keypoints import guess_format, read_keypoints, to_skeleton
     from sdm_jax.dictionary import resolve_hyperparameters
-    from sdm_jax.lift import lift, lift_sequence
+    from sdm_jax.lift import lift, lift_sequence, uses_depth_order
 
     out = Path(args.out)
     if out.suffix.lower() not in (".npz", ".json"):
@@ -205,6 +205,8 @@ def run(args) -> int:
             "skipped": [list(s) for s in frames.skipped]}
     if args.bone_prior != "none":
         meta["bone_prior"] = {"prior": args.bone_prior, "weight": bone_weight(args)}
+    meta["depth_order_applied"] = args.temporal is None and uses_depth_order(
+        d, method, depth_options(args).get("depth_order", "auto"))
     if args.temporal is not None:
         meta["temporal"] = {"smoothness": args.temporal, "fps": args.fps}
     poses = io.from_lift(frames, res, method=method, alpha=alpha, beta=beta, metadata=meta)

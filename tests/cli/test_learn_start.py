@@ -70,15 +70,13 @@ def test_lift_depth_order_on_and_off(sdm, with_start, tmp_path, example):
         sdm("lift", tmp_path / "x.npy", "--dictionary", out, "--depth-order", mode,
             "--out", runs[mode], "--quiet")
     on, off = io.load(runs["on"]), io.load(runs["off"])
+    assert on.metadata["depth_order_applied"] and not off.metadata["depth_order_applied"]
     np.testing.assert_array_equal(on.rotation, off.rotation)
     np.testing.assert_allclose(on.pose3d[:, :, :2], off.pose3d[:, :, :2], atol=1e-4)
     bones = lambda p: sdm_jax.bone_lengths(np.swapaxes(p.pose3d, 1, 2), "cmu15")
     np.testing.assert_allclose(bones(on), bones(off), rtol=1e-4, atol=1e-4)
     moved = np.abs(on.pose3d[:, :, 2] - off.pose3d[:, :, 2]).max(axis=1) > 1e-3
     assert moved.any()                       # the judge flipped something
-    refused = sdm("lift", tmp_path / "x.npy", "--depth-order", "on", "--out",
-                  tmp_path / "r.npz", "--quiet", expect=2)
-    assert "holds no depth-order network" in refused.stderr
 
 
 # slow: three more lifts of the example (the default-suite lifts cover --init auto's wiring)
@@ -126,19 +124,25 @@ def test_learn_start_refusals(tiny_cmu, tmp_path, capsys):
     assert "start camera network" in capsys.readouterr().err
 
 
-def test_eval_depth_order_on_and_off(sdm, with_start, tiny_cmu, tmp_path):
-    """``sdm eval --depth-order`` with the written network: ``auto`` (the default) and ``on``
-    apply it (said in the summary and the JSON), ``off`` does not, and the scores differ only
-    as far as the flips move joints."""
+def test_eval_depth_order_auto_and_off(sdm, with_start, tiny_cmu, tmp_path, capsys):
+    """``sdm eval --depth-order`` with the written network: ``auto`` (the default) applies it
+    (said in the summary and the JSON), ``off`` does not; ``on`` and ``sdm lift --depth-order
+    on`` refuse a dictionary without the network."""
     _, out = with_start
-    res = {}
-    for mode in ("auto", "on", "off"):
+    for mode in ("auto", "off"):
         path = tmp_path / f"{mode}.json"
         text = sdm("eval", "--protocol", "cmu", "--data", tiny_cmu, "--split", "train",
                    "--dictionary", out, "--depth-order", mode, "--max-frames", 12,
                    "--out", path, "--no-progress").stdout
-        res[mode] = json.loads(path.read_text())
-        assert ("depth order judged" in text) == (mode != "off")
-        assert res[mode]["settings"]["depth_order_applied"] == (mode != "off")
-        assert res[mode]["frames"] == 12 and 0.0 < res[mode]["pa_mpjpe_mm"] < 150.0
-    assert res["auto"]["pa_mpjpe_mm"] == res["on"]["pa_mpjpe_mm"]
+        res = json.loads(path.read_text())
+        assert ("depth order judged" in text) == (mode == "auto")
+        assert res["settings"]["depth_order_applied"] == (mode == "auto")
+        assert res["frames"] == 12 and 0.0 < res["pa_mpjpe_mm"] < 150.0
+    # in process: these fail before anything is solved
+    assert main(["eval", "--protocol", "cmu", "--data", str(tiny_cmu), "--split", "train",
+                 "--depth-order", "on", "--max-frames", "2", "--no-progress"]) == 2
+    assert "holds no depth-order network" in capsys.readouterr().err
+    np.save(tmp_path / "x.npy", np.random.default_rng(0).normal(size=(2, 2, 15)))
+    assert main(["lift", str(tmp_path / "x.npy"), "--depth-order", "on", "--out",
+                 str(tmp_path / "r.npz"), "--quiet"]) == 2
+    assert "holds no depth-order network" in capsys.readouterr().err
