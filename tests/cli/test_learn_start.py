@@ -59,8 +59,7 @@ def test_learn_start_writes_the_network(with_start):
 
 def test_lift_depth_order_on_and_off(sdm, with_start, tmp_path, example):
     """``sdm lift --depth-order on`` flips bones of the ``off`` solution in depth only: the same
-    cameras, the same image rows and bone lengths; a dictionary without the network refuses
-    ``on``."""
+    cameras, the same image rows and bone lengths, and the output says it was applied."""
     _, out = with_start
     x2d, _ = example
     np.save(tmp_path / "x.npy", x2d.astype(np.float32))
