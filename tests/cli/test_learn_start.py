@@ -78,6 +78,19 @@ def test_lift_depth_order_on_and_off(sdm, with_start, tmp_path, example):
     assert moved.any()                       # the judge flipped something
 
 
+def test_learn_start_without_the_depth_order_network(sdm, tiny_cmu, tmp_path):
+    """``--no-depth-order`` trains the start network only, and says so."""
+    src = Dictionary.default("sdm").with_camera_start(None).save(tmp_path / "shipped.npz")
+    out = tmp_path / "start_only.npz"
+    proc = sdm("learn-start", "--protocol", "cmu", "--data", tiny_cmu, "--dictionary", src,
+               "--out", out, "--steps", 5, "--batch-size", 64, "--views", 1, "--no-depth-order",
+               "--quiet")
+    assert "depth-order network" not in proc.stdout and "with a start camera network;" in proc.stdout
+    d = Dictionary.load(out)
+    assert d.camera_start is not None and d.depth_order is None
+    assert "depth_order" not in d.metadata and d.metadata["camera_start"]["fit"]["steps"] == 5
+
+
 # slow: three more lifts of the example (the default-suite lifts cover --init auto's wiring)
 @pytest.mark.slow
 def test_lift_with_the_written_network(with_start, tmp_path, example):
