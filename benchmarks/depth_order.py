@@ -1,17 +1,20 @@
 """The learned depth-order judge (``lift(..., depth_order=)``, :mod:`sdm_jax.depth`) on Human3.6M.
 
-    python benchmarks/depth_order.py --dictionary D.npz [--frames 2000]
-        [--data-root ../shared/data] [--out benchmarks/results/depth_order.json]
+    python benchmarks/depth_order.py --dictionary D.npz [--validation-dictionary V.npz]
+        [--frames 2000] [--data-root ../shared/data] [--out benchmarks/results/depth_order.json]
     python benchmarks/depth_order.py --shipped [--out benchmarks/results/depth_order_shipped.json]
 
-``D.npz``: a Human3.6M h36m17 dictionary holding a depth-order network trained on S1 S5 S6 S7
-only (``sdm learn-start --subjects S1 S5 S6 S7``; S8 is the validation subject here). Every
-lift uses the dictionary's recorded alpha/beta on ground-truth 2D from the four studio cameras,
+``D.npz``: the Human3.6M h36m17 dictionary to test on S9, holding a depth-order network
+(``sdm learn-start``). ``V.npz`` (default ``D.npz``): the one whose S8 scores choose the
+threshold; no part of it may have seen S8, the validation subject (``sdm learn``, ``sdm
+finetune`` and ``sdm learn-start``, each with ``--subjects S1 S5 S6 S7``): a dictionary whose
+atoms were learned on S8 lifts S8 better than a subject it never saw, which favours fewer flips
+(docs/accuracy-gap.md section 5e). Every lift uses the dictionary's recorded alpha/beta on ground-truth 2D from the four studio cameras,
 without a bone prior (``none``) or with the training-mean one (``training``: the proportions of
 S1 S5 S6 S7 at ``lift``'s default weight).
 
-The confidence threshold is chosen on 2,000 S8 frames (mean-shape start, training-mean prior)
-from ``THRESHOLDS``; then the reproduction's 2,000 S9 test frames are scored with the judge off
+The confidence threshold is chosen with ``V.npz`` on 2,000 S8 frames (mean-shape start,
+training-mean prior) from ``THRESHOLDS``; then the reproduction's 2,000 S9 test frames are scored with the judge off
 and at that threshold, from the mean-shape start and from the learned start (when the
 dictionary holds a start network), with the priors ``none``, ``training`` and ``sequence``.
 Writes ``.json``, ``.md`` and ``.png``. About 5 minutes on 2 CPU cores.
@@ -29,6 +32,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import platform
+import re
 import sys
 import time
 from pathlib import Path
@@ -41,8 +45,27 @@ sys.path.insert(0, str(REPO))
 from benchmarks import _report
 from benchmarks import reproduce as rep
 
-THRESHOLDS = (0.5, 0.8, 0.9, 0.95)
+THRESHOLDS = (0.5, 0.6, 0.7, 0.8, 0.9, 0.95)
 PRIORS = ("none", "training", "sequence")
+
+
+def subjects_of(d) -> dict:
+    """The subjects each trained part of a dictionary saw, as its metadata records them."""
+    m = d.metadata
+    learned = m.get("recipe", {}).get("subjects")
+    if learned is None:     # dictionaries made by the benchmarks record the set as a sentence
+        learned = re.findall(r"\bS\d+\b", str(m.get("training_set", "")).split(";")[0])
+    ft = m.get("fine_tuned", {}).get("train_subjects")
+    parts = {"atoms": learned,
+             "fine-tuning": None if ft is None else re.findall(r"\bS\d+\b", str(ft)),
+             "start network": m.get("camera_start", {}).get("subjects"),
+             "depth-order network": m.get("depth_order", {}).get("subjects")}
+    return {k: [str(s) for s in v] for k, v in parts.items() if v is not None}
+
+
+def saw_s8(d) -> list[str]:
+    """The parts of ``d`` (:func:`subjects_of`) trained on S8."""
+    return [part for part, subjects in subjects_of(d).items() if "S8" in subjects]
 
 
 def _score(ps, d, init, prior, threshold, training):
@@ -109,7 +132,10 @@ def main(argv=None) -> int:
     from sdm_jax.skeletons import bone_proportions
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--dictionary", type=Path)
+    ap.add_argument("--dictionary", type=Path, help="the dictionary tested on S9")
+    ap.add_argument("--validation-dictionary", type=Path, default=None,
+                    help="the dictionary whose S8 scores choose the threshold (default "
+                         "--dictionary); none of its parts may have seen S8")
     ap.add_argument("--shipped", action="store_true",
                     help="the shipped CMU dictionary with a depth-order network instead")
     ap.add_argument("--data-root", type=Path, default=REPO.parent / "shared" / "data")
@@ -124,12 +150,16 @@ def main(argv=None) -> int:
         raise SystemExit("give --dictionary D.npz or --shipped")
     args.out = args.out or results / "depth_order.json"
     d = Dictionary.load(args.dictionary)
-    if d.depth_order is None:
-        raise SystemExit(f"{args.dictionary}: no depth-order network (sdm learn-start makes one)")
-    trained_on = d.metadata.get("depth_order", {}).get("subjects")
-    if trained_on and "S8" in trained_on:
-        raise SystemExit(f"{args.dictionary}: its depth-order network was trained on S8, the "
-                         "validation subject here; train it on S1 S5 S6 S7")
+    vpath = args.validation_dictionary or args.dictionary
+    v = Dictionary.load(vpath) if args.validation_dictionary else d
+    for path, dic in ((args.dictionary, d), (vpath, v)):
+        if dic.depth_order is None:
+            raise SystemExit(f"{path}: no depth-order network (sdm learn-start makes one)")
+    seen = saw_s8(v)
+    if seen:
+        raise SystemExit(f"{vpath}: its {', '.join(seen)} saw S8, the validation subject here; "
+                         "make the validation dictionary with --subjects S1 S5 S6 S7 at every "
+                         "step and pass it as --validation-dictionary")
     root = args.data_root
     h36m = root / "h36m" / "positions_3d_10hz.npz"
     training = bone_proportions(np.concatenate(
@@ -141,7 +171,7 @@ def main(argv=None) -> int:
     val = []
     for prior in ("none", "training"):
         for thr in (None, *THRESHOLDS):
-            val.append(_score(s8, d, "mean", prior, thr, training))
+            val.append(_score(s8, v, "mean", prior, thr, training))
             print("S8", val[-1], flush=True)
     chosen = min((r for r in val if r["prior"] == "training" and r["threshold"] is not None),
                  key=lambda r: r["action_average_mm"])["threshold"]
@@ -152,10 +182,14 @@ def main(argv=None) -> int:
                 test.append(_score(s9, d, init, prior, thr, training))
                 print("S9", test[-1], flush=True)
     doc = {"command": f"python benchmarks/depth_order.py --dictionary {args.dictionary}"
+                      + (f" --validation-dictionary {vpath}" if args.validation_dictionary
+                         else "")
                       + ("" if args.frames == 2000 else f" --frames {args.frames}"),
            "date": datetime.date.today().isoformat(), "commit": _report.short_rev(REPO),
            "machine": platform.processor() or platform.machine(), "dictionary": repr(d),
-           "depth_order": d.metadata.get("depth_order"), "thresholds": list(THRESHOLDS),
+           "depth_order": d.metadata.get("depth_order"),
+           "validation_dictionary": {"path": str(vpath), "subjects": subjects_of(v)},
+           "thresholds": list(THRESHOLDS),
            "chosen_threshold": chosen, "validation_S8": val, "test_S9": test}
     _report.write(doc, args.out, markdown)
     _plot(doc, args.out.with_suffix(".png"))
@@ -169,7 +203,8 @@ def markdown(doc: dict) -> str:
              f"{doc['dictionary']}; the network trained on {info.get('views', '?')} virtual views "
              f"of {' '.join(info.get('subjects', []))}. PA-MPJPE, mm, action average (frame "
              "mean in brackets), ground-truth 2D."), "",
-             "Validation, S8, mean-shape start, by confidence threshold (`-`: the judge off):",
+             ("Validation, S8, mean-shape start, by confidence threshold (`-`: the judge off), "
+              f"with {val_name(doc)}:"),
              "", "| prior | threshold | S8 |", "|---|---|---|"]
     for r in doc["validation_S8"]:
         lines.append(f"| {r['prior']} | {r['threshold'] or '-'} | {r['action_average_mm']} "
@@ -187,6 +222,13 @@ def markdown(doc: dict) -> str:
                          f"({on['frame_mean_mm']}) | "
                          f"{on['action_average_mm'] - off['action_average_mm']:+.2f} |")
     return "\n".join(lines) + "\n"
+
+
+def val_name(doc: dict) -> str:
+    """How the markdown names the validation dictionary and what it was trained on."""
+    v = doc.get("validation_dictionary") or {}
+    seen = "; ".join(f"{k} {' '.join(s)}" for k, s in v.get("subjects", {}).items())
+    return f"`{v.get('path', '?')}` ({seen})"
 
 
 def _plot(doc: dict, path: Path) -> None:

@@ -83,8 +83,18 @@ def test_depth_order_quick_run(small, tmp_path):
     assert out.with_suffix(".png").is_file()
     with pytest.raises(SystemExit, match="no depth-order network"):
         depth_order.main(["--dictionary", str(dic), "--data-root", str(root)])
+    assert doc["validation_dictionary"]["subjects"]["atoms"] == ["S1"]
     d = Dictionary.load(with_judge)
     on_s8 = d.with_depth_order(d.depth_order, {**d.metadata["depth_order"], "subjects": ["S8"]})
-    with pytest.raises(SystemExit, match="trained on S8"):
+    with pytest.raises(SystemExit, match="depth-order network saw S8"):
         depth_order.main(["--dictionary", str(on_s8.save(tmp_path / "s8.npz")),
                           "--data-root", str(root)])
+    # a test dictionary whose atoms saw S8 is fine once the threshold comes from a clean one
+    atoms_s8 = d.with_metadata(recipe={**d.metadata["recipe"], "subjects": ["S1", "S8"]})
+    atoms_s8.save(tmp_path / "atoms_s8.npz")
+    with pytest.raises(SystemExit, match="atoms saw S8"):
+        depth_order.main(["--dictionary", str(tmp_path / "atoms_s8.npz"),
+                          "--data-root", str(root)])
+    with pytest.raises(SystemExit, match="atoms saw S8"):
+        depth_order.main(["--dictionary", str(with_judge), "--validation-dictionary",
+                          str(tmp_path / "atoms_s8.npz"), "--data-root", str(root)])
