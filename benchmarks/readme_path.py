@@ -49,7 +49,7 @@ def readme_commands(h: str) -> list[list[str]]:
         ["sdm", "learn-start", "--protocol", "h36m", "--data", data, "--dictionary",
          "h36m_ft.npz", "--out", "h36m_ft_s.npz"],
         ["sdm", "eval", "--protocol", "h36m", "--data", data, "--cameras", f"{h}/cameras.h5",
-         "--dictionary", "h36m_ft_s.npz", "--out", "h36m_ft.json"],
+         "--dictionary", "h36m_ft_s.npz", "--out", "s9.json"],
     ]
 
 
@@ -70,14 +70,19 @@ def variant_commands(h: str, frames: int) -> list[tuple[dict, list[str]]]:
 
 
 def _run(cmd: list[str], work: Path, log) -> float | None:
-    """Run ``cmd`` in ``work`` unless its output exists; its wall time, or None if skipped."""
+    """Run ``cmd`` in ``work`` unless its output exists; its wall time (kept in
+    ``work/timings.json`` for a later reuse), or None if it was never timed."""
+    timings = work / "timings.json"
+    known = json.loads(timings.read_text()) if timings.is_file() else {}
     if (work / cmd[-1]).is_file():
         print(f"[reuse] {work / cmd[-1]}", flush=True)
-        return None
+        return known.get(cmd[-1])
     print("[run]", shlex.join(cmd), flush=True)
     t = time.perf_counter()
     subprocess.run(cmd, cwd=work, check=True, stdout=log, stderr=subprocess.STDOUT)
-    return round(time.perf_counter() - t, 1)
+    known[cmd[-1]] = round(time.perf_counter() - t, 1)
+    timings.write_text(json.dumps(known, indent=1) + "\n")
+    return known[cmd[-1]]
 
 
 def _row(settings: dict, result: dict, wall) -> dict:
@@ -112,9 +117,11 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     with open(args.work / "log.txt", "a") as log:
         walls = [_run(cmd, args.work, log) for cmd in steps]
-        rows = [_row(s, json.loads((args.work / c[-1]).read_text()), _run(c, args.work, log))
-                for s, c in variants]
-    full = json.loads((args.work / "h36m_ft.json").read_text())
+        rows = []
+        for settings, cmd in variants:
+            wall = _run(cmd, args.work, log)
+            rows.append(_row(settings, json.loads((args.work / cmd[-1]).read_text()), wall))
+    full = json.loads((args.work / steps[-1][-1]).read_text())
     doc = {"command": "python benchmarks/readme_path.py"
                       + ("" if args.frames == 2000 else f" --frames {args.frames}"),
            "date": datetime.date.today().isoformat(), "commit": _report.short_rev(REPO),
