@@ -7,7 +7,8 @@ Runs the four commands of the README's "Learn, fine-tune and evaluate on Human3.
 through the installed ``sdm`` script, in ``--work`` (default ``benchmarks/cache/readme_path``),
 exactly as printed there (``$H`` the data root's ``h36m`` folder): ``sdm learn``, ``sdm
 finetune`` (3D alone: virtual cameras), ``sdm learn-start`` and ``sdm eval`` on every S9 frame.
-A step whose output file is already in ``--work`` is not rerun (its time is then not recorded).
+A step whose output file is already in ``--work`` is not rerun (its time comes from
+``--work/timings.json``); once a step runs, every later output is made again.
 Then ``sdm eval`` of the same dictionary on the reproduction's ``--frames`` S9 frames with
 ``--init auto|mean``, ``--bone-prior none|dictionary|sequence`` and ``--depth-order
 auto|off``: the settings a user can pick without tuning anything. Writes ``.json``, ``.md``
@@ -85,6 +86,21 @@ def _run(cmd: list[str], work: Path, log) -> float | None:
     return known[cmd[-1]]
 
 
+def run_all(commands: list[list[str]], work: Path) -> list[float | None]:
+    """Run each command in ``work`` in order (:func:`_run`: an existing output is reused), its
+    output appended to ``work/log.txt``; once one runs, every later output is made again, since
+    each command may read the ones before. Returns the wall times."""
+    walls = []
+    with open(work / "log.txt", "a") as log:
+        for i, cmd in enumerate(commands):
+            fresh = not (work / cmd[-1]).is_file()
+            walls.append(_run(cmd, work, log))
+            if fresh:
+                for later in commands[i + 1:]:
+                    (work / later[-1]).unlink(missing_ok=True)
+    return walls
+
+
 def _row(settings: dict, result: dict, wall) -> dict:
     a = result["action_average"]
     return {**settings, "frames": result["frames"],
@@ -115,12 +131,10 @@ def main(argv=None) -> int:
         raise SystemExit("the sdm script is not on PATH: pip install -e . first")
     args.work.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    with open(args.work / "log.txt", "a") as log:
-        walls = [_run(cmd, args.work, log) for cmd in steps]
-        rows = []
-        for settings, cmd in variants:
-            wall = _run(cmd, args.work, log)
-            rows.append(_row(settings, json.loads((args.work / cmd[-1]).read_text()), wall))
+    walls = run_all(steps + [c for _, c in variants], args.work)
+    rows = [_row(settings, json.loads((args.work / cmd[-1]).read_text()), wall)
+            for (settings, cmd), wall in zip(variants, walls[len(steps):], strict=True)]
+    walls = walls[:len(steps)]
     full = json.loads((args.work / steps[-1][-1]).read_text())
     doc = {"command": "python benchmarks/readme_path.py"
                       + ("" if args.frames == 2000 else f" --frames {args.frames}"),
@@ -153,7 +167,7 @@ def markdown(doc: dict) -> str:
     lines = ["# The README's Human3.6M commands on S9", "",
              (f"`{doc['command']}` ({doc['date']}, commit {doc['commit']}, {doc['machine']}, "
               "2 CPU cores): the README's four commands through the installed `sdm` script, "
-              "`H=../shared/data/h36m`, in a fresh folder:"), ""]
+              "`H=../shared/data/h36m`, in one work folder:"), ""]
     for s in doc["steps"]:
         lines.append(f"    {s['command']}" + ("" if s["wall_s"] is None
                                                  else f"    # {s['wall_s']:.0f} s"))

@@ -3,6 +3,7 @@ the script cannot drift apart, and the script refuses what it cannot run."""
 
 from __future__ import annotations
 
+import os
 import shlex
 from pathlib import Path
 
@@ -43,3 +44,29 @@ def test_dry_run_prints_every_command(capsys):
 def test_refuses_a_data_root_without_human36m(tmp_path):
     with pytest.raises(SystemExit, match="positions_3d_10hz.npz not found"):
         readme_path.main(["--data-root", str(tmp_path), "--work", str(tmp_path / "w")])
+
+
+def test_reuses_outputs_until_a_step_runs_again(tmp_path, monkeypatch):
+    """A stand-in ``sdm`` on PATH records its calls and writes its last argument."""
+    bin_dir, work = tmp_path / "bin", tmp_path / "work"
+    bin_dir.mkdir()
+    work.mkdir()
+    fake = bin_dir / "sdm"
+    fake.write_text("#!/bin/sh\necho \"$@\" >> calls.txt\necho x > \"$(eval echo \\${$#})\"\n")
+    fake.chmod(0o755)
+    monkeypatch.setenv("PATH", f"{bin_dir}:{os.environ['PATH']}")
+    commands = readme_path.readme_commands("/h") + [c for _, c in
+                                                    readme_path.variant_commands("/h", 5)]
+    calls = work / "calls.txt"
+
+    def ran():
+        lines = calls.read_text().splitlines() if calls.is_file() else []
+        calls.unlink(missing_ok=True)
+        return [shlex.split(ln)[-1] for ln in lines]
+
+    walls = readme_path.run_all(commands, work)
+    assert ran() == [c[-1] for c in commands] and all(w is not None for w in walls)
+    assert readme_path.run_all(commands, work) == walls and ran() == []   # all reused, timed
+    (work / "h36m_ft_s.npz").unlink()
+    readme_path.run_all(commands, work)
+    assert ran() == [c[-1] for c in commands[2:]]   # learn-start and everything after it
