@@ -9,14 +9,15 @@
 threshold; no part of it may have seen S8, the validation subject (``sdm learn``, ``sdm
 finetune`` and ``sdm learn-start``, each with ``--subjects S1 S5 S6 S7``): a dictionary whose
 atoms were learned on S8 lifts S8 better than a subject it never saw, which favours fewer flips
-(docs/accuracy-gap.md section 5e). Every lift uses the dictionary's recorded alpha/beta on ground-truth 2D from the four studio cameras,
-without a bone prior (``none``) or with the training-mean one (``training``: the proportions of
-S1 S5 S6 S7 at ``lift``'s default weight).
+(docs/accuracy-gap.md section 5e). Every lift uses the dictionary's recorded alpha/beta on
+ground-truth 2D from the four studio cameras, without a bone prior (``none``) or with the
+training-mean one (``training``: the proportions of S1 S5 S6 S7 at ``lift``'s default weight).
 
 The confidence threshold is chosen with ``V.npz`` on 2,000 S8 frames (mean-shape start,
-training-mean prior) from ``THRESHOLDS``; then the reproduction's 2,000 S9 test frames are scored with the judge off
-and at that threshold, from the mean-shape start and from the learned start (when the
-dictionary holds a start network), with the priors ``none``, ``training`` and ``sequence``.
+training-mean prior) from ``THRESHOLDS``; then the reproduction's 2,000 S9 test frames are
+scored with ``D.npz``, the judge off and at that threshold, from the mean-shape start and from
+the learned start (when the dictionary holds a start network), with the priors ``none``,
+``training`` and ``sequence``.
 Writes ``.json``, ``.md`` and ``.png``. About 5 minutes on 2 CPU cores.
 
 ``--shipped``: the shipped CMU dictionary given a depth-order network trained on the CMU train

@@ -89,7 +89,7 @@ def test_depth_order_quick_run(small, tmp_path):
     with pytest.raises(SystemExit, match="depth-order network saw S8"):
         depth_order.main(["--dictionary", str(on_s8.save(tmp_path / "s8.npz")),
                           "--data-root", str(root)])
-    # a test dictionary whose atoms saw S8 is fine once the threshold comes from a clean one
+    # atoms learned on S8 disqualify the validating dictionary, given or by default
     atoms_s8 = d.with_metadata(recipe={**d.metadata["recipe"], "subjects": ["S1", "S8"]})
     atoms_s8.save(tmp_path / "atoms_s8.npz")
     with pytest.raises(SystemExit, match="atoms saw S8"):
