@@ -97,7 +97,8 @@ def main(argv=None) -> int:
         return float(np.mean([pf[acts == a].mean() for a in np.unique(acts)]))
 
     kw = {"alpha": alpha, "beta": beta, "init": "mean", "max_iter": rep.MAX_ITER}
-    plain = lift(x2d, d, **kw)
+    plain_kw = {"bone_prior": None}
+    plain = lift(x2d, d, **kw, **plain_kw)
     props = training if args.prior == "training" else bone_proportions(plain.pose3d, sk)
     res = lift(x2d, d, **kw, bone_prior=props.tolist(), bone_weight=weight)
 

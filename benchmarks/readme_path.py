@@ -143,7 +143,7 @@ def main(argv=None) -> int:
            "steps": [{"command": shlex.join(c).replace(h, "$H"), "wall_s": w}
                      for c, w in zip(steps, walls, strict=True)],
            "dictionary": _dictionary_summary(args.work / "h36m_ft_s.npz"),
-           "readme_eval": _row({"init": "auto", "bone_prior": "none", "depth_order": "auto"},
+           "readme_eval": _row({"init": "auto", "bone_prior": "auto", "depth_order": "auto"},
                                full, walls[-1]),
            "rows": rows, "wall_s": round(time.perf_counter() - t0, 1)}
     _report.write(doc, args.out, markdown)
@@ -174,8 +174,9 @@ def markdown(doc: dict) -> str:
     r = doc["readme_eval"]
     lines += ["", (f"The last command, every S9 frame ({r['frames']}): PA-MPJPE {r['pa_mpjpe_mm']}"
                    f" mm, N-MPJPE {r['n_mpjpe_mm']}, MPJPE {r['mpjpe_mm']} (action averages). "
-                   "Nothing is tuned on S9: alpha/beta, the bone-prior weights and the judge's "
-                   "threshold are the defaults, chosen on S8."), "",
+                   "Nothing is tuned on S9: alpha/beta, the bone prior (`auto`: the dictionary's "
+                   "training proportions) and its weight, and the judge's threshold are the "
+                   "defaults, chosen on S8."), "",
               (f"The same dictionary on the reproduction's {doc['rows'][0]['frames']} S9 frames, "
                "`sdm eval --subjects S9 --max-frames N` with `--init`, `--bone-prior` and "
                "`--depth-order` (PA-MPJPE / N-MPJPE, action averages, mm):"), "",

@@ -314,7 +314,8 @@ def run(ps, dic, method, alpha, beta, init="identity", lift_options=None):
 
     opts = {}
     if method in ("sdm", "sr"):   # convex/pmp read max_iter as their own (ADMM) budget
-        opts["max_iter"] = MAX_ITER
+        # the paper's model: no bone prior unless lift_options asks for one
+        opts.update(max_iter=MAX_ITER, bone_prior=None)
         if isinstance(init, str) and init == "multistart":
             opts["n_starts"] = N_STARTS
     opts.update(lift_options or {})

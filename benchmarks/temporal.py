@@ -187,7 +187,7 @@ def lift_all(inputs, d):
 
     x = np.concatenate([i[0] for i in inputs])
     w = np.concatenate([i[1] for i in inputs])
-    r = lift(x, d, weights=w)
+    r = lift(x, d, weights=w, bone_prior=None)
     cuts = np.cumsum([i[0].shape[0] for i in inputs])[:-1]
     return list(zip(np.split(r.pose3d_camera, cuts), np.split(r.rotation, cuts)))
 
@@ -264,7 +264,8 @@ def throughput(inputs, d, smoothness, fps, repeats=2):
     w = [i[1] for i in inputs]
     F = sum(a.shape[0] for a in x)
     out = {}
-    for name, fn in (("lift", lambda: lift(np.concatenate(x), d, weights=np.concatenate(w))),
+    for name, fn in (("lift", lambda: lift(np.concatenate(x), d, weights=np.concatenate(w),
+                                               bone_prior=None)),
                      ("lift_sequence", lambda: lift_sequence(x, d, weights=w, fps=fps,
                                                              smoothness=smoothness))):
         fn()

@@ -136,7 +136,8 @@ def _kw(working_set=None, anderson=3, init="auto"):
     algorithm the NumPy baselines implement. ``init="auto"`` is lift's default: the camera
     fitted to the dictionary's mean shape."""
     return {"alpha": ALPHA, "beta": BETA, "tol": TOL, "max_iter": MAX_ITER, "inner_max_iter": INNER,
-            "dtype": "float32", "working_set": working_set, "anderson": anderson, "init": init}
+            "dtype": "float32", "working_set": working_set, "anderson": anderson, "init": init,
+            "bone_prior": None}
 
 
 def _starts(Xn, d, init):

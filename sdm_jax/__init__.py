@@ -36,6 +36,7 @@ from sdm_jax.lift import (
     lift_stream,
     mean_shape,
     mean_shape_cameras,
+    resolved_bone_prior,
     uses_depth_order,
 )
 from sdm_jax.metrics import mpjpe, n_mpjpe, pa_mpjpe
@@ -108,6 +109,7 @@ __all__ = [
     "prox_spectral_norm",
     "random_definition_maps",
     "reconstruction_error",
+    "resolved_bone_prior",
     "sdm_objective",
     "shape_camera",
     "solve_differentiable",

@@ -44,6 +44,7 @@ METHODS = ("sdm", "sr", "convex", "pmp")
 # person's own proportions ("sequence") bear a firmer pull than a population's ("dictionary" or
 # an array), which are only near any one person's.
 BONE_WEIGHTS = {"sequence": 10.0, "population": 0.3}
+BONE_PRIORS = ("auto", "sequence", "dictionary")
 INITS = ("auto", "learned", "mean", "identity", "multistart", "convex")
 ROTATIONS = ("exact", "svd", "ls")
 
@@ -102,7 +103,9 @@ class LiftOptions:
       each process a contiguous share of the frames (``np.array_split``) to lift on its own
       devices; gather: then every process gets every frame's result (``True``) or only its
       share (``False``).
-    bone_prior: ``None`` (the default: the SDM alone), ``"sequence"``, ``"dictionary"`` or
+    bone_prior: ``"auto"`` (the default: ``"dictionary"`` with ``method="sdm"`` when the
+      dictionary records its training poses' proportions, else ``None``;
+      :func:`resolved_bone_prior`), ``None`` (the SDM alone), ``"sequence"``, ``"dictionary"`` or
       ``(P - 1,)`` bone proportions (:func:`~sdm_jax.skeletons.bone_proportions` of mocap, or a
       subject's bone lengths in any unit). With a prior, each frame's SDM solution is refined
       under the objective plus ``bone_weight/2 sum_b (|bone_b| - l_b)^2``
@@ -139,7 +142,7 @@ class LiftOptions:
     threads: int | None = None
     mesh: object = None
     gather: bool = True
-    bone_prior: object = None
+    bone_prior: object = "auto"
     bone_weight: float | None = None
     depth_order: object = "auto"
     depth_threshold: float | None = None
@@ -160,8 +163,8 @@ class LiftOptions:
             raise ValueError(f"bone_weight must be a finite number > 0, got {weight}")
         prior = self.bone_prior
         if isinstance(prior, str):
-            if prior not in ("sequence", "dictionary"):
-                raise ValueError(f"unknown bone_prior {prior!r}; use None, 'sequence', "
+            if prior not in BONE_PRIORS:
+                raise ValueError(f"unknown bone_prior {prior!r}; use 'auto', None, 'sequence', "
                                  "'dictionary' or an array of bone proportions")
         elif prior is not None:
             prior = as_array(prior, "bone_prior")
@@ -710,9 +713,22 @@ def lift(x2d, dictionary: Dictionary, *, alpha: float | None = None, beta: float
                    scale, centre, dtype)
 
 
+def resolved_bone_prior(bone_prior, dictionary: Dictionary, method: str = "sdm"):
+    """The prior ``lift`` uses for ``bone_prior`` with ``dictionary``: ``"auto"`` resolved to
+    ``"dictionary"`` (``method="sdm"``, a known skeleton and recorded training proportions,
+    ``metadata["normalisation"]["bone_proportions"]``) or ``None``; other values as given."""
+    if isinstance(bone_prior, str) and bone_prior == "auto":
+        recorded = dictionary.metadata.get("normalisation", {}).get("bone_proportions")
+        ok = method == "sdm" and dictionary.skeleton != "unknown" and recorded is not None
+        return "dictionary" if ok else None
+    return bone_prior
+
+
 def _plan_bone_prior(opts: LiftOptions, method, dictionary, groups, F):
     """``None`` without a prior, else ``(skeleton, proportions, groups)``: proportions
     ``(P - 1,)`` or ``"sequence"``, groups ``(F,)`` int labels."""
+    opts = dataclasses.replace(opts, bone_prior=resolved_bone_prior(opts.bone_prior, dictionary,
+                                                                    method))
     if opts.bone_prior is None:
         if groups is not None:
             raise ValueError("bone_groups applies only with bone_prior='sequence'")
@@ -724,7 +740,8 @@ def _plan_bone_prior(opts: LiftOptions, method, dictionary, groups, F):
                          "dictionary has none")
     sk = get_skeleton(dictionary.skeleton)
     if opts.mesh is not None and not opts.gather and len(_mesh_processes(opts.mesh)) > 1:
-        raise ValueError("bone_prior over several processes needs gather=True")
+        raise ValueError("bone_prior over several processes needs gather=True (or "
+                         "bone_prior=None)")
     props = opts.bone_prior
     if props == "dictionary":
         props = dictionary.metadata.get("normalisation", {}).get("bone_proportions")
@@ -1115,7 +1132,8 @@ def lift_sequence(x2d, dictionary: Dictionary, *, smoothness: float = DEFAULT_SM
         ``tol`` nor ``options`` is given (default :data:`SEQUENCE_START_TOL`).
       lift_options: keywords of :func:`lift` (``alpha``, ``beta``, ``method`` ``"sdm"`` or
         ``"sr"``, ``init``, ``options``, ``progress``, any :class:`LiftOptions` field), used for
-        the per-frame start (``inner_tol`` also for the joint FISTA).
+        the per-frame start (``inner_tol`` also for the joint FISTA). With ``smoothness >
+        0`` the start has no bone prior unless ``bone_prior`` is given.
     Returns:
       a :class:`LiftResult` per sequence (a list for a list). ``objective`` is each frame's own
       SDM objective (without the prior); ``iterations`` and ``converged`` are the joint
@@ -1143,6 +1161,9 @@ def lift_sequence(x2d, dictionary: Dictionary, *, smoothness: float = DEFAULT_SM
         raise ValueError(f"lift_sequence solves the SDM or SR objective (method 'sdm' or 'sr'), "
                          f"got method={method!r}")
     start_options = dict(lift_options)
+    if smoothness > 0 and "bone_prior" not in lift_options and "options" not in lift_options:
+        # the joint solve's objective has no bone term: it would undo the start's refinement
+        start_options["bone_prior"] = None
     if smoothness > 0 and "tol" not in lift_options and "options" not in lift_options:
         start_options["tol"] = start_tol
     start = lift(X, dictionary, weights=w, **start_options)

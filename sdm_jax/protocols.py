@@ -419,7 +419,11 @@ def evaluate(protocol, dictionary, method: str = "sdm", alpha: float | None = No
       ``per_joint``, ``cdf``, ``frames``, ``converged_fraction``, ``mean_iterations``,
       ``settings`` and ``wall_time_s``.
     """
-    from sdm_jax.lift import lift, uses_depth_order  # late: lift pulls in the solver stack
+    from sdm_jax.lift import (  # late: lift pulls in the solver stack
+        lift,
+        resolved_bone_prior,
+        uses_depth_order,
+    )
 
     t0 = time.perf_counter()
     if isinstance(protocol, str):
@@ -438,7 +442,8 @@ def evaluate(protocol, dictionary, method: str = "sdm", alpha: float | None = No
     alpha, beta = resolve_hyperparameters(dictionary, alpha, beta)
     t_lift = time.perf_counter()
     # a sequence is one person: the bone prior's proportions are estimated per sequence
-    prior = (lift_options or {}).get("bone_prior")
+    prior = resolved_bone_prior((lift_options or {}).get("bone_prior", "auto"), dictionary,
+                                method)
     groups = ps.keys if isinstance(prior, str) and prior == "sequence" else None
     res = lift(x2d, dictionary, alpha=alpha, beta=beta, method=method, init=init,
                progress=progress, bone_groups=groups, **(lift_options or {}))
@@ -476,6 +481,8 @@ def evaluate(protocol, dictionary, method: str = "sdm", alpha: float | None = No
                      "dictionary": repr(dictionary),
                      "dictionary_skeleton": dictionary.skeleton, "eval_skeleton": sk.name,
                      "lift_options": dict(lift_options or {}),
+                     "bone_prior_applied": prior if prior is None or isinstance(prior, str)
+                     else "given proportions",
                      "depth_order_applied": uses_depth_order(
                          dictionary, method, (lift_options or {}).get("depth_order", "auto")),
                      "mpjpe_scale": "prediction * Z_root / f (true root depth); 1 for cmu"},

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from sdm_jax import Dictionary, lift, sdm_objective
-from sdm_jax.lift import learned_cameras, mean_shape_cameras, yaw_starts
+from sdm_jax.lift import learned_cameras, mean_shape_cameras, resolved_bone_prior, yaw_starts
 from sdm_jax.solvers import alternating as alt
 from tests._problems import unit_atoms
 from tests.reference import numpy_sdm as ref
@@ -350,12 +350,22 @@ def test_the_dictionarys_recorded_proportions(walking):
     meta = d.metadata
     recorded = d.with_metadata(normalisation={**meta["normalisation"],
                                               "bone_proportions": props.tolist()})
-    np.testing.assert_array_equal(lift(x, recorded, bone_prior="dictionary").pose3d,
-                                  lift(x, d, bone_prior=props).pose3d)
+    given = lift(x, d, bone_prior=props).pose3d
+    np.testing.assert_array_equal(lift(x, recorded, bone_prior="dictionary").pose3d, given)
     bare = d.with_metadata(normalisation={k: v for k, v in meta["normalisation"].items()
                                           if k != "bone_proportions"})
     with pytest.raises(ValueError, match="records no bone proportions"):
         lift(x, bare, bone_prior="dictionary")
+    # the default ("auto") takes the recorded proportions, and none where there are none
+    plain = lift(x, bare, bone_prior=None).pose3d
+    np.testing.assert_array_equal(lift(x, recorded).pose3d, given)
+    np.testing.assert_array_equal(lift(x, bare).pose3d, plain)
+    assert np.abs(given - plain).max() > 1e-3
+    assert (resolved_bone_prior("auto", recorded), resolved_bone_prior("auto", bare)) == (
+        "dictionary", None)
+    # the baselines stay the papers' methods
+    assert resolved_bone_prior("auto", recorded, "sr") is None
+    assert resolved_bone_prior("sequence", bare) == "sequence"
 
 
 def test_bone_weight_defaults_by_kind():

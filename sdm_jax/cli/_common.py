@@ -10,7 +10,7 @@ from importlib import resources
 import numpy as np
 
 from sdm_jax.dictionary import DEFAULT_ALPHA, DEFAULT_BETA, DEFAULT_INIT
-from sdm_jax.lift import BONE_WEIGHTS, INITS
+from sdm_jax.lift import BONE_WEIGHTS, INITS, resolved_bone_prior
 
 INIT_HELP = (f"starting cameras (default: {DEFAULT_INIT}, i.e. learned when the dictionary holds "
              "a start camera network (sdm learn-start), else mean when it records its mean "
@@ -65,12 +65,14 @@ def add_init(p) -> None:
 def add_bone_prior(p, person: str) -> None:
     """``--bone-prior`` and ``--bone-weight`` (sdm_jax.LiftOptions' fields; defaults:
     sdm_jax.lift.BONE_WEIGHTS)."""
-    p.add_argument("--bone-prior", choices=("none", "sequence", "dictionary"), default="none",
+    p.add_argument("--bone-prior", choices=("auto", "none", "sequence", "dictionary"),
+                   default="auto",
                    help="sequence: refine every frame under its person's bone proportions, "
                         f"estimated from the SDM solutions of {person} (median, left/right "
                         "symmetric; sdm_jax.solvers.bones); dictionary: under the proportions "
-                        "of the dictionary's training poses (recorded by sdm learn); none: the "
-                        "SDM alone (default)")
+                        "of the dictionary's training poses (recorded by sdm learn); auto (the "
+                        "default): dictionary when the dictionary records them and the method "
+                        "is sdm; none: the SDM alone")
     p.add_argument("--bone-weight", type=float, default=None,
                    help="weight of the bone prior (default: "
                         f"{BONE_WEIGHTS['sequence']:g} for sequence, "
@@ -82,6 +84,20 @@ def bone_weight(args) -> float:
     if args.bone_weight is not None:
         return args.bone_weight
     return BONE_WEIGHTS["sequence" if args.bone_prior == "sequence" else "population"]
+
+
+def bone_options(args) -> dict:
+    """The ``lift`` options of ``--bone-prior`` / ``--bone-weight`` (none for ``auto`` without
+    a weight: lift's default)."""
+    prior = {"auto": "auto", "none": None}.get(args.bone_prior, args.bone_prior)
+    out = {} if prior == "auto" else {"bone_prior": prior}
+    return out | ({} if args.bone_weight is None else {"bone_weight": args.bone_weight})
+
+
+def applied_bone_prior(args, dictionary, method) -> str | None:
+    """The prior a command's lift applies: ``--bone-prior`` with ``auto`` resolved."""
+    prior = {"none": None}.get(args.bone_prior, args.bone_prior)
+    return resolved_bone_prior(prior, dictionary, method)
 
 
 def add_depth_order(p) -> None:
@@ -96,14 +112,6 @@ def add_depth_order(p) -> None:
 def depth_options(args) -> dict:
     """The ``lift`` option of ``--depth-order`` (none for ``auto``, lift's default)."""
     return {} if args.depth_order == "auto" else {"depth_order": args.depth_order == "on"}
-
-
-def bone_options(args) -> dict:
-    """The ``lift`` options of ``--bone-prior`` / ``--bone-weight``."""
-    if args.bone_prior == "none":
-        return {}
-    return {"bone_prior": args.bone_prior} | (
-        {} if args.bone_weight is None else {"bone_weight": args.bone_weight})
 
 
 def hyperparameter_source(dictionary, alpha, beta) -> str:

@@ -111,8 +111,8 @@ def run(args) -> int:
     print(f"sdm eval: {args.protocol}, {result['frames']} frames, {dictionary!r}, "
           f"method={args.method} init={init} alpha={s['alpha']:g} beta={s['beta']:g} "
           f"({s['hyperparameters_source']})"
-          + ("" if args.bone_prior == "none"
-             else f", bone prior {args.bone_prior} (weight {bone_weight(args):g})")
+          + ("" if s["bone_prior_applied"] is None
+             else f", bone prior {s['bone_prior_applied']} (weight {bone_weight(args):g})")
           + (", depth order judged" if s["depth_order_applied"] else ""))
     print(format_table(result))
     print(f"{result['frames']} frames, {result['wall_time_s']:.1f} s")

@@ -15,6 +15,7 @@ from sdm_jax.cli._common import (
     add_depth_order,
     add_init,
     add_solver_weights,
+    applied_bone_prior,
     bone_options,
     bone_weight,
     depth_options,
@@ -157,7 +158,7 @@ def run(args) -> int:
             raise ValueError("--temporal lifts one person's video: use --people best")
         if args.fps is not None and not (np.isfinite(args.fps) and args.fps > 0):
             raise ValueError(f"--fps must be a positive number, got {args.fps:g}")
-        if args.bone_prior != "none":
+        if args.bone_prior not in ("auto", "none"):
             raise ValueError("--bone-prior applies to per-frame lifting, not --temporal")
         if args.depth_order == "on":
             raise ValueError("--depth-order on applies to per-frame lifting, not --temporal")
@@ -189,7 +190,7 @@ def run(args) -> int:
     t0 = time.perf_counter()
     if args.temporal is None:
         bones = bone_options(args)
-        if bones and args.people == "all":
+        if args.bone_prior == "sequence" and args.people == "all":
             bones["bone_groups"] = frames.person
         res = lift(frames.x2d, d, weights=frames.weights, **kw, **bones, **depth_options(args))
     else:
@@ -203,8 +204,9 @@ def run(args) -> int:
             "people": args.people,
             "hyperparameters_source": hyperparameter_source(d, args.alpha, args.beta),
             "skipped": [list(s) for s in frames.skipped]}
-    if args.bone_prior != "none":
-        meta["bone_prior"] = {"prior": args.bone_prior, "weight": bone_weight(args)}
+    prior = None if args.temporal is not None else applied_bone_prior(args, d, method)
+    if prior is not None:
+        meta["bone_prior"] = {"prior": prior, "weight": bone_weight(args)}
     meta["depth_order_applied"] = args.temporal is None and uses_depth_order(
         d, method, depth_options(args).get("depth_order", "auto"))
     if args.temporal is not None:

@@ -51,6 +51,7 @@ def test_eval(sdm, data, tmp_path, protocol, capsys):
     assert (s["alpha"], s["beta"]) == (SHIPPED["alpha"], SHIPPED["beta"])
     assert s["hyperparameters_source"] == SHIPPED["source"]
     assert s["lift_options"] == {"max_iter": 100}
+    assert s["bone_prior_applied"] is None      # the shipped file records no proportions
     # PA-MPJPE <= N-MPJPE (a similarity fits at least as well as a scale); CMU-learned atoms
     # lift any of the three within 150 mm on a few frames
     assert 5.0 < r["pa_mpjpe_mm"] <= r["n_mpjpe_mm"] + 1e-6
@@ -75,4 +76,5 @@ def test_eval_with_the_sequence_bone_prior(sdm, data, tmp_path):
     r = json.loads(out.read_text())
     assert r["settings"]["lift_options"] == {"max_iter": 100, "bone_prior": "sequence",
                                              "bone_weight": 2.5}
+    assert r["settings"]["bone_prior_applied"] == "sequence"
     assert r["frames"] == FRAMES and 5.0 < r["pa_mpjpe_mm"] < 150.0

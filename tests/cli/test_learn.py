@@ -6,11 +6,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sdm_jax import Dictionary
+from sdm_jax import Dictionary, io
 from sdm_jax.cli import build_parser, main
 from sdm_jax.cli.learn import settings
 from sdm_jax.data.cmu import CMU15_INDICES, NUM_JOINTS
 from sdm_jax.dictionary import resolve_hyperparameters
+from sdm_jax.lift import BONE_WEIGHTS
 from sdm_jax.recipes import LEARN_RECIPES, TUNED
 
 
@@ -49,6 +50,20 @@ def test_learn(sdm, tiny_cmu, tmp_path, example):
     assert d.hyperparameters == {"alpha": TUNED["cmu"][0], "beta": TUNED["cmu"][1],
                                  "source": "recipe: reproduction's tuned values for cmu"}
     assert resolve_hyperparameters(d) == TUNED["cmu"]
+    # it records its poses' bone proportions, so lifting with it applies the bone prior by
+    # default (--bone-prior auto); none lifts with the SDM alone
+    props = meta["normalisation"]["bone_proportions"]
+    assert len(props) == 14 and abs(sum(props) - 1.0) < 1e-4
+    np.save(tmp_path / "x.npy", example[0][:6].astype(np.float32))
+    poses = {}
+    for prior in ("auto", "none"):
+        assert main(["lift", str(tmp_path / "x.npy"), "--dictionary", str(out), "--bone-prior",
+                     prior, "--out", str(tmp_path / f"{prior}.npz"), "--quiet"]) == 0
+        poses[prior] = io.load(tmp_path / f"{prior}.npz")
+    assert poses["auto"].metadata["bone_prior"] == {"prior": "dictionary",
+                                                    "weight": BONE_WEIGHTS["population"]}
+    assert "bone_prior" not in poses["none"].metadata
+    assert np.abs(poses["auto"].pose3d - poses["none"].pose3d).max() > 1e-3
 
 
 def test_learn_defaults_are_the_recipe(capsys):
