@@ -10,7 +10,7 @@ import json
 import numpy as np
 import pytest
 
-from benchmarks import bone_diagnosis, bone_prior, depth_order
+from benchmarks import bone_diagnosis, bone_prior, bone_prior_default, depth_order
 from sdm_jax import Dictionary
 from sdm_jax.cli import main as sdm
 
@@ -98,3 +98,30 @@ def test_depth_order_quick_run(small, tmp_path):
     with pytest.raises(SystemExit, match="atoms saw S8"):
         depth_order.main(["--dictionary", str(with_judge), "--validation-dictionary",
                           str(tmp_path / "atoms_s8.npz"), "--data-root", str(root)])
+
+
+@pytest.mark.slow
+def test_bone_prior_default_quick_run(small, tmp_path):
+    root, dic = small
+    out = tmp_path / "default.json"
+    argv = ["--validation-dictionary", str(dic), "--data-root", str(root), "--frames", "16",
+            "--work", str(tmp_path / "work"), "--quick", "--out", str(out)]
+    assert bone_prior_default.main(argv) == 0
+    doc = json.loads(out.read_text())
+    assert set(doc["sets"]) == {"Human3.6M S8", "HumanEva-I Train/S3", "CMU held-out train takes"}
+    for rows in doc["sets"].values():
+        assert {(r["init"], r["prior"]) for r in rows} == {
+            (i, p) for i in bone_prior_default.INITS for p in bone_prior_default.PRIORS}
+        # auto applies the learned dictionaries' recorded proportions; none applies nothing
+        assert all(r["applied"] == ("dictionary" if r["prior"] == "auto" else None)
+                   for r in rows)
+        assert all(0 < r["frames"] <= 16 and 1.0 < r["action_average_mm"] < 300.0 for r in rows)
+    # the CMU validation takes: every fourth train take of each action (72 in the data copy)
+    held = doc["cmu_held_out"]
+    assert 0 < len(held) <= 72 // 4 and all(k.count("/") == 1 for k in held)
+    md = out.with_suffix(".md").read_text()
+    assert "| Human3.6M S8 | 16 | learned |" in md and out.with_suffix(".png").is_file()
+    seen = tmp_path / "seen.npz"
+    Dictionary.load(dic).with_metadata(recipe={"subjects": ["S1", "S8"]}).save(seen)
+    with pytest.raises(SystemExit, match="saw S8"):
+        bone_prior_default.main(["--validation-dictionary", str(seen), "--data-root", str(root)])
