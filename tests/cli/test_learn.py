@@ -3,6 +3,8 @@ records the recipe's tuned solver weights."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -64,6 +66,14 @@ def test_learn(sdm, tiny_cmu, tmp_path, example):
                                                     "weight": BONE_WEIGHTS["population"]}
     assert "bone_prior" not in poses["none"].metadata
     assert np.abs(poses["auto"].pose3d - poses["none"].pose3d).max() > 1e-3
+    # sdm eval with no flags, through the console script: the same default, said and recorded
+    text = sdm("eval", "--protocol", "cmu", "--data", tiny_cmu, "--split", "train",
+               "--dictionary", out, "--max-frames", 12, "--out", tmp_path / "r.json",
+               "--no-progress").stdout
+    assert f"bone prior dictionary (weight {BONE_WEIGHTS['population']:g})" in text
+    r = json.loads((tmp_path / "r.json").read_text())
+    assert r["settings"]["bone_prior_applied"] == "dictionary" and r["frames"] == 12
+    assert 0.0 < r["pa_mpjpe_mm"] < 150.0
 
 
 def test_learn_defaults_are_the_recipe(capsys):
