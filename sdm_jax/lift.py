@@ -101,7 +101,8 @@ class LiftOptions:
       devices, one program driving them all. A mesh over several processes (after
       ``jax.distributed.initialize``; every process calls ``lift`` with the same inputs) gives
       each process a contiguous share of the frames (``np.array_split``) to lift on its own
-      devices; gather: then every process gets every frame's result (``True``) or only its
+      devices (and the bone prior and depth judge on that share, but ``"sequence"`` after the
+      gather); gather: then every process gets every frame's result (``True``) or only its
       share (``False``).
     bone_prior: ``"auto"`` (the default: ``"dictionary"`` with ``method="sdm"`` when the
       dictionary records its training poses' proportions, else ``None``;
@@ -674,17 +675,22 @@ def lift(x2d, dictionary: Dictionary, *, alpha: float | None = None, beta: float
                          "an SR dictionary (use method='sr')")
     init, Ybar = _plan_init(init, method, dictionary, X.shape[0])
     prior = _plan_bone_prior(opts, method, dictionary, bone_groups, X.shape[0])
-    if _uses_depth_order(opts, method, dictionary):
+    across = opts.mesh is not None and _mesh_processes(opts.mesh) != [jax.process_index()]
+    # the per-frame steps after the solve run on each process's own share of the frames (in
+    # _lift_across_processes); the sequence prior needs every frame of a person, so it runs
+    # after the gather
+    per_process = across and (prior is None or not isinstance(prior[1], str))
+    if not per_process and uses_depth_order(dictionary, method, opts.depth_order):
         res = lift(X, dictionary, alpha=alpha, beta=beta, method=method, init=init, weights=w,
                    options=dataclasses.replace(opts, depth_order=False), progress=progress,
                    bone_groups=bone_groups)
         return _with_depth_order(res, X, w, dictionary, opts)
-    if prior is not None:
+    if not per_process and prior is not None:
         res = lift(X, dictionary, alpha=alpha, beta=beta, method=method, init=init, weights=w,
                    options=dataclasses.replace(opts, bone_prior=None), progress=progress)
         return _with_bone_prior(res, X, w, dictionary, alpha, beta, method, opts, progress,
                                 *prior)
-    if opts.mesh is not None and _mesh_processes(opts.mesh) != [jax.process_index()]:
+    if across:
         return _lift_across_processes(X, w, dictionary, alpha, beta, method, init, opts,
                                       progress)
     F, dtype = X.shape[0], opts.dtype
@@ -739,10 +745,11 @@ def _plan_bone_prior(opts: LiftOptions, method, dictionary, groups, F):
         raise ValueError("bone_prior needs the dictionary's skeleton (its bones); this "
                          "dictionary has none")
     sk = get_skeleton(dictionary.skeleton)
-    if opts.mesh is not None and not opts.gather and len(_mesh_processes(opts.mesh)) > 1:
-        raise ValueError("bone_prior over several processes needs gather=True (or "
-                         "bone_prior=None)")
     props = opts.bone_prior
+    if (props == "sequence" and opts.mesh is not None and not opts.gather
+            and len(_mesh_processes(opts.mesh)) > 1):
+        raise ValueError("bone_prior='sequence' over several processes needs gather=True (a "
+                         "person's proportions come from all of its frames)")
     if props == "dictionary":
         props = dictionary.metadata.get("normalisation", {}).get("bone_proportions")
         if props is None:
@@ -783,15 +790,6 @@ def uses_depth_order(dictionary: Dictionary, method: str = "sdm", depth_order="a
     if dictionary.skeleton == "unknown":
         raise ValueError("depth_order needs the dictionary's skeleton (its bones); this "
                          "dictionary has none")
-    return True
-
-
-def _uses_depth_order(opts: LiftOptions, method, dictionary) -> bool:
-    if not uses_depth_order(dictionary, method, opts.depth_order):
-        return False
-    if opts.mesh is not None and not opts.gather and len(_mesh_processes(opts.mesh)) > 1:
-        raise ValueError("depth_order over several processes needs gather=True (or "
-                         "depth_order=False)")
     return True
 
 

@@ -34,6 +34,16 @@ def lift_problem():
     return x2d, d, {"max_iter": 60, "tol": 0.0, "dtype": "float64", "weights": w}
 
 
+def with_proportions(d: Dictionary) -> Dictionary:
+    """``d`` recording bone proportions (its mean shape's), so that ``lift``'s default applies
+    the bone prior after the solve."""
+    from sdm_jax.skeletons import bone_proportions
+
+    norm = d.metadata["normalisation"]
+    props = bone_proportions(np.asarray(norm["mean_shape"], np.float64)[None], d.skeleton)
+    return d.with_metadata(normalisation={**norm, "bone_proportions": props.tolist()})
+
+
 def learn_kwargs():
     """``(poses (64, 3, 15), learn_dictionary keywords)``: a short run on shipped atoms'
     combinations, batches of 16 (split 8 + 8 over two devices)."""

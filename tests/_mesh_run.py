@@ -27,11 +27,13 @@ import numpy as np
 
 from sdm_jax import learn_dictionary, lift
 from sdm_jax.train import ADAM, optimize
-from tests._mesh_problem import learn_kwargs, lift_problem, regression
+from tests._mesh_problem import learn_kwargs, lift_problem, regression, with_proportions
 
 x2d, d, kw = lift_problem()
 res = lift(x2d, d, mesh="all", **kw)
 share = lift(x2d, d, mesh="all", gather=False, **kw)
+# with the default bone prior: each process refines its own share
+prior_share = lift(x2d, with_proportions(d), mesh="all", gather=False, **kw)
 poses, lkw = learn_kwargs()
 learned, _ = learn_dictionary(poses, mesh="all", **lkw)
 loss, w0, batches = regression()
@@ -40,7 +42,8 @@ fitted = optimize(loss, w0, ADAM, 5, learning_rate=0.1, batches=batches, mesh=me
                   split=(True, True, False)).params
 if jax.process_index() == 0:
     np.savez(OUT, devices=len(jax.devices()), processes=jax.process_count(),
-             share_frames=share.pose3d.shape[0], **{f"lift_{k}": v for k, v in
+             share_frames=share.pose3d.shape[0], prior_share_pose3d=prior_share.pose3d,
+             **{f"lift_{k}": v for k, v in
                                                      res._asdict().items()},
              Bu=np.asarray(learned.Bu), Bv=np.asarray(learned.Bv), fitted=np.asarray(fitted))
 if MODE == "process":

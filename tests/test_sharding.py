@@ -24,7 +24,7 @@ import pytest
 from sdm_jax import learn_dictionary, lift
 from sdm_jax.lift import lift_parallel
 from sdm_jax.train import ADAM, optimize
-from tests._mesh_problem import FRAMES, learn_kwargs, lift_problem, regression
+from tests._mesh_problem import FRAMES, learn_kwargs, lift_problem, regression, with_proportions
 
 REPO = Path(__file__).resolve().parents[1]
 TIMEOUT_S = 600
@@ -35,11 +35,12 @@ def one_device():
     x2d, d, kw = lift_problem()
     with jax.enable_x64(True):
         res = lift(x2d, d, **kw)
+        prior = lift(x2d, with_proportions(d), **kw)
     poses, lkw = learn_kwargs()
     learned, _ = learn_dictionary(poses, **lkw)
     loss, w0, batches = regression()
     fitted = optimize(loss, w0, ADAM, 5, learning_rate=0.1, batches=batches).params
-    return res, learned, np.asarray(fitted)
+    return res, learned, np.asarray(fitted), prior
 
 
 def _env(**extra):
@@ -67,11 +68,16 @@ def _same_lift(iterations, objective, pose3d, res):
 
 
 def _agrees(out, one_device, devices, processes):
-    res, learned, fitted = one_device
+    res, learned, fitted, prior = one_device
     assert int(out["devices"]) == devices and int(out["processes"]) == processes
     # each process (or the one process) lifts its np.array_split share; gather=False keeps it
-    assert int(out["share_frames"]) == (FRAMES if processes == 1 else -(-FRAMES // processes))
+    n = FRAMES if processes == 1 else -(-FRAMES // processes)
+    assert int(out["share_frames"]) == n
     _same_lift(out["lift_iterations"], out["lift_objective"], out["lift_pose3d"], res)
+    # the bone prior after the solve, on each process's share: one device's frames
+    err = np.abs(out["prior_share_pose3d"] - prior.pose3d[:n]).max(axis=(1, 2))
+    assert np.median(err) < 1e-6 and err.max() < 1e-3, err
+    assert np.abs(prior.pose3d - res.pose3d).max() > 1e-3      # the prior moved the poses
     # float32 learning: the per-device partial sums of the gradient round differently
     np.testing.assert_allclose(out["Bu"], learned.Bu, atol=2e-5)
     np.testing.assert_allclose(out["Bv"], learned.Bv, atol=2e-5)
