@@ -147,8 +147,10 @@ def test_camera_step_decreases_and_is_per_frame_without_coupling():
     for mu in (0.0, 40.0):
         wts = weights(0.1, 1.0, 2.0, mu)
         R1 = _camera(problem, atoms, Rj, cj, wts)
+        # float32: orthonormal rows to 2e-5 on some CPUs (XLA's code, and so its rounding,
+        # depends on the instruction set), under 1e-5 on others
         np.testing.assert_allclose(np.einsum("fij,fkj->fik", R1, R1),
-                                   np.broadcast_to(np.eye(2), (F, 2, 2)), atol=1e-5)
+                                   np.broadcast_to(np.eye(2), (F, 2, 2)), atol=1e-4)
         f0, f1 = (float(_objective(problem, atoms, Q, cj, wts)) for Q in (Rj, R1))
         assert f1 <= f0 + 1e-5 * abs(f0)
     # mu = 0: each frame on its own (the other frames' cameras do not matter); mu > 0: they do
