@@ -217,7 +217,9 @@ def run(args) -> int:
         print(f"sdm lift: {poses.num_frames} frame(s) from {args.input} "
               f"({len(frames.skipped)} skipped), {d!r}, method={method} init={args.init} "
               f"alpha={alpha:g} beta={beta:g}"
-              + ("" if args.temporal is None else f" temporal={args.temporal:g}") + ": "
+              + ("" if args.temporal is None else f" temporal={args.temporal:g}")
+              + ("" if prior is None else f", bone prior {prior} (weight {bone_weight(args):g})")
+              + (", depth order judged" if meta["depth_order_applied"] else "") + ": "
               f"median residual {np.median(poses.residual):.2f} px, converged "
               f"{poses.converged.mean():.0%}, {wall:.1f} s")
         print(f"wrote {out}")

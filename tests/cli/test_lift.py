@@ -155,6 +155,7 @@ def test_lift_with_the_sequence_bone_prior(sdm, array_inputs, npz_lifted, tmp_pa
     poses, plain = io.load(out), io.load(npz_lifted)
     check_poses(poses, FRAMES)
     assert poses.metadata["bone_prior"] == {"prior": "sequence", "weight": 3.0}
+    assert "bone prior sequence (weight 3)" in proc.stdout
     # the prior's proportions are left/right symmetric: the lifted bones become so too
     assert _asymmetry(poses) < 0.75 * _asymmetry(plain)
     assert pa_mm(poses, example[1]) < 45.0
