@@ -420,6 +420,7 @@ def evaluate(protocol, dictionary, method: str = "sdm", alpha: float | None = No
       ``settings`` and ``wall_time_s``.
     """
     from sdm_jax.lift import (  # late: lift pulls in the solver stack
+        LiftOptions,
         lift,
         resolved_bone_prior,
         uses_depth_order,
@@ -442,8 +443,10 @@ def evaluate(protocol, dictionary, method: str = "sdm", alpha: float | None = No
     alpha, beta = resolve_hyperparameters(dictionary, alpha, beta)
     t_lift = time.perf_counter()
     # a sequence is one person: the bone prior's proportions are estimated per sequence
-    prior = resolved_bone_prior((lift_options or {}).get("bone_prior", "auto"), dictionary,
-                                method)
+    opts = lift_options or {}
+    # a keyword wins over an `options` object, as in lift
+    base = opts.get("options") or LiftOptions()
+    prior = resolved_bone_prior(opts.get("bone_prior", base.bone_prior), dictionary, method)
     groups = ps.keys if isinstance(prior, str) and prior == "sequence" else None
     res = lift(x2d, dictionary, alpha=alpha, beta=beta, method=method, init=init,
                progress=progress, bone_groups=groups, **(lift_options or {}))
@@ -484,7 +487,7 @@ def evaluate(protocol, dictionary, method: str = "sdm", alpha: float | None = No
                      "bone_prior_applied": prior if prior is None or isinstance(prior, str)
                      else "given proportions",
                      "depth_order_applied": uses_depth_order(
-                         dictionary, method, (lift_options or {}).get("depth_order", "auto")),
+                         dictionary, method, opts.get("depth_order", base.depth_order)),
                      "mpjpe_scale": "prediction * Z_root / f (true root depth); 1 for cmu"},
         "lift_time_s": t_lift,
     })

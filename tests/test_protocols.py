@@ -206,3 +206,32 @@ def test_evaluate_defaults_come_from_the_dictionary(data, monkeypatch):
     assert (r["settings"]["alpha"], r["settings"]["beta"]) == (0.03, 5.0)
     assert r["settings"]["hyperparameters_source"] == "one given, the other: test grid"
     assert r["pa_mpjpe_mm"] < 1e-3          # a translated truth is a perfect lift
+
+
+def test_evaluate_reports_the_bone_prior_lift_applies(data, monkeypatch):
+    """settings["bone_prior_applied"] is lift's choice: the recorded proportions by default,
+    none when asked (by keyword or in an ``options`` object) or for the SR baseline; a
+    sequence prior gets one person per sequence."""
+    from sdm_jax.lift import LiftOptions
+
+    ps = P.build_cmu(data / "cmu/positions_3d.npz", max_frames=5)
+    seen = []
+
+    def fake(x2d, dictionary, **kw):
+        seen.append(kw)
+        return fake_result(ps.gt3d + 1.0, 5)
+
+    monkeypatch.setattr(lift_module, "lift", fake)
+    d = crude_dictionary(P.build_cmu(data / "cmu/positions_3d.npz", stride=50).gt3d, "cmu15")
+    norm = d.metadata.get("normalisation", {})
+    recorded = d.with_metadata(normalisation={**norm, "bone_proportions": [1 / 14] * 14})
+    applied = lambda dic, method="sdm", **lo: P.evaluate(ps, dic, method, lift_options=lo)[
+        "settings"]["bone_prior_applied"]
+    assert applied(recorded) == "dictionary" and applied(d) is None
+    assert applied(recorded, bone_prior=None) is None
+    assert applied(recorded, options=LiftOptions(bone_prior=None)) is None
+    assert applied(recorded, "sr") is None
+    assert applied(recorded, bone_prior=[1.0] * 14) == "given proportions"
+    assert applied(d, bone_prior="sequence") == "sequence"
+    assert np.array_equal(seen[-1]["bone_groups"], ps.keys)
+    assert seen[0]["bone_groups"] is None
