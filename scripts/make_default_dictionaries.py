@@ -52,6 +52,10 @@ def main(argv=None) -> int:
     poses, skeleton, desc = load_training_poses("cmu", args.data, every=args.every)
     test, _, _ = load_training_poses("cmu", args.data, subjects=["test"], every=args.every)
     D, info = prepare_training_poses(poses, skeleton=skeleton)
+    # the shipped files record no bone proportions, so lift's default prior stays off for them:
+    # it gains 0.7-1.3 mm on their validation sets but triples one frame's latency
+    # (docs/accuracy-gap.md, 5g)
+    info.pop("bone_proportions", None)
     Dte = align_to_reference(test, info["mean_shape"])
     scale_mm = 1000.0 * info["input_scale_mean"]
     print(desc)

@@ -363,8 +363,10 @@ def test_the_dictionarys_recorded_proportions(walking):
     assert np.abs(given - plain).max() > 1e-3
     assert (resolved_bone_prior("auto", recorded), resolved_bone_prior("auto", bare)) == (
         "dictionary", None)
-    # the baselines stay the papers' methods
+    # the baselines stay the papers' methods; the shipped file records no proportions (its
+    # default stays the SDM alone, docs/accuracy-gap.md 5g)
     assert resolved_bone_prior("auto", recorded, "sr") is None
+    assert resolved_bone_prior("auto", Dictionary.default("sdm")) is None
     assert resolved_bone_prior("sequence", bare) == "sequence"
 
 
