@@ -182,11 +182,10 @@ def test_cmu15_dictionary_on_h36m_through_the_correspondence(data, monkeypatch):
     assert r["settings"]["eval_skeleton"] == "cmu15"
 
 
-def test_evaluate_defaults_come_from_the_dictionary(data, monkeypatch):
-    """alpha / beta None: the dictionary's recorded values (else the package defaults), init
-    DEFAULT_INIT; all three reach lift and the result's settings."""
-    from sdm_jax.dictionary import DEFAULT_ALPHA, DEFAULT_BETA, DEFAULT_INIT
-
+@pytest.fixture
+def recording_lift(data, monkeypatch):
+    """``(5 CMU frames, a crude cmu15 dictionary, the keywords of every lift call)``, with a lift
+    that records its keywords and returns the translated truth."""
     ps = P.build_cmu(data / "cmu/positions_3d.npz", max_frames=5)
     seen = []
 
@@ -196,6 +195,15 @@ def test_evaluate_defaults_come_from_the_dictionary(data, monkeypatch):
 
     monkeypatch.setattr(lift_module, "lift", fake)
     d = crude_dictionary(P.build_cmu(data / "cmu/positions_3d.npz", stride=50).gt3d, "cmu15")
+    return ps, d, seen
+
+
+def test_evaluate_defaults_come_from_the_dictionary(recording_lift):
+    """alpha / beta None: the dictionary's recorded values (else the package defaults), init
+    DEFAULT_INIT; all three reach lift and the result's settings."""
+    from sdm_jax.dictionary import DEFAULT_ALPHA, DEFAULT_BETA, DEFAULT_INIT
+
+    ps, d, seen = recording_lift
     r = P.evaluate(ps, d)
     assert (seen[-1]["alpha"], seen[-1]["beta"], seen[-1]["init"]) == \
         (DEFAULT_ALPHA, DEFAULT_BETA, DEFAULT_INIT)
@@ -208,21 +216,13 @@ def test_evaluate_defaults_come_from_the_dictionary(data, monkeypatch):
     assert r["pa_mpjpe_mm"] < 1e-3          # a translated truth is a perfect lift
 
 
-def test_evaluate_reports_the_bone_prior_lift_applies(data, monkeypatch):
+def test_evaluate_reports_the_bone_prior_lift_applies(recording_lift):
     """settings["bone_prior_applied"] is lift's choice: the recorded proportions by default,
     none when asked (by keyword or in an ``options`` object) or for the SR baseline; a
     sequence prior gets one person per sequence."""
     from sdm_jax.lift import LiftOptions
 
-    ps = P.build_cmu(data / "cmu/positions_3d.npz", max_frames=5)
-    seen = []
-
-    def fake(x2d, dictionary, **kw):
-        seen.append(kw)
-        return fake_result(ps.gt3d + 1.0, 5)
-
-    monkeypatch.setattr(lift_module, "lift", fake)
-    d = crude_dictionary(P.build_cmu(data / "cmu/positions_3d.npz", stride=50).gt3d, "cmu15")
+    ps, d, seen = recording_lift
     norm = d.metadata.get("normalisation", {})
     recorded = d.with_metadata(normalisation={**norm, "bone_proportions": [1 / 14] * 14})
     applied = lambda dic, method="sdm", **lo: P.evaluate(ps, dic, method, lift_options=lo)[
