@@ -16,9 +16,9 @@ it (no test set is read):
   compilation is not counted.
 * HumanEva-I Train/S3 (Walking and Jog, camera C1; all 908 frames, or ``--frames``):
   ``sdm learn`` and ``sdm learn-start`` on Train/S1 Train/S2, made in ``--work``.
-* CMU: every fourth train take of each action held out (``--frames`` frames). ``--work`` gets a CMU-layout file whose
-  held-out takes form its ``test`` split; ``sdm learn`` and ``sdm learn-start`` read its train
-  split.
+* CMU: every fourth train take of each action held out (``--frames`` frames). ``--work`` gets
+  a CMU-layout file whose held-out takes form its ``test`` split; ``sdm learn`` and ``sdm
+  learn-start`` read its train split.
 
 Writes ``.json``, ``.md`` and ``.png``. About 5 minutes on 2 CPU cores. ``--quick`` (for the
 tests) learns K = 16 atoms in 30 steps and trains the start networks for 30 steps on 400
