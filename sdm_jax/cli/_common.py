@@ -86,18 +86,21 @@ def bone_weight(args) -> float:
     return BONE_WEIGHTS["sequence" if args.bone_prior == "sequence" else "population"]
 
 
+def _bone_prior(args):
+    """``--bone-prior`` as lift's ``bone_prior`` value (``none`` is ``None``)."""
+    return None if args.bone_prior == "none" else args.bone_prior
+
+
 def bone_options(args) -> dict:
     """The ``lift`` options of ``--bone-prior`` / ``--bone-weight`` (none for ``auto`` without
     a weight: lift's default)."""
-    prior = {"auto": "auto", "none": None}.get(args.bone_prior, args.bone_prior)
-    out = {} if prior == "auto" else {"bone_prior": prior}
+    out = {} if args.bone_prior == "auto" else {"bone_prior": _bone_prior(args)}
     return out | ({} if args.bone_weight is None else {"bone_weight": args.bone_weight})
 
 
 def applied_bone_prior(args, dictionary, method) -> str | None:
     """The prior a command's lift applies: ``--bone-prior`` with ``auto`` resolved."""
-    prior = {"none": None}.get(args.bone_prior, args.bone_prior)
-    return resolved_bone_prior(prior, dictionary, method)
+    return resolved_bone_prior(_bone_prior(args), dictionary, method)
 
 
 def add_depth_order(p) -> None:
