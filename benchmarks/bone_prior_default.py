@@ -71,22 +71,25 @@ def _make(cli: list[str], out: Path) -> Path:
     return out
 
 
-def dictionaries(root: Path, work: Path, quick: bool = False) -> dict:
-    """The HumanEva-I and CMU validation dictionaries (made once in ``work``)."""
+def dictionaries(root: Path, work: Path, quick: bool = False, mirror: bool = False) -> dict:
+    """The HumanEva-I and CMU validation dictionaries (made once in ``work``); ``mirror``:
+    learned with mirror images (``--mirror`` at every step, files ending ``_m``)."""
     work.mkdir(parents=True, exist_ok=True)
     small = (["--K", "16", "--steps", "30"], ["--steps", "30", "--max-frames", "400"])
     learn, start = small if quick else ([], [])
+    flag, m = (["--mirror"], "_m") if mirror else (["--no-mirror"], "")
+    learn, start = [*learn, *flag], [*start, *flag]
     he = ["--protocol", "humaneva", "--data", str(root / "humaneva" / "data_3d_humaneva15.npz"),
           "--allow-pickle", "--subjects", *HE_TRAIN]
-    he_d = _make(["learn", *he, *learn], work / "humaneva_s1s2.npz")
+    he_d = _make(["learn", *he, *learn], work / f"humaneva_s1s2{m}.npz")
     he_s = _make(["learn-start", *he, *start, "--dictionary", str(he_d)],
-                 work / "humaneva_s1s2_s.npz")
+                 work / f"humaneva_s1s2{m}_s.npz")
     cmu_file = work / "cmu_holdout.npz"
     split = cmu_holdout(root / "cmu" / "positions_3d.npz", cmu_file)
     cmu = ["--protocol", "cmu", "--data", str(cmu_file)]
-    cmu_d = _make(["learn", *cmu, *learn], work / "cmu_holdout_d.npz")
+    cmu_d = _make(["learn", *cmu, *learn], work / f"cmu_holdout{m}_d.npz")
     cmu_s = _make(["learn-start", *cmu, *start, "--dictionary", str(cmu_d)],
-                  work / "cmu_holdout_s.npz")
+                  work / f"cmu_holdout{m}_s.npz")
     return {"humaneva": (he_s, {"data": root / "humaneva" / "data_3d_humaneva15.npz",
                                 "subjects": HE_VALIDATION, "allow_pickle": True}, split),
             "cmu": (cmu_s, {"data": cmu_file, "split": "test"}, split)}
@@ -95,7 +98,8 @@ def dictionaries(root: Path, work: Path, quick: bool = False) -> dict:
 def _score(protocol, d, init, prior, build, repeat):
     from sdm_jax import evaluate
 
-    opts = {"bone_prior": None if prior == "none" else "auto"}
+    # the prior alone: no flip average (benchmarks/mirror_default.py measures that)
+    opts = {"bone_prior": None if prior == "none" else "auto", "flip_average": False}
     for _ in range(repeat):
         r = evaluate(protocol, d, init=init, lift_options=opts, **build)
     return {"init": init, "prior": prior, "frames": r["frames"],

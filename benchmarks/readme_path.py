@@ -11,8 +11,9 @@ A step whose output file is already in ``--work`` is not rerun (its time comes f
 ``--work/timings.json``); once a step runs, every later output is made again.
 Then ``sdm eval`` of the same dictionary on the reproduction's ``--frames`` S9 frames with
 ``--init auto|mean``, ``--bone-prior none|dictionary|sequence`` and ``--depth-order
-auto|off``: the settings a user can pick without tuning anything. Writes ``.json``, ``.md``
-and ``.png``. About 25 minutes on 2 CPU cores, most of it ``sdm finetune``.
+auto|off`` (``--flip-average`` at its default), and with ``--flip-average off`` (the judge at
+its default): the settings a user can pick without tuning anything. Writes ``.json``, ``.md``
+and ``.png``. About 35 minutes on 2 CPU cores, most of it ``sdm finetune``.
 
 ``--dry-run`` prints the commands and runs nothing.
 """
@@ -37,7 +38,8 @@ from benchmarks import _report
 
 INITS = ("auto", "mean")
 PRIORS = ("none", "dictionary", "sequence")
-JUDGE = ("auto", "off")
+#: (--depth-order, --flip-average) pairs: each switched off alone
+SWITCHES = (("auto", "auto"), ("off", "auto"), ("auto", "off"))
 
 
 def readme_commands(h: str) -> list[list[str]]:
@@ -55,18 +57,21 @@ def readme_commands(h: str) -> list[list[str]]:
 
 
 def variant_commands(h: str, frames: int) -> list[tuple[dict, list[str]]]:
-    """``(settings, command)`` for every start, prior and judge setting on ``frames`` S9 frames."""
+    """``(settings, command)`` for every start, prior and :data:`SWITCHES` pair on ``frames`` S9
+    frames."""
     out = []
     for init in INITS:
         for prior in PRIORS:
-            for judge in JUDGE:
-                key = {"init": init, "bone_prior": prior, "depth_order": judge}
+            for judge, flip in SWITCHES:
+                key = {"init": init, "bone_prior": prior, "depth_order": judge,
+                       "flip_average": flip}
                 out.append((key, ["sdm", "eval", "--protocol", "h36m", "--data",
                                   f"{h}/positions_3d_10hz.npz", "--cameras", f"{h}/cameras.h5",
                                   "--subjects", "S9", "--max-frames", str(frames),
                                   "--dictionary", "h36m_ft_s.npz", "--init", init,
-                                  "--bone-prior", prior, "--depth-order", judge, "--out",
-                                  f"s9_{init}_{prior}_{judge}.json"]))
+                                  "--bone-prior", prior, "--depth-order", judge,
+                                  "--flip-average", flip, "--out",
+                                  f"s9_{init}_{prior}_{judge}_{flip}.json"]))
     return out
 
 
@@ -143,8 +148,8 @@ def main(argv=None) -> int:
            "steps": [{"command": shlex.join(c).replace(h, "$H"), "wall_s": w}
                      for c, w in zip(steps, walls, strict=True)],
            "dictionary": _dictionary_summary(args.work / "h36m_ft_s.npz"),
-           "readme_eval": _row({"init": "auto", "bone_prior": "auto", "depth_order": "auto"},
-                               full, walls[-1]),
+           "readme_eval": _row({"init": "auto", "bone_prior": "auto", "depth_order": "auto",
+                                "flip_average": "auto"}, full, walls[-1]),
            "rows": rows, "wall_s": round(time.perf_counter() - t0, 1)}
     _report.write(doc, args.out, markdown)
     _plot(doc, args.out.with_suffix(".png"))
@@ -175,37 +180,45 @@ def markdown(doc: dict) -> str:
     lines += ["", (f"The last command, every S9 frame ({r['frames']}): PA-MPJPE {r['pa_mpjpe_mm']}"
                    f" mm, N-MPJPE {r['n_mpjpe_mm']}, MPJPE {r['mpjpe_mm']} (action averages). "
                    "Nothing is tuned on S9: alpha/beta, the bone prior (`auto`: the dictionary's "
-                   "training proportions) and its weight, and the judge's threshold are the "
-                   "defaults, chosen on S8."), "",
+                   "training proportions) and its weight, the judge's threshold and the flip "
+                   "average are the defaults, chosen on S8."), "",
               (f"The same dictionary on the reproduction's {doc['rows'][0]['frames']} S9 frames, "
-               "`sdm eval --subjects S9 --max-frames N` with `--init`, `--bone-prior` and "
-               "`--depth-order` (PA-MPJPE / N-MPJPE, action averages, mm):"), "",
-              "| start | bone prior | judge on (`auto`) | judge off |", "|---|---|---|---|"]
-    by = {(x["init"], x["bone_prior"], x["depth_order"]): x for x in doc["rows"]}
+               "`sdm eval --subjects S9 --max-frames N` with `--init`, `--bone-prior`, "
+               "`--depth-order` and `--flip-average` (PA-MPJPE / N-MPJPE, action averages, "
+               "mm):"), "",
+              ("| start | bone prior | defaults (judge and flip average `auto`) | judge off | "
+               "flip average off |"), "|---|---|---|---|---|"]
+    by = {_key(x): x for x in doc["rows"]}
     names = {"auto": "learned (`auto`)", "mean": "mean shape"}
     for init in INITS:
         for prior in PRIORS:
-            on, off = by[(init, prior, "auto")], by[(init, prior, "off")]
-            lines.append(f"| {names[init]} | {prior} | {on['pa_mpjpe_mm']} / {on['n_mpjpe_mm']} "
-                         f"| {off['pa_mpjpe_mm']} / {off['n_mpjpe_mm']} |")
+            cells = [by[(init, prior, *sw)] for sw in SWITCHES]
+            lines.append(f"| {names[init]} | {prior} | "
+                         + " | ".join(f"{c['pa_mpjpe_mm']} / {c['n_mpjpe_mm']}" for c in cells)
+                         + " |")
     lines += ["", f"Dictionary: `{json.dumps(doc['dictionary'])}`"]
     return "\n".join(lines) + "\n"
 
 
+def _key(row: dict) -> tuple:
+    return (row["init"], row["bone_prior"], row["depth_order"], row["flip_average"])
+
+
 def _plot(doc: dict, path: Path) -> None:
-    """Bars: S9 PA-MPJPE per start and bone prior, the judge on and off."""
+    """Bars: S9 PA-MPJPE per start and bone prior, the defaults and each switch off."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
 
-    by = {(x["init"], x["bone_prior"], x["depth_order"]): x["pa_mpjpe_mm"] for x in doc["rows"]}
+    by = {_key(x): x["pa_mpjpe_mm"] for x in doc["rows"]}
     keys = [(i, p) for i in INITS for p in PRIORS]
     x = np.arange(len(keys))
     fig, ax = plt.subplots(figsize=(7.5, 3.6))
-    ax.bar(x - 0.2, [by[(i, p, "off")] for i, p in keys], 0.4, label="judge off")
-    ax.bar(x + 0.2, [by[(i, p, "auto")] for i, p in keys], 0.4, label="judge on (default)")
+    labels = ("defaults", "judge off", "flip average off")
+    for j, (sw, label) in enumerate(zip(SWITCHES, labels, strict=True)):
+        ax.bar(x + (j - 1) * 0.27, [by[(i, p, *sw)] for i, p in keys], 0.27, label=label)
     ax.axhline(43.6, color="k", lw=0.8, ls="--", label="paper, Ours+refined")
     names = {"auto": "learned start", "mean": "mean start"}
     ax.set_xticks(x, [f"{names[i]}\n{p}" for i, p in keys], fontsize=8)

@@ -314,8 +314,8 @@ def run(ps, dic, method, alpha, beta, init="identity", lift_options=None):
 
     opts = {}
     if method in ("sdm", "sr"):   # convex/pmp read max_iter as their own (ADMM) budget
-        # the paper's model: no bone prior unless lift_options asks for one
-        opts.update(max_iter=MAX_ITER, bone_prior=None)
+        # the paper's model: no bone prior or flip average unless lift_options asks for one
+        opts.update(max_iter=MAX_ITER, bone_prior=None, flip_average=False)
         if isinstance(init, str) and init == "multistart":
             opts["n_starts"] = N_STARTS
     opts.update(lift_options or {})

@@ -13,7 +13,7 @@ except PackageNotFoundError:  # running from a source tree that was not installe
 
 from sdm_jax import data, depth, io, metrics
 from sdm_jax.adjoint import Implicit, Unrolled
-from sdm_jax.augment import definition_map, jitter_definitions, random_definition_maps
+from sdm_jax.augment import definition_map, jitter_definitions, mirror, random_definition_maps
 from sdm_jax.dictionary import DEFAULT_ALPHA, DEFAULT_BETA, DEFAULT_INIT, Dictionary
 from sdm_jax.finetune import fit_start
 from sdm_jax.implicit import DiffSolution, solve_differentiable
@@ -38,6 +38,7 @@ from sdm_jax.lift import (
     mean_shape_cameras,
     resolved_bone_prior,
     uses_depth_order,
+    uses_flip_average,
 )
 from sdm_jax.metrics import mpjpe, n_mpjpe, pa_mpjpe
 from sdm_jax.nn import SDMLayer
@@ -101,6 +102,7 @@ __all__ = [
     "mean_shape",
     "mean_shape_cameras",
     "metrics",
+    "mirror",
     "mpjpe",
     "n_mpjpe",
     "pa_mpjpe",
@@ -115,4 +117,5 @@ __all__ = [
     "solve_differentiable",
     "sr_objective",
     "uses_depth_order",
+    "uses_flip_average",
 ]

@@ -1,4 +1,4 @@
-"""Joint-definition augmentation: the same poses under other datasets' joint conventions.
+"""Training-data augmentation: other datasets' joint conventions, and mirror images.
 
 Mocap datasets give the same joint names different places on the body. Medians over the
 training splits, in mm (`docs/shipped-dictionaries.md`):
@@ -29,6 +29,11 @@ and the torso (hip midpoint to neck) is scaled, carrying its descendants along.
 The joints are found by their semantic keys (:attr:`sdm_jax.skeletons.Skeleton.keys`), so
 ``cmu15`` and ``humaneva15`` are supported; a skeleton with other joints (``h36m17``'s spine and
 nose) is refused rather than half-mapped.
+
+:func:`mirror` reflects poses through the body's sagittal plane (left and right swapped). Mocap
+subjects are not symmetric in what they do (the hand that holds the phone, the leg that leads),
+so a dictionary learned on one side's habits lifts the other side's worse; the mirror images
+make the training set, and so the atoms, symmetric.
 """
 
 from __future__ import annotations
@@ -175,3 +180,26 @@ def jitter_definitions(poses, *, skeleton="cmu15", copies: int = 2, seed=0, rang
         tiled = np.concatenate([poses] * copies).astype(np.float64)
         parts.append(np.einsum("njp,ncp->ncj", M, tiled).astype(poses.dtype))
     return np.concatenate(parts)
+
+
+def mirror(poses, skeleton) -> np.ndarray:
+    """Mirror images of poses: the first coordinate negated and left and right joints swapped.
+
+    A reflection is a reflection whichever axis it negates (the rest is a rotation, which the
+    learning's alignment and the random cameras remove), so the result is the pose its
+    mirror-image twin would take.
+
+    Args:
+      poses: ``(..., 3, P)`` 3D or ``(..., 2, P)`` 2D joints of ``skeleton``.
+      skeleton: a known joint set's name or :class:`~sdm_jax.skeletons.Skeleton`.
+    Returns:
+      array of ``poses``' shape and dtype.
+    """
+    arr = np.asarray(poses)
+    sk = get_skeleton(skeleton)
+    if arr.ndim < 2 or arr.shape[-2] not in (2, 3) or arr.shape[-1] != sk.num_joints:
+        raise ValueError(f"poses must have shape (..., 3, {sk.num_joints}) or "
+                         f"(..., 2, {sk.num_joints}) for skeleton {sk.name!r}, got {arr.shape}")
+    out = arr[..., sk.mirror_permutation()].copy()
+    out[..., 0, :] *= -1
+    return out

@@ -54,12 +54,12 @@ CAMERA_MODES = ("virtual", "dataset")
 #: build_virtual options ``build_options`` may hold in virtual mode.
 _VIRTUAL_OPTIONS = ("actions", "stride", "allow_pickle", "views_per_pose", "elevation_deg",
                     "roll_deg", "noise_std", "jitter_definitions", "distance_m",
-                    "off_axis_deg")
+                    "off_axis_deg", "mirror")
 STARTS = ("true", "identity")
 #: Virtual views of each training pose for :func:`fit_start`.
 START_VIEWS = 4
 RECIPE_KEYS = ("train_subjects", "train_frames", "steps", "batch_size", "learning_rate",
-               "schedule", "seed", "cameras", "distance_m")
+               "schedule", "seed", "cameras", "distance_m", "mirror")
 _NAMES = {"h36m": "Human3.6M", "humaneva": "HumanEva-I", "cmu": "CMU"}
 
 
@@ -435,12 +435,14 @@ def finetune(dictionary: Dictionary, data, *, protocol: str | None = None, camer
                          "cameras='dataset' to train on the ProtocolSet's 2D")
     mode, h5 = camera_mode(protocol, cameras if cameras is not None else rec["cameras"])
     if mode == "virtual":
-        # the recipe's camera distance unless build_options names one (None: orthographic)
-        build_options = {"distance_m": rec["distance_m"], **(build_options or {})}
+        # the recipe's camera distance and mirroring unless build_options name them
+        build_options = {"distance_m": rec["distance_m"], "mirror": rec["mirror"],
+                         **(build_options or {})}
         d = build_options["distance_m"]
         rec["distance_m"] = None if d is None else [float(v) for v in d]
+        rec["mirror"] = bool(build_options["mirror"])
     else:
-        rec["distance_m"] = None
+        rec["distance_m"], rec["mirror"] = None, False
     kw = {"cameras": mode if h5 is None else h5, "build_options": build_options,
           "allow_test_subjects": allow_test_subjects, "seed": int(rec["seed"])}
     held = []
@@ -499,7 +501,7 @@ def finetune(dictionary: Dictionary, data, *, protocol: str | None = None, camer
         record["virtual_cameras"] = {k: train.settings[k] for k in
                                      ("views_per_pose", "elevation_deg", "roll_deg",
                                       "noise_std_mm", "seed", "jitter_definitions",
-                                      "camera", "distance_m", "off_axis_deg")}
+                                      "camera", "distance_m", "off_axis_deg", "mirror")}
     tuned = res.layer.to_dictionary(skeleton=dictionary.skeleton,
                                     metadata={**dictionary.metadata, "fine_tuned": record})
     # the start network predicts cameras in the atoms' frame, which fine-tuning keeps
@@ -525,7 +527,7 @@ def finetune(dictionary: Dictionary, data, *, protocol: str | None = None, camer
 
 # -- the learned start camera -------------------------------------------------------------------
 def fit_start(dictionary: Dictionary, data, *, protocol: str, subjects=None,
-              views_per_pose: int = START_VIEWS, distance_m="recipe",
+              views_per_pose: int = START_VIEWS, distance_m="recipe", mirror="recipe",
               max_frames: int | None = None, allow_pickle: bool = False,
               allow_test_subjects: bool = False, progress: bool = False,
               depth_order: bool = True, **fit_options) -> tuple[Dictionary, dict]:
@@ -545,6 +547,9 @@ def fit_start(dictionary: Dictionary, data, *, protocol: str, subjects=None,
         ``allow_test_subjects``.
       distance_m: ``"recipe"`` (the protocol's :data:`~sdm_jax.recipes.VIRTUAL_DISTANCE_M`),
         ``None`` (orthographic) or ``(low, high)`` metres (pinhole cameras).
+      mirror: ``"recipe"`` (the protocol's :data:`~sdm_jax.recipes.FINETUNE_RECIPES`), or
+        whether each view shows its pose's mirror image with probability 1/2
+        (:func:`~sdm_jax.protocols.build_virtual`).
       max_frames: at most this many training views, evenly spaced.
       depth_order: also train the depth-order network on the same views
         (:data:`sdm_jax.depth.FIT_DEFAULTS`, with ``fit_options`` but ``hidden`` applied);
@@ -568,9 +573,13 @@ def fit_start(dictionary: Dictionary, data, *, protocol: str, subjects=None,
             raise ValueError(f"distance_m must be 'recipe', None or (low, high), got "
                              f"{distance_m!r}")
         distance_m = rec["distance_m"]
+    if isinstance(mirror, str):
+        if mirror != "recipe":
+            raise ValueError(f"mirror must be 'recipe', True or False, got {mirror!r}")
+        mirror = rec["mirror"]
     opts = {**START_FIT_DEFAULTS, **fit_options}
     build = {"views_per_pose": int(views_per_pose), "distance_m": distance_m,
-             "allow_pickle": bool(allow_pickle)}
+             "allow_pickle": bool(allow_pickle), "mirror": bool(mirror)}
     train = training_frames(protocol, data, subjects, cameras="virtual", max_frames=max_frames,
                             build_options=build, allow_test_subjects=allow_test_subjects,
                             seed=int(opts["seed"]))
@@ -584,6 +593,7 @@ def fit_start(dictionary: Dictionary, data, *, protocol: str, subjects=None,
     info = {"protocol": protocol, "subjects": [str(s) for s in subjects],
             "views": int(train.num_frames), "views_per_pose": int(views_per_pose),
             "distance_m": None if distance_m is None else [float(v) for v in distance_m],
+            "mirror": bool(mirror),
             "elevation_deg": list(train.settings.get("elevation_deg", ())),
             "roll_deg": list(train.settings.get("roll_deg", ())),
             "fit": {k: (list(v) if isinstance(v, tuple) else v) for k, v in opts.items()},

@@ -28,10 +28,11 @@ from jax.sharding import Mesh
 
 from sdm_jax import depth, engine
 from sdm_jax._checks import as_array, check_cameras, nonneg_scalar, positive_int
+from sdm_jax.augment import mirror
 from sdm_jax.camera import complete_rotation, residual_operator
 from sdm_jax.dictionary import DEFAULT_INIT, Dictionary, resolve_hyperparameters
 from sdm_jax.programs import jit, persistent
-from sdm_jax.skeletons import bone_matrix, bone_proportions, get_skeleton
+from sdm_jax.skeletons import SKELETONS, bone_matrix, bone_proportions, get_skeleton
 from sdm_jax.solvers import alternating as alt
 from sdm_jax.solvers import bones, temporal
 from sdm_jax.solvers.convex import convex_init, convex_relaxation
@@ -125,6 +126,14 @@ class LiftOptions:
       network contradicts (:func:`sdm_jax.depth.correct`; 2D and bone lengths unchanged, so
       ``pose3d`` is then no longer exactly ``B c``). depth_threshold: its confidence threshold;
       ``None``: :data:`sdm_jax.depth.THRESHOLD`.
+    flip_average: ``"auto"`` (the default: with ``method="sdm"``, when the dictionary's
+      learning recipe asks for it, ``metadata["recipe"]["flip_average"]``, which ``sdm learn``
+      records from :data:`sdm_jax.recipes.FLIP_AVERAGE`: Human3.6M and HumanEva-I),
+      ``True`` (``"sdm"`` or ``"sr"``, a known skeleton) or ``False``: also lift every frame's
+      mirror image (u negated, left and right joints swapped; the whole pipeline, bone prior and
+      depth judge included), mirror that 3D back and average it with the frame's own
+      (:func:`uses_flip_average`). Twice the work; ``pose3d`` is then the mean of the two
+      poses, not exactly ``B c`` (the other fields stay the frame's own solve's).
     """
 
     max_iter: int = 1000
@@ -147,6 +156,7 @@ class LiftOptions:
     bone_weight: float | None = None
     depth_order: object = "auto"
     depth_threshold: float | None = None
+    flip_average: object = "auto"
 
     def checked(self) -> LiftOptions:
         """A copy with every field validated and the ``None`` defaults resolved."""
@@ -176,6 +186,9 @@ class LiftOptions:
         if not (self.depth_order == "auto" or isinstance(self.depth_order, bool)):
             raise ValueError(f"depth_order must be 'auto', True or False, got "
                              f"{self.depth_order!r}")
+        if not (self.flip_average == "auto" or isinstance(self.flip_average, bool)):
+            raise ValueError(f"flip_average must be 'auto', True or False, got "
+                             f"{self.flip_average!r}")
         threshold = depth.THRESHOLD if self.depth_threshold is None else self.depth_threshold
         if not (np.isfinite(threshold) and 0.0 <= threshold < 1.0):
             raise ValueError(f"depth_threshold must be in [0, 1), got {threshold}")
@@ -675,6 +688,16 @@ def lift(x2d, dictionary: Dictionary, *, alpha: float | None = None, beta: float
                          "an SR dictionary (use method='sr')")
     init, Ybar = _plan_init(init, method, dictionary, X.shape[0])
     prior = _plan_bone_prior(opts, method, dictionary, bone_groups, X.shape[0])
+    if uses_flip_average(dictionary, method, opts.flip_average):
+        kw = {"alpha": alpha, "beta": beta, "method": method, "init": init,
+              "options": dataclasses.replace(opts, flip_average=False), "progress": progress,
+              "bone_groups": bone_groups}
+        sk = get_skeleton(dictionary.skeleton)
+        res = lift(X, dictionary, weights=w, **kw)
+        if isinstance(init, np.ndarray):    # a camera seen in the mirror: u row's columns too
+            kw["init"] = init * np.array([[-1.0], [1.0]]) * np.array([-1.0, 1.0, 1.0])
+        twin = lift(mirror(X, sk), dictionary, weights=w[:, sk.mirror_permutation()], **kw)
+        return _with_flip_average(res, twin, sk)
     across = opts.mesh is not None and _mesh_processes(opts.mesh) != [jax.process_index()]
     # the per-frame steps after the solve run on each process's own share of the frames (in
     # _lift_across_processes); the sequence prior needs every frame of a person, so it runs
@@ -791,6 +814,36 @@ def uses_depth_order(dictionary: Dictionary, method: str = "sdm", depth_order="a
         raise ValueError("depth_order needs the dictionary's skeleton (its bones); this "
                          "dictionary has none")
     return True
+
+
+def uses_flip_average(dictionary: Dictionary, method: str = "sdm", flip_average="auto") -> bool:
+    """Whether :func:`lift` with these settings averages each frame with its mirror image's
+    lift (``LiftOptions.flip_average``); raises ``ValueError`` where ``True`` cannot be done."""
+    if flip_average is False:
+        return False
+    known = dictionary.skeleton in SKELETONS
+    if flip_average == "auto":
+        recipe = dictionary.metadata.get("recipe")
+        return (method == "sdm" and known and isinstance(recipe, dict)
+                and recipe.get("flip_average") is True)
+    if method not in ("sdm", "sr"):
+        raise ValueError(f"flip_average applies to method 'sdm' or 'sr', not {method!r}")
+    if not known:
+        raise ValueError(f"flip_average needs a known skeleton (which joints are left and "
+                         f"right), not {dictionary.skeleton!r}; known: {sorted(SKELETONS)}")
+    return True
+
+
+def _with_flip_average(res: LiftResult, twin: LiftResult, sk) -> LiftResult:
+    """``res`` with its pose averaged with ``twin``'s (the lift of the mirror-image 2D),
+    mirrored back. Both are centred in the input's units, so they average as they are."""
+    Z = 0.5 * (np.asarray(res.pose3d_camera, np.float64)
+               + mirror(np.asarray(twin.pose3d_camera, np.float64), sk))
+    R = np.asarray(res.rotation, np.float64)
+    Q = np.concatenate([R, np.cross(R[:, 0], R[:, 1])[:, None]], axis=1)   # complete_rotation
+    Y = np.einsum("fji,fjp->fip", Q, Z)          # back to the body frame: Q^T Z
+    dt = res.pose3d.dtype
+    return res._replace(pose3d=Y.astype(dt), pose3d_camera=Z.astype(dt))
 
 
 @persistent

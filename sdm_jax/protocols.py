@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from sdm_jax import metrics
+from sdm_jax.augment import mirror as mirror_poses
 from sdm_jax.augment import random_definition_maps
 from sdm_jax.data import cmu as cmu_data
 from sdm_jax.data import h36m as h36m_data
@@ -293,7 +294,8 @@ def build_virtual(name: str, data, *, subjects=None, actions=None, views_per_pos
                   roll_deg=VIRTUAL_ROLL_DEG, noise_std: float = 0.0, stride: int = 1,
                   max_frames: int | None = None, allow_pickle: bool = False,
                   jitter_definitions: bool = False, distance_m=None,
-                  off_axis_deg: float = VIRTUAL_OFF_AXIS_DEG) -> ProtocolSet:
+                  off_axis_deg: float = VIRTUAL_OFF_AXIS_DEG,
+                  mirror: bool = False) -> ProtocolSet:
     """A dataset's 3D poses seen by random virtual cameras (no calibration used).
 
     Every pose is seen ``views_per_pose`` times, each time by its own camera
@@ -317,6 +319,8 @@ def build_virtual(name: str, data, *, subjects=None, actions=None, views_per_pos
         (:func:`~sdm_jax.data.projection.random_placements`, the root up to ``off_axis_deg``
         off the optical axis in x and y; images scaled so 1 mm at the root's depth is 1 unit,
         :func:`~sdm_jax.data.projection.perspective_views`); ``None``: orthographic.
+      mirror: each view shows the pose's mirror image (:func:`sdm_jax.augment.mirror`) with
+        probability 1/2, in its 2D and its 3D alike.
     Returns:
       :class:`ProtocolSet` named ``name``: ``x2d (F, 2, P)`` in mm (at the root's depth for
       perspective views), root at 0; ``gt3d`` the camera-frame mm, root-centred,
@@ -343,12 +347,18 @@ def build_virtual(name: str, data, *, subjects=None, actions=None, views_per_pos
         T = random_placements(n_poses * int(views_per_pose), np.random.default_rng([int(seed), 2]),
                               distance_m=distance_m, off_axis_deg=off_axis_deg)
         T = T.reshape(int(views_per_pose), n_poses, 3)
+    if mirror:
+        flip = np.random.default_rng([int(seed), 3]).random(
+            (int(views_per_pose), n_poses)) < 0.5
     parts, at = [], 0
     for i, seq in enumerate(seqs):
         X = seq.positions[::st] * 1000.0
         n = X.shape[0]
         for v in range(int(views_per_pose)):
             Xv = np.einsum("fjp,fcp->fcj", M[v, at:at + n], X) if jitter_definitions else X
+            if mirror:
+                Xv = np.where(flip[v, at:at + n, None, None],
+                              mirror_poses(Xv, _SKELETONS[name]), Xv)
             cam = np.einsum("fij,fjp->fip", Q[v, at:at + n], _root_centre(Xv))
             x2d = (cam[:, :2].copy() if distance_m is None else
                    perspective_views(cam, T[v, at:at + n]))
@@ -368,7 +378,7 @@ def build_virtual(name: str, data, *, subjects=None, actions=None, views_per_pos
                 "views_per_pose": int(views_per_pose),
                 "seed": int(seed), "elevation_deg": [float(v) for v in elevation_deg],
                 "roll_deg": [float(v) for v in roll_deg], "noise_std_mm": float(noise_std),
-                "jitter_definitions": bool(jitter_definitions)}
+                "jitter_definitions": bool(jitter_definitions), "mirror": bool(mirror)}
     return _assemble(name, _SKELETONS[name], parts, settings, max_frames)
 
 
@@ -424,6 +434,7 @@ def evaluate(protocol, dictionary, method: str = "sdm", alpha: float | None = No
         lift,
         resolved_bone_prior,
         uses_depth_order,
+        uses_flip_average,
     )
 
     t0 = time.perf_counter()
@@ -488,6 +499,8 @@ def evaluate(protocol, dictionary, method: str = "sdm", alpha: float | None = No
                      else "given proportions",
                      "depth_order_applied": uses_depth_order(
                          dictionary, method, opts.get("depth_order", base.depth_order)),
+                     "flip_average_applied": uses_flip_average(
+                         dictionary, method, opts.get("flip_average", base.flip_average)),
                      "mpjpe_scale": "prediction * Z_root / f (true root depth); 1 for cmu"},
         "lift_time_s": t_lift,
     })

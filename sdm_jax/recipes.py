@@ -29,6 +29,20 @@ LEARN_DEFAULTS = {"gamma": 0.01, "eta": 1.0, "steps": 300, "batch_size": 512, "s
 #: convention only, as the paper does.
 DEFINITION_COPIES = 0
 
+#: Mirror images of the training poses (:func:`sdm_jax.augment.mirror`): ``sdm learn`` adds the
+#: mirror image of every pose, ``sdm finetune`` (virtual cameras) and ``sdm learn-start`` show
+#: each view mirrored with probability 1/2. Chosen per protocol on its validation set
+#: (benchmarks/mirror_default.py, docs/accuracy-gap.md 5h): it helps HumanEva-I's Train/S3
+#: lifted by atoms of Train/S1 S2, and loses on Human3.6M S8 once fine-tuned and on held-out
+#: CMU takes.
+MIRROR = {"h36m": False, "humaneva": True, "cmu": False}
+
+#: Whether ``lift`` averages each frame with its mirror image's lift by default
+#: (``LiftOptions.flip_average="auto"``) for dictionaries of this recipe, which ``sdm learn``
+#: records in ``metadata["recipe"]``. Chosen the same way: a gain on Human3.6M S8 and HumanEva-I
+#: Train/S3 (other people than the training subjects), a loss on held-out takes of CMU's.
+FLIP_AVERAGE = {"h36m": True, "humaneva": True, "cmu": False}
+
 #: Training data of each protocol: joint set, training subjects (CMU: splits), subsampling.
 TRAINING_SETS = {
     "h36m": {"skeleton": "h36m17", "subjects": ("S1", "S5", "S6", "S7", "S8"), "every": 1},
@@ -41,7 +55,7 @@ TRAINING_SETS = {
 #: ``sdm learn``'s defaults: :data:`LEARN_DEFAULTS` with the protocol's K and overrides, plus
 #: ``method``, ``Kv`` (``None`` = ``K``) and the training set.
 _LEARN_BASE = {**LEARN_DEFAULTS, "definition_copies": DEFINITION_COPIES}
-LEARN_RECIPES = {
+_LEARN_OWN = {
     "h36m": {**_LEARN_BASE, "K": 258, "Kv": None, "method": "sdm",
              # gamma 0.01 gives ~32-100 active atoms per unit-RMS pose, a model so expressive
              # that lifting is ambiguous; 0.1 gives ~4 and lifts better (h36m_gap.md). Adam above
@@ -51,6 +65,8 @@ LEARN_RECIPES = {
                  **TRAINING_SETS["humaneva"]},
     "cmu": {**_LEARN_BASE, "K": 158, "Kv": None, "method": "sdm", **TRAINING_SETS["cmu"]},
 }
+LEARN_RECIPES = {p: {**r, "mirror": MIRROR[p], "flip_average": FLIP_AVERAGE[p]}
+                 for p, r in _LEARN_OWN.items()}
 
 #: ``(alpha, beta)`` chosen by the reproduction on each protocol's validation frames for the
 #: dictionaries of :data:`LEARN_RECIPES` (Human3.6M S8, HumanEva Train/S1-S3, CMU train).
@@ -71,7 +87,7 @@ VIRTUAL_DISTANCE_M = {"h36m": (4.0, 7.0), "humaneva": None, "cmu": None}
 FINETUNE_RECIPES = {
     p: {"train_subjects": list(TRAINING_SETS[p]["subjects"]), "train_frames": 25000,
         "steps": 1500, "batch_size": 32, "learning_rate": 1e-3, "schedule": "cosine", "seed": 0,
-        "cameras": "virtual", "distance_m": VIRTUAL_DISTANCE_M[p]}
+        "cameras": "virtual", "distance_m": VIRTUAL_DISTANCE_M[p], "mirror": MIRROR[p]}
     for p in PROTOCOLS}
 
 
@@ -151,6 +167,7 @@ def load_training_poses(protocol: str, data, *, subjects=None, every: int | None
     return poses, ts["skeleton"], desc
 
 
-__all__ = ["FINETUNE_RECIPES", "LEARN_DEFAULTS", "LEARN_KEYS", "LEARN_RECIPES", "PROTOCOLS",
+__all__ = ["FINETUNE_RECIPES", "FLIP_AVERAGE", "LEARN_DEFAULTS", "LEARN_KEYS", "LEARN_RECIPES",
+           "MIRROR", "PROTOCOLS",
            "TRAINING_SETS", "TUNED", "TUNED_SR", "VIRTUAL_DISTANCE_M", "learn_overrides",
            "load_training_poses", "recipe", "tuned_hyperparameters"]

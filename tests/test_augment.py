@@ -12,6 +12,7 @@ from sdm_jax.augment import (
     IDENTITY,
     definition_map,
     jitter_definitions,
+    mirror,
     random_definition_maps,
 )
 from sdm_jax.skeletons import get_skeleton
@@ -127,6 +128,8 @@ def test_jitter_definitions_keeps_the_originals_first():
     (lambda: jitter_definitions(np.full((2, 3, 15), np.nan)), "non-finite"),
     (lambda: jitter_definitions(np.zeros((2, 3, 15)), copies=0, keep_original=False),
      "copies must be"),
+    (lambda: mirror(np.zeros((2, 3, 15)), "h36m17"), "shape \\(..., 3, 17\\)"),
+    (lambda: mirror(np.zeros((2, 3, 15)), "nope"), "unknown skeleton 'nope'"),
 ])
 def test_bad_input_is_named(call, message):
     with pytest.raises(ValueError, match=message):

@@ -211,7 +211,7 @@ def test_virtual_cameras_train_on_3d_alone(recorder, tmp_path):
                                      "roll_deg": [-10.0, 10.0], "noise_std_mm": 0.0, "seed": 0,
                                      "jitter_definitions": False,
                                      "camera": "virtual orthographic", "distance_m": None,
-                                     "off_axis_deg": None}
+                                     "off_axis_deg": None, "mirror": False}
     assert ft["distance_m"] is None == rep.settings["distance_m"]      # CMU's recipe
     # the dataset's own 2D (CMU: the orbit) is another set of frames
     _, rep2 = finetune(d, path, protocol="cmu", cameras="dataset", validation=0.34, steps=2,

@@ -396,3 +396,44 @@ def test_bone_prior_refusals(walking, problem):
             lift(x, d, **kw)
     with pytest.raises(ValueError, match="skeleton"):
         lift(problem["X"], _dict(problem), bone_prior="sequence")
+
+
+def test_flip_average_is_the_mean_with_the_mirror_images_lift(walking):
+    """flip_average=True: the frame's own lift averaged with its mirror image's, mirrored back
+    (compared with the two lifts done by hand); "auto" follows the learning recipe's mirror."""
+    from sdm_jax import mirror, uses_flip_average
+    from sdm_jax.skeletons import get_skeleton
+
+    x, d = walking
+    perm = get_skeleton("cmu15").mirror_permutation()
+    w = np.ones((x.shape[0], 15))
+    w[3, 4] = 0.0                         # a missing joint follows its frame into the mirror
+    own = lift(x, d, weights=w)
+    twin = lift(mirror(x, "cmu15"), d, weights=w[:, perm])
+    res = lift(x, d, weights=w, flip_average=True)
+    want = 0.5 * (own.pose3d_camera + mirror(twin.pose3d_camera, "cmu15"))
+    np.testing.assert_allclose(res.pose3d_camera, want, rtol=1e-5, atol=1e-4)
+    # the other fields are the frame's own solve's; pose3d is the mean in the body frame
+    np.testing.assert_array_equal(res.rotation, own.rotation)
+    np.testing.assert_array_equal(res.coef_sparse, own.coef_sparse)
+    Q = np.concatenate([own.rotation, np.cross(own.rotation[:, 0], own.rotation[:, 1])[:, None]],
+                       axis=1)
+    np.testing.assert_allclose(np.einsum("fij,fjp->fip", Q, res.pose3d), res.pose3d_camera,
+                               atol=1e-3)
+    assert np.abs(res.pose3d_camera - own.pose3d_camera).max() > 1e-2
+    # auto: on for a dictionary whose learning recipe asks for it, with method sdm
+    mirrored = d.with_metadata(recipe={"flip_average": True})
+    assert uses_flip_average(mirrored) and not uses_flip_average(d)
+    assert not uses_flip_average(mirrored, "sr") and not uses_flip_average(mirrored, "sdm", False)
+    np.testing.assert_array_equal(lift(x, mirrored, weights=w).pose3d_camera, res.pose3d_camera)
+    np.testing.assert_array_equal(lift(x, d, weights=w).pose3d_camera, own.pose3d_camera)
+
+
+def test_flip_average_refusals(walking, problem):
+    x, d = walking
+    with pytest.raises(ValueError, match="flip_average must be 'auto', True or False"):
+        lift(x, d, flip_average="yes")
+    with pytest.raises(ValueError, match="flip_average applies to method 'sdm' or 'sr'"):
+        lift(x, d, method="convex", flip_average=True)
+    with pytest.raises(ValueError, match="left and right"):
+        lift(problem["X"], _dict(problem), flip_average=True)

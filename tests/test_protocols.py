@@ -92,6 +92,21 @@ def test_virtual_views_of_a_3d_file(tmp_path):
                             max_frames=20)
     assert noisy.num_frames == 20 and noisy.settings["noise_std_mm"] == 5.0
     assert 3.0 < np.std(noisy.x2d - noisy.gt3d[:, :2]) < 7.0
+    # mirror: about half the views show the mirror image, in 2D and 3D alike; a view's pose is
+    # then a rotation of the mirrored world pose, never of the pose itself
+    from sdm_jax.augment import mirror
+
+    mir = P.build_virtual("cmu", path, subjects="train", views_per_pose=3, seed=4, mirror=True)
+    assert mir.settings["mirror"] and not ps.settings["mirror"]
+    np.testing.assert_allclose(mir.x2d, mir.gt3d[:, :2])
+    same = np.isclose(mir.gt3d, ps.gt3d, atol=1e-6).all(axis=(1, 2))
+    assert 0.3 < 1 - same.mean() < 0.7
+    world_m = mirror(world, "cmu15")
+    for f in np.flatnonzero(~same[:T])[:3]:
+        q = mir.gt3d[f]
+        R = np.linalg.lstsq(world_m[f].T, q.T, rcond=None)[0].T       # q = R @ mirrored world
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-4)
+        assert np.linalg.det(R) > 0
     for bad, match in (({"views_per_pose": 0}, "views_per_pose"),
                        ({"elevation_deg": (10, -10)}, "elevation_deg"),
                        ({"subjects": ["nope"]}, "no sequences in split 'nope'")):

@@ -32,13 +32,13 @@ def test_the_script_runs_the_readme_block_verbatim():
 def test_dry_run_prints_every_command(capsys):
     assert readme_path.main(["--dry-run", "--data-root", "/data", "--frames", "50"]) == 0
     printed = capsys.readouterr().out.splitlines()
-    n = len(readme_path.INITS) * len(readme_path.PRIORS) * len(readme_path.JUDGE)
+    n = len(readme_path.INITS) * len(readme_path.PRIORS) * len(readme_path.SWITCHES)
     assert len(printed) == 4 + n
     assert printed[0].startswith("sdm learn --protocol h36m --data /data/h36m/positions_3d_10hz")
     assert sum("--max-frames 50" in ln and "--subjects S9" in ln for ln in printed) == n
     assert {shlex.split(ln)[-1] for ln in printed[4:]} == {
-        f"s9_{i}_{p}_{j}.json" for i in readme_path.INITS for p in readme_path.PRIORS
-        for j in readme_path.JUDGE}
+        f"s9_{i}_{p}_{j}_{f}.json" for i in readme_path.INITS for p in readme_path.PRIORS
+        for j, f in readme_path.SWITCHES}
 
 
 def test_refuses_a_data_root_without_human36m(tmp_path):

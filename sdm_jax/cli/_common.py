@@ -117,6 +117,20 @@ def depth_options(args) -> dict:
     return {} if args.depth_order == "auto" else {"depth_order": args.depth_order == "on"}
 
 
+def add_flip_average(p) -> None:
+    """``--flip-average`` (sdm_jax.LiftOptions.flip_average)."""
+    p.add_argument("--flip-average", choices=("auto", "on", "off"), default="auto",
+                   help="also lift each frame's mirror image (left and right swapped) and "
+                        "average the two 3D poses: auto (the default) when the dictionary was "
+                        "learned with mirror images (sdm learn --mirror) and the method is sdm, "
+                        "on (required), off; twice the work")
+
+
+def flip_options(args) -> dict:
+    """The ``lift`` option of ``--flip-average`` (none for ``auto``, lift's default)."""
+    return {} if args.flip_average == "auto" else {"flip_average": args.flip_average == "on"}
+
+
 def hyperparameter_source(dictionary, alpha, beta) -> str:
     """Where the (alpha, beta) a command used came from, for its summary and output file."""
     given = [n for n, v in (("alpha", alpha), ("beta", beta)) if v is not None]

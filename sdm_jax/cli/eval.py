@@ -9,11 +9,13 @@ from pathlib import Path
 from sdm_jax.cli._common import (
     add_bone_prior,
     add_depth_order,
+    add_flip_average,
     add_init,
     add_solver_weights,
     bone_options,
     bone_weight,
     depth_options,
+    flip_options,
 )
 
 PROTOCOLS = ("h36m", "humaneva", "cmu")
@@ -57,6 +59,7 @@ def register(subparsers) -> argparse.ArgumentParser:
     add_init(p)
     add_bone_prior(p, "each sequence (h36m and humaneva: subject and action; cmu: one take)")
     add_depth_order(p)
+    add_flip_average(p)
     p.add_argument("--max-iter", type=int, default=None,
                    help="outer iterations (default: lift's, 1000)")
     p.add_argument("--tol", type=float, default=None,
@@ -101,7 +104,7 @@ def run(args) -> int:
                   else Dictionary.default("sdm" if args.method == "sdm" else "sr"))
     lift_options = {k: v for k, v in (("max_iter", args.max_iter), ("tol", args.tol))
                     if v is not None}
-    lift_options.update(bone_options(args) | depth_options(args))
+    lift_options.update(bone_options(args) | depth_options(args) | flip_options(args))
     result = evaluate(args.protocol, dictionary, args.method, args.alpha, args.beta, args.init,
                       progress=not args.no_progress, lift_options=lift_options,
                       **build_options(args))
@@ -113,7 +116,8 @@ def run(args) -> int:
           f"({s['hyperparameters_source']})"
           + ("" if s["bone_prior_applied"] is None
              else f", bone prior {s['bone_prior_applied']} (weight {bone_weight(args):g})")
-          + (", depth order judged" if s["depth_order_applied"] else ""))
+          + (", depth order judged" if s["depth_order_applied"] else "")
+          + (", averaged with the mirror image" if s["flip_average_applied"] else ""))
     print(format_table(result))
     print(f"{result['frames']} frames, {result['wall_time_s']:.1f} s")
     if args.out is not None:

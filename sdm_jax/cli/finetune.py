@@ -80,6 +80,10 @@ def add_data_flags(p, *, subjects_help: str) -> None:
                         "random joint definition (pelvis height, hip and shoulder width, bone "
                         "proportions; sdm_jax.augment), in its 2D and 3D alike; cmu and "
                         "humaneva only")
+    p.add_argument("--mirror", action=argparse.BooleanOptionalAction, default=None,
+                   help="virtual cameras only: each training view shows its pose's mirror image "
+                        "(left and right swapped) with probability 1/2 (default: the recipe's, "
+                        f"{_per_protocol('mirror')}; sdm tune: off)")
     dist = "; ".join(f"{p} " + ("orthographic" if v is None else "{:g}-{:g} m".format(*v))
                      for p, v in VIRTUAL_DISTANCE_M.items())
     p.add_argument("--distance-m", nargs="+", default=None, metavar=("LOW|none", "HIGH"),
@@ -117,12 +121,15 @@ def build_options(args) -> dict:
         opts = {"allow_pickle": args.allow_pickle} if args.protocol != "cmu" else {}
         if args.jitter_definitions:
             opts["jitter_definitions"] = True
+        if args.mirror is not None:
+            opts["mirror"] = args.mirror
         if args.distance_m is not None:
             opts["distance_m"] = parse_distance(args.distance_m)
         if args.noise_std:
             opts["noise_std"] = args.noise_std
         return opts
     for flag, given in (("--jitter-definitions", args.jitter_definitions),
+                        ("--mirror", args.mirror is not None),
                         ("--distance-m", args.distance_m is not None),
                         ("--noise-std", bool(args.noise_std))):
         if given:

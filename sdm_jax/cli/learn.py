@@ -9,12 +9,14 @@ from __future__ import annotations
 
 import argparse
 
+import numpy as np
+
 from sdm_jax.recipes import LEARN_RECIPES, PROTOCOLS, TUNED, TUNED_SR
 
 # flag -> recipe key
 _FLAGS = {"K": "K", "Kv": "Kv", "gamma": "gamma", "eta": "eta", "method": "method",
           "steps": "steps", "batch_size": "batch_size", "lr": "learning_rate", "seed": "seed",
-          "every": "every", "jitter_definitions": "definition_copies"}
+          "every": "every", "jitter_definitions": "definition_copies", "mirror": "mirror"}
 
 
 def _per_protocol(key: str) -> str:
@@ -65,6 +67,9 @@ def register(subparsers) -> argparse.ArgumentParser:
                         "proportions; sdm_jax.augment.DEFINITION_RANGES), so the atoms also "
                         "fit other datasets' conventions; cmu15 and humaneva15 only (default: "
                         f"{_per_protocol('definition_copies')})")
+    p.add_argument("--mirror", action=argparse.BooleanOptionalAction, default=None,
+                   help="add the mirror image (left and right swapped) of every training pose "
+                        f"(default: {_per_protocol('mirror')})")
     p.add_argument("--allow-pickle", action="store_true",
                    help="allow reading pickled inputs (the HumanEva 3D file); trusted files only")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -87,7 +92,7 @@ def settings(args) -> dict:
 
 
 def run(args) -> int:
-    from sdm_jax.augment import jitter_definitions
+    from sdm_jax.augment import jitter_definitions, mirror
     from sdm_jax.learn import learn_dictionary, prepare_training_poses
     from sdm_jax.recipes import load_training_poses, tuned_hyperparameters
 
@@ -100,6 +105,9 @@ def run(args) -> int:
                                    seed=r["seed"])
         desc += (f"; plus {r['definition_copies']} copies under random joint definitions "
                  f"(sdm_jax.augment), {len(poses)} poses")
+    if r["mirror"]:
+        poses = np.concatenate([poses, mirror(poses, skeleton)])
+        desc += f"; plus their mirror images, {len(poses)} poses"
     print(f"sdm learn: {desc}")
     D, info = prepare_training_poses(poses, skeleton=skeleton)
     dic, hist = learn_dictionary(

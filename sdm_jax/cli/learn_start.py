@@ -49,6 +49,11 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--distance-m", nargs="+", default=None, metavar=("LOW|none", "HIGH"),
                    help="pinhole cameras at a random distance in this range of metres, or "
                         f"'none' for orthographic ones (default: the recipe's, {dist})")
+    mirror = "; ".join(f"{p} {'on' if r['mirror'] else 'off'}" for p, r in
+                       FINETUNE_RECIPES.items())
+    p.add_argument("--mirror", action=argparse.BooleanOptionalAction, default=None,
+                   help="each training view shows its pose's mirror image (left and right "
+                        f"swapped) with probability 1/2 (default: the recipe's, {mirror})")
     p.add_argument("--max-frames", type=int, default=None,
                    help="at most this many training views, evenly spaced (default: all)")
     p.add_argument("--steps", type=int, default=FIT_DEFAULTS["steps"],
@@ -88,7 +93,8 @@ def run(args) -> int:
     print(f"sdm learn-start: {args.protocol}, for {dic!r} ({args.dictionary})")
     out, info = fit_start(
         dic, args.data, protocol=args.protocol, subjects=args.subjects,
-        views_per_pose=args.views, distance_m=distance, max_frames=args.max_frames,
+        views_per_pose=args.views, distance_m=distance,
+        mirror="recipe" if args.mirror is None else args.mirror, max_frames=args.max_frames,
         allow_pickle=args.allow_pickle, allow_test_subjects=args.allow_test_subjects,
         progress=not args.quiet, steps=args.steps, batch_size=args.batch_size,
         learning_rate=args.lr, hidden=tuple(args.hidden), dropout=args.dropout, seed=args.seed,

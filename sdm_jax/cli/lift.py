@@ -13,12 +13,14 @@ import numpy as np
 from sdm_jax.cli._common import (
     add_bone_prior,
     add_depth_order,
+    add_flip_average,
     add_init,
     add_solver_weights,
     applied_bone_prior,
     bone_options,
     bone_weight,
     depth_options,
+    flip_options,
     hyperparameter_source,
 )
 from sdm_jax.lift import DEFAULT_SMOOTHNESS, REFERENCE_FPS
@@ -66,6 +68,7 @@ def register(subparsers) -> argparse.ArgumentParser:
     add_init(p)
     add_bone_prior(p, "each person's frames (--people all: per person id; otherwise all frames)")
     add_depth_order(p)
+    add_flip_average(p)
     p.add_argument("--min-score", type=float, default=0.3,
                    help="keypoints with a lower confidence are missing (default 0.3)")
     p.add_argument("--people", choices=("best", "all"), default="best",
@@ -146,7 +149,7 @@ def run(args) -> int:
     from sdm_jax import io
     from sdm_jax.data.keypoints import guess_format, read_keypoints, to_skeleton
     from sdm_jax.dictionary import resolve_hyperparameters
-    from sdm_jax.lift import lift, lift_sequence, uses_depth_order
+    from sdm_jax.lift import lift, lift_sequence, uses_depth_order, uses_flip_average
 
     out = Path(args.out)
     if out.suffix.lower() not in (".npz", ".json"):
@@ -162,6 +165,8 @@ def run(args) -> int:
             raise ValueError("--bone-prior applies to per-frame lifting, not --temporal")
         if args.depth_order == "on":
             raise ValueError("--depth-order on applies to per-frame lifting, not --temporal")
+        if args.flip_average == "on":
+            raise ValueError("--flip-average on applies to per-frame lifting, not --temporal")
     if args.plot is not None:
         from sdm_jax.viz import ANIMATION_SUFFIXES, STILL_SUFFIXES, animation_writer
 
@@ -192,7 +197,8 @@ def run(args) -> int:
         bones = bone_options(args)
         if args.bone_prior == "sequence" and args.people == "all":
             bones["bone_groups"] = frames.person
-        res = lift(frames.x2d, d, weights=frames.weights, **kw, **bones, **depth_options(args))
+        res = lift(frames.x2d, d, weights=frames.weights, **kw, **bones, **depth_options(args),
+                   **flip_options(args))
     else:
         coco = (args.format or guess_format(args.input)) == "coco"
         frames = _time_order(frames, coco)
@@ -209,6 +215,8 @@ def run(args) -> int:
         meta["bone_prior"] = {"prior": prior, "weight": bone_weight(args)}
     meta["depth_order_applied"] = args.temporal is None and uses_depth_order(
         d, method, depth_options(args).get("depth_order", "auto"))
+    meta["flip_average_applied"] = args.temporal is None and uses_flip_average(
+        d, method, flip_options(args).get("flip_average", "auto"))
     if args.temporal is not None:
         meta["temporal"] = {"smoothness": args.temporal, "fps": args.fps}
     poses = io.from_lift(frames, res, method=method, alpha=alpha, beta=beta, metadata=meta)
@@ -219,7 +227,9 @@ def run(args) -> int:
               f"alpha={alpha:g} beta={beta:g}"
               + ("" if args.temporal is None else f" temporal={args.temporal:g}")
               + ("" if prior is None else f", bone prior {prior} (weight {bone_weight(args):g})")
-              + (", depth order judged" if meta["depth_order_applied"] else "") + ": "
+              + (", depth order judged" if meta["depth_order_applied"] else "")
+              + (", averaged with the mirror image" if meta["flip_average_applied"] else "")
+              + ": "
               f"median residual {np.median(poses.residual):.2f} px, converged "
               f"{poses.converged.mean():.0%}, {wall:.1f} s")
         print(f"wrote {out}")

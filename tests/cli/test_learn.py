@@ -14,7 +14,7 @@ from sdm_jax.cli.learn import settings
 from sdm_jax.data.cmu import CMU15_INDICES, NUM_JOINTS
 from sdm_jax.dictionary import resolve_hyperparameters
 from sdm_jax.lift import BONE_WEIGHTS
-from sdm_jax.recipes import LEARN_RECIPES, TUNED
+from sdm_jax.recipes import FLIP_AVERAGE, LEARN_RECIPES, MIRROR, TUNED
 
 
 @pytest.fixture(scope="module")
@@ -83,6 +83,14 @@ def test_learn_defaults_are_the_recipe(capsys):
     assert (r["K"], r["gamma"], r["learning_rate"], r["steps"], r["batch_size"]) == \
         (258, 0.1, 3e-3, 300, 512)
     assert r["subjects"] == ["S1", "S5", "S6", "S7", "S8"]
+    assert (r["mirror"], r["flip_average"]) == (False, True)
+    for protocol, want in (("humaneva", (True, True)), ("cmu", (False, False))):
+        a = build_parser().parse_args(["learn", "--protocol", protocol, "--data", "x.npz",
+                                       "--out", "d.npz"])
+        assert (settings(a)["mirror"], settings(a)["flip_average"]) == want
+    a = build_parser().parse_args(["learn", "--protocol", "humaneva", "--data", "x.npz",
+                                   "--out", "d.npz", "--no-mirror"])
+    assert settings(a)["mirror"] is False
     args = build_parser().parse_args(["learn", "--protocol", "cmu", "--data", "x.npz",
                                       "--out", "d.npz", "--gamma", "0.2", "--K", "20"])
     r = settings(args)
@@ -114,3 +122,34 @@ def test_learn_with_jittered_joint_definitions(sdm, tiny_cmu, tmp_path, example)
     assert meta["normalisation"]["num_poses"] == 6 * F
     assert 0 < meta["final_objective"] < 1.0
     assert LEARN_RECIPES["cmu"]["definition_copies"] == 0
+
+
+def test_learn_with_mirror_images_and_the_flip_average(sdm, tiny_cmu, tmp_path, example):
+    """``sdm learn --mirror`` doubles the poses and records it with the recipe's flip average
+    (off for cmu); ``sdm lift`` / ``sdm eval --flip-average on`` average every frame with its
+    mirror image's lift (said and recorded), ``auto`` follows the recorded recipe."""
+    out = tmp_path / "m.npz"
+    text = sdm("learn", "--protocol", "cmu", "--data", tiny_cmu, "--every", 1, "--K", 8,
+               "--steps", 5, "--batch-size", 16, "--mirror", "--out", out, "--quiet").stdout
+    F = example[0].shape[0]
+    assert f"{2 * F} poses, skeleton cmu15; plus their mirror images, {4 * F} poses" in text
+    d = Dictionary.load(out)
+    rec = d.metadata["recipe"]
+    assert rec["mirror"] is True and d.metadata["normalisation"]["num_poses"] == 4 * F
+    assert rec["flip_average"] is FLIP_AVERAGE["cmu"] is False
+    assert (MIRROR["cmu"], LEARN_RECIPES["cmu"]["mirror"]) == (False, False)
+    np.save(tmp_path / "x.npy", example[0][:6].astype(np.float32))
+    poses = {}
+    for flip in ("auto", "on"):
+        text = sdm("lift", tmp_path / "x.npy", "--dictionary", out, "--flip-average", flip,
+                   "--out", tmp_path / f"{flip}.npz").stdout
+        assert ("averaged with the mirror image" in text) == (flip == "on")
+        poses[flip] = io.load(tmp_path / f"{flip}.npz")
+        assert poses[flip].metadata["flip_average_applied"] == (flip == "on")
+    assert np.abs(poses["auto"].pose3d - poses["on"].pose3d).max() > 1e-3
+    text = sdm("eval", "--protocol", "cmu", "--data", tiny_cmu, "--split", "train",
+               "--dictionary", out, "--max-frames", 12, "--flip-average", "on", "--out",
+               tmp_path / "r.json", "--no-progress").stdout
+    assert "averaged with the mirror image" in text
+    r = json.loads((tmp_path / "r.json").read_text())
+    assert r["settings"]["flip_average_applied"] is True and 0.0 < r["pa_mpjpe_mm"] < 150.0
