@@ -73,7 +73,7 @@ def main(argv=None) -> int:
     ps = rep.build_set("h36m", args.data_root, stride=1, max_frames=args.frames,
                        subjects=[args.subject])
     x2d, gt, _ = protocols._to_dictionary_skeleton(ps, d)
-    res = lift(x2d, d, init="mean", max_iter=rep.MAX_ITER, bone_prior=None)
+    res = lift(x2d, d, init="mean", max_iter=rep.MAX_ITER, bone_prior=None, flip_average=False)
     sk = get_skeleton(SKELETON)
     D, mirror = bone_matrix(SKELETON), mirrored_bones(SKELETON)
     paired = mirror != np.arange(mirror.size)

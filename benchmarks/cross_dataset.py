@@ -173,7 +173,7 @@ def main(argv=None) -> int:
                                        "virtual_cameras")}}
         report["results"][name] = {}
         for s, (_, protocol, opts) in all_sets.items():
-            r = evaluate(protocol, d, lift_options={"bone_prior": None}, **opts)
+            r = evaluate(protocol, d, lift_options={"bone_prior": None, "flip_average": False}, **opts)
             report["results"][name][s] = {
                 "pa_mpjpe_mm": r["action_average"]["pa_mpjpe_mm"], "frames": r["frames"],
                 "pelvis_pa_mm": r["per_joint"]["pa_mpjpe_mm"]["Pelvis"],

@@ -97,10 +97,10 @@ def main(argv=None) -> int:
         return float(np.mean([pf[acts == a].mean() for a in np.unique(acts)]))
 
     kw = {"alpha": alpha, "beta": beta, "init": "mean", "max_iter": rep.MAX_ITER}
-    plain_kw = {"bone_prior": None}
+    plain_kw = {"bone_prior": None, "flip_average": False}
     plain = lift(x2d, d, **kw, **plain_kw)
     props = training if args.prior == "training" else bone_proportions(plain.pose3d, sk)
-    res = lift(x2d, d, **kw, bone_prior=props.tolist(), bone_weight=weight)
+    res = lift(x2d, d, **kw, bone_prior=props.tolist(), bone_weight=weight, flip_average=False)
 
     dt = np.float32
     dd = d.astype(dt)

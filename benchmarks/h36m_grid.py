@@ -20,7 +20,7 @@ REPO = Path(__file__).resolve().parents[1]
 DATA = REPO.parent / "shared" / "data" / "h36m" / "positions_3d_10hz.npz"
 ALPHAS = (0.003, 0.01, 0.03, 0.1)
 BETAS = (1.0, 3.0, 10.0)
-LIFT = {"n_starts": 4, "max_iter": 300, "bone_prior": None}
+LIFT = {"n_starts": 4, "max_iter": 300, "bone_prior": None, "flip_average": False}
 
 
 def main():

@@ -71,7 +71,7 @@ def _lift_probe(dicts, test_world, cameras_path, n_frames, alpha, beta):
     for name, (dic, method) in dicts.items():
         t = time.perf_counter()
         res = lift(pix[0], dic, alpha=alpha, beta=beta, method=method, max_iter=300,
-                   bone_prior=None)
+                   bone_prior=None, flip_average=False)
         err = np.asarray(pa_mpjpe(np.asarray(res.pose3d_camera, np.float64),
                                   cam3d[0].astype(np.float64))) * 1000.0
         out[name] = {"pa_mpjpe_mm": float(err.mean()), "pa_mpjpe_mm_median": float(np.median(err)),

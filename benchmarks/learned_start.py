@@ -58,7 +58,7 @@ def rows_for(name, dic, data, test, vtest, train_subjects, alpha, beta, fit_opti
         for start, (init, R) in starts.items():
             t = time.perf_counter()
             r = evaluate(ps, ds, alpha=alpha, beta=beta, init=init,
-                         lift_options={"bone_prior": None})
+                         lift_options={"bone_prior": None, "flip_average": False})
             row = {"dictionary": name, "test": label, "start": start,
                    "pa_mpjpe_mm": r["action_average"]["pa_mpjpe_mm"],
                    "n_mpjpe_mm": r["action_average"]["n_mpjpe_mm"],

@@ -158,7 +158,7 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     res = lift(np.concatenate(xs), d, alpha=args.alpha, beta=args.beta, method="sdm",
                init=args.init, weights=np.concatenate(ws), batch_size=4096,
-               bone_prior=None)
+               bone_prior=None, flip_average=False)
     wall = time.perf_counter() - t0
     gt_all = np.concatenate([gt_cam] * len(conds))
     from sdm_jax.metrics import pa_mpjpe

@@ -24,7 +24,7 @@ for init in ['identity', 'multistart']:
     for rot in ['exact', 'ls', 'svd']:
         t = time.time()
         r = lift(x2d, d, alpha=0.1, beta=10.0, init=init, n_starts=4, rotation=rot, max_iter=1000,
-                 bone_prior=None)
+                 bone_prior=None, flip_average=False)
         e = float(np.asarray(pa_mpjpe(r.pose3d_camera, gt)).mean())
         out[f'{init}/{rot}'] = {"pa_mpjpe_mm": e, "objective": float(r.objective.mean()),
                                 "converged": float(r.converged.mean()), "wall_s": time.time() - t}

@@ -187,7 +187,7 @@ def lift_all(inputs, d):
 
     x = np.concatenate([i[0] for i in inputs])
     w = np.concatenate([i[1] for i in inputs])
-    r = lift(x, d, weights=w, bone_prior=None)
+    r = lift(x, d, weights=w, bone_prior=None, flip_average=False)
     cuts = np.cumsum([i[0].shape[0] for i in inputs])[:-1]
     return list(zip(np.split(r.pose3d_camera, cuts), np.split(r.rotation, cuts)))
 
@@ -265,7 +265,7 @@ def throughput(inputs, d, smoothness, fps, repeats=2):
     F = sum(a.shape[0] for a in x)
     out = {}
     for name, fn in (("lift", lambda: lift(np.concatenate(x), d, weights=np.concatenate(w),
-                                               bone_prior=None)),
+                                               bone_prior=None, flip_average=False)),
                      ("lift_sequence", lambda: lift_sequence(x, d, weights=w, fps=fps,
                                                              smoothness=smoothness))):
         fn()

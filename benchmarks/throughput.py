@@ -137,7 +137,7 @@ def _kw(working_set=None, anderson=3, init="auto"):
     fitted to the dictionary's mean shape."""
     return {"alpha": ALPHA, "beta": BETA, "tol": TOL, "max_iter": MAX_ITER, "inner_max_iter": INNER,
             "dtype": "float32", "working_set": working_set, "anderson": anderson, "init": init,
-            "bone_prior": None}
+            "bone_prior": None, "flip_average": False}
 
 
 def _starts(Xn, d, init):

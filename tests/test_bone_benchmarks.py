@@ -1,4 +1,5 @@
-"""benchmarks/bone_prior.py, benchmarks/bone_diagnosis.py and benchmarks/depth_order.py: quick
+"""benchmarks/bone_prior.py, bone_diagnosis.py, depth_order.py, bone_prior_default.py and
+mirror_default.py: quick
 runs on the real Human3.6M files (skip without ../shared; slow: they learn a K = 16 dictionary)
 write finite rows for every prior, a weight or threshold chosen from the grid, and the
 oracles."""
@@ -10,7 +11,7 @@ import json
 import numpy as np
 import pytest
 
-from benchmarks import bone_diagnosis, bone_prior, bone_prior_default, depth_order
+from benchmarks import bone_diagnosis, bone_prior, bone_prior_default, depth_order, mirror_default
 from sdm_jax import Dictionary
 from sdm_jax.cli import main as sdm
 
@@ -125,3 +126,33 @@ def test_bone_prior_default_quick_run(small, tmp_path):
     Dictionary.load(dic).with_metadata(recipe={"subjects": ["S1", "S8"]}).save(seen)
     with pytest.raises(SystemExit, match="saw S8"):
         bone_prior_default.main(["--validation-dictionary", str(seen), "--data-root", str(root)])
+
+
+@pytest.mark.slow
+def test_mirror_default_quick_run(small, tmp_path):
+    root, dic = small
+    out = tmp_path / "mirror.json"
+    argv = ["--validation-dictionary", str(dic), "--mirrored-validation-dictionary", str(dic),
+            "--data-root", str(root), "--frames", "16", "--work", str(tmp_path / "work"),
+            "--quick", "--out", str(out)]
+    assert mirror_default.main(argv) == 0
+    doc = json.loads(out.read_text())
+    assert set(doc["sets"]) == {"Human3.6M S8", "HumanEva-I Train/S3", "CMU held-out train takes"}
+    for rows in doc["sets"].values():
+        assert {(r["training"], r["init"], r["flip_average"]) for r in rows} == {
+            (t, i, f) for t in mirror_default.TRAINING for i in mirror_default.INITS
+            for f in mirror_default.FLIPS}
+        assert all(r["applied"] is r["flip_average"] for r in rows)
+        assert all(0 < r["frames"] <= 16 and 1.0 < r["action_average_mm"] < 300.0 for r in rows)
+    # the mirrored HumanEva and CMU dictionaries were learned with mirror images, the plain not
+    recipe = lambda k: Dictionary.load(doc["dictionaries"][k]).metadata["recipe"]["mirror"]
+    assert recipe("HumanEva-I Train/S3, mirrored") and not recipe("HumanEva-I Train/S3")
+    assert recipe("CMU held-out train takes, mirrored") and not recipe("CMU held-out train takes")
+    md = out.with_suffix(".md").read_text()
+    assert "| Human3.6M S8 | 16 | learned |" in md and out.with_suffix(".png").is_file()
+    seen = tmp_path / "seen.npz"
+    Dictionary.load(dic).with_metadata(recipe={"subjects": ["S1", "S8"]}).save(seen)
+    with pytest.raises(SystemExit, match="saw S8"):
+        mirror_default.main(["--validation-dictionary", str(dic),
+                             "--mirrored-validation-dictionary", str(seen),
+                             "--data-root", str(root)])

@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from sdm_jax import Dictionary, io
+from sdm_jax import Dictionary, io, lift, mirror, uses_flip_average
 from sdm_jax.cli import build_parser, main
 from sdm_jax.cli.learn import settings
 from sdm_jax.data.cmu import CMU15_INDICES, NUM_JOINTS
@@ -126,8 +126,9 @@ def test_learn_with_jittered_joint_definitions(sdm, tiny_cmu, tmp_path, example)
 
 def test_learn_with_mirror_images_and_the_flip_average(sdm, tiny_cmu, tmp_path, example):
     """``sdm learn --mirror`` doubles the poses and records it with the recipe's flip average
-    (off for cmu); ``sdm lift`` / ``sdm eval --flip-average on`` average every frame with its
-    mirror image's lift (said and recorded), ``auto`` follows the recorded recipe."""
+    (off for cmu, so ``auto`` is off); ``sdm lift`` / ``sdm eval --flip-average on`` average
+    every frame with its mirror image's lift (said, recorded, and equal to the two lifts done
+    by hand)."""
     out = tmp_path / "m.npz"
     text = sdm("learn", "--protocol", "cmu", "--data", tiny_cmu, "--every", 1, "--K", 8,
                "--steps", 5, "--batch-size", 16, "--mirror", "--out", out, "--quiet").stdout
@@ -138,15 +139,18 @@ def test_learn_with_mirror_images_and_the_flip_average(sdm, tiny_cmu, tmp_path, 
     assert rec["mirror"] is True and d.metadata["normalisation"]["num_poses"] == 4 * F
     assert rec["flip_average"] is FLIP_AVERAGE["cmu"] is False
     assert (MIRROR["cmu"], LEARN_RECIPES["cmu"]["mirror"]) == (False, False)
+    assert not uses_flip_average(d) and uses_flip_average(d, "sdm", True)
     np.save(tmp_path / "x.npy", example[0][:6].astype(np.float32))
-    poses = {}
-    for flip in ("auto", "on"):
-        text = sdm("lift", tmp_path / "x.npy", "--dictionary", out, "--flip-average", flip,
-                   "--out", tmp_path / f"{flip}.npz").stdout
-        assert ("averaged with the mirror image" in text) == (flip == "on")
-        poses[flip] = io.load(tmp_path / f"{flip}.npz")
-        assert poses[flip].metadata["flip_average_applied"] == (flip == "on")
-    assert np.abs(poses["auto"].pose3d - poses["on"].pose3d).max() > 1e-3
+    text = sdm("lift", tmp_path / "x.npy", "--dictionary", out, "--flip-average", "on",
+               "--out", tmp_path / "on.npz").stdout
+    assert "averaged with the mirror image" in text
+    on = io.load(tmp_path / "on.npz")
+    assert on.metadata["flip_average_applied"] is True
+    own = lift(example[0][:6], d)
+    twin = lift(mirror(example[0][:6], "cmu15"), d)
+    want = 0.5 * (own.pose3d_camera + mirror(twin.pose3d_camera, "cmu15"))
+    assert np.abs(want - own.pose3d_camera).max() > 1e-3
+    np.testing.assert_allclose(np.swapaxes(on.pose3d, 1, 2), want, rtol=1e-4, atol=1e-2)
     text = sdm("eval", "--protocol", "cmu", "--data", tiny_cmu, "--split", "train",
                "--dictionary", out, "--max-frames", 12, "--flip-average", "on", "--out",
                tmp_path / "r.json", "--no-progress").stdout

@@ -79,6 +79,33 @@ def test_top_level_help_through_the_console_script(sdm):
         assert re.search(rf"^    {re.escape(name)}\s", out, re.MULTILINE), name
 
 
+def _readme_synopsis() -> dict[str, set[str]]:
+    """``{subcommand: flags}`` of the README's "Command line" block."""
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+    block = text.split("## Command line", 1)[1].split("```", 2)[1]
+    out, name = {}, None
+    for line in block.splitlines():
+        m = re.match(r"sdm ([a-z-]+)", line)
+        if m:
+            name = m.group(1)
+        if name is not None:
+            out.setdefault(name, set()).update(re.findall(r"(?<![\w-])--[a-z][a-z0-9-]*", line))
+    return out
+
+
+def test_every_flag_of_the_readme_synopsis_exists():
+    """Each ``--flag`` the README's synopsis lists is an option of that subcommand."""
+    synopsis, parsers = _readme_synopsis(), subcommands()
+    assert set(synopsis) == set(README_COMMANDS)
+    for name, flags in synopsis.items():
+        known = set(parsers[name]._option_string_actions)
+        assert flags and flags <= known, (name, sorted(flags - known))
+    assert {"--mirror", "--no-mirror"} <= synopsis["learn"] and \
+        "--flip-average" in synopsis["eval"]
+
+
 def test_errors_are_reported_not_raised(tmp_path, capsys):
     bad = tmp_path / "x.npy"
     np.save(bad, np.full((3, 15, 2), np.nan))
