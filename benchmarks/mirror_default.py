@@ -95,15 +95,16 @@ def plot(doc: dict, path: Path) -> None:
           for s, rows in doc["sets"].items() for r in rows}
     x = np.arange(len(keys))
     fig, ax = plt.subplots(figsize=(8, 3.6))
-    combos = [(t, f) for t in TRAINING for f in FLIPS]
+    # each set relative to its plain dictionary without the flip average (the zero line)
+    combos = [(t, f) for t in TRAINING for f in FLIPS if (t, f) != ("plain", False)]
     for j, (t, f) in enumerate(combos):
-        # each set relative to its plain dictionary without the flip average
-        ax.bar(x + (j - 1.5) * 0.2, [by[(s, t, i, f)] - by[(s, "plain", i, False)]
-                                     for s, i in keys], 0.2,
+        ax.bar(x + (j - 1) * 0.27, [by[(s, t, i, f)] - by[(s, "plain", i, False)]
+                                    for s, i in keys], 0.27,
                label=f"{t}" + (" + flip average" if f else ""))
     ax.axhline(0.0, color="k", lw=0.8)
-    ax.set_xticks(x, [f"{s}\n{'learned' if i == 'auto' else 'mean'} start" for s, i in keys],
-                  fontsize=7)
+    short = lambda s: s.replace(" held-out train takes", " held-out").replace("-I Train/", " ")
+    ax.set_xticks(x, [f"{short(s)}\n{'learned' if i == 'auto' else 'mean'} start"
+                      for s, i in keys], fontsize=7)
     ax.set_ylabel("PA-MPJPE change, mm\n(against plain, no flip average)")
     ax.legend(fontsize=7)
     fig.tight_layout()

@@ -198,7 +198,7 @@ from sdm_jax.recipes import FINETUNE_RECIPES
 # subjects), whatever the recipe's default (virtual cameras, their distance): its results and
 # cache keys stay those of that setting.
 FINETUNE = {"h36m": {k: v for k, v in FINETUNE_RECIPES["h36m"].items()
-                     if k not in ("cameras", "distance_m")}}
+                     if k not in ("cameras", "distance_m", "mirror")}}
 FINETUNE_QUICK = {"train_frames": 32, "steps": 2, "batch_size": 8}
 FT_ROWS = (("Ours, mean start", "mean"), ("Ours multistart", "multistart"),
            ("Ours+refined", "convex"), ("from the true camera", None))
