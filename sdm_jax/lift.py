@@ -1184,7 +1184,8 @@ def lift_sequence(x2d, dictionary: Dictionary, *, smoothness: float = DEFAULT_SM
       lift_options: keywords of :func:`lift` (``alpha``, ``beta``, ``method`` ``"sdm"`` or
         ``"sr"``, ``init``, ``options``, ``progress``, any :class:`LiftOptions` field), used for
         the per-frame start (``inner_tol`` also for the joint FISTA). With ``smoothness >
-        0`` the start has no bone prior unless ``bone_prior`` is given.
+        0`` the start has no bone prior or flip average unless ``bone_prior`` /
+        ``flip_average`` is given.
     Returns:
       a :class:`LiftResult` per sequence (a list for a list). ``objective`` is each frame's own
       SDM objective (without the prior); ``iterations`` and ``converged`` are the joint
@@ -1215,6 +1216,9 @@ def lift_sequence(x2d, dictionary: Dictionary, *, smoothness: float = DEFAULT_SM
     if smoothness > 0 and "bone_prior" not in lift_options and "options" not in lift_options:
         # the joint solve's objective has no bone term: it would undo the start's refinement
         start_options["bone_prior"] = None
+    if smoothness > 0 and "flip_average" not in lift_options and "options" not in lift_options:
+        # the joint solve starts from the codes and cameras, which the average leaves alone
+        start_options["flip_average"] = False
     if smoothness > 0 and "tol" not in lift_options and "options" not in lift_options:
         start_options["tol"] = start_tol
     start = lift(X, dictionary, weights=w, **start_options)

@@ -32,8 +32,9 @@ from tests._mesh_problem import learn_kwargs, lift_problem, regression, with_pro
 x2d, d, kw = lift_problem()
 res = lift(x2d, d, mesh="all", **kw)
 share = lift(x2d, d, mesh="all", gather=False, **kw)
-# with the default bone prior: each process refines its own share
-prior_share = lift(x2d, with_proportions(d), mesh="all", gather=False, **kw)
+# with the default bone prior and the flip average: each process lifts, mirrors and refines
+# its own share
+prior_share = lift(x2d, with_proportions(d), mesh="all", gather=False, flip_average=True, **kw)
 poses, lkw = learn_kwargs()
 learned, _ = learn_dictionary(poses, mesh="all", **lkw)
 loss, w0, batches = regression()

@@ -437,3 +437,32 @@ def test_flip_average_refusals(walking, problem):
         lift(x, d, method="convex", flip_average=True)
     with pytest.raises(ValueError, match="left and right"):
         lift(problem["X"], _dict(problem), flip_average=True)
+
+
+def test_flip_average_mirrors_given_cameras_and_stays_out_of_the_sequence_start(walking,
+                                                                               monkeypatch):
+    """Starting cameras go into the mirror as ``diag(-1, 1) R diag(-1, 1, 1)``; lift_sequence's
+    joint solve starts from codes and cameras, so its start skips the average unless asked."""
+    from sdm_jax import lift_sequence, mirror
+
+    lift_module = importlib.import_module("sdm_jax.lift")
+
+    x, d = walking
+    x = x[:4]
+    R = np.tile(np.eye(3)[:2], (4, 1, 1))
+    Rm = R * np.array([[-1.0], [1.0]]) * np.array([-1.0, 1.0, 1.0])
+    own, twin = lift(x, d, init=R), lift(mirror(x, "cmu15"), d, init=Rm)
+    np.testing.assert_allclose(
+        lift(x, d, init=R, flip_average=True).pose3d_camera,
+        0.5 * (own.pose3d_camera + mirror(twin.pose3d_camera, "cmu15")), rtol=1e-5, atol=1e-4)
+    seen = []
+
+    def record(*args, **kw):
+        seen.append(kw.get("flip_average", "auto"))
+        raise RuntimeError("recorded")
+
+    monkeypatch.setattr(lift_module, "lift", record)
+    for kw in ({"smoothness": 1.0}, {"smoothness": 0.0}, {"smoothness": 1.0, "flip_average": True}):
+        with pytest.raises(RuntimeError, match="recorded"):
+            lift_sequence(x, d, **kw)
+    assert seen == [False, "auto", True]

@@ -35,7 +35,7 @@ def one_device():
     x2d, d, kw = lift_problem()
     with jax.enable_x64(True):
         res = lift(x2d, d, **kw)
-        prior = lift(x2d, with_proportions(d), **kw)
+        prior = lift(x2d, with_proportions(d), flip_average=True, **kw)
     poses, lkw = learn_kwargs()
     learned, _ = learn_dictionary(poses, **lkw)
     loss, w0, batches = regression()
@@ -74,7 +74,8 @@ def _agrees(out, one_device, devices, processes):
     n = FRAMES if processes == 1 else -(-FRAMES // processes)
     assert int(out["share_frames"]) == n
     _same_lift(out["lift_iterations"], out["lift_objective"], out["lift_pose3d"], res)
-    # the bone prior after the solve, on each process's share: one device's frames
+    # the bone prior and the flip average after the solve, on each process's share: one
+    # device's frames
     err = np.abs(out["prior_share_pose3d"] - prior.pose3d[:n]).max(axis=(1, 2))
     assert np.median(err) < 1e-6 and err.max() < 1e-3, err
     assert np.abs(prior.pose3d - res.pose3d).max() > 1e-3      # the prior moved the poses
