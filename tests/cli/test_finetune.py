@@ -134,7 +134,7 @@ def test_perspective_cameras_and_noise_reach_the_training_loop(tiny_cmu, tiny_di
                                                               tmp_path, recorded_fit, capsys):
     """``--distance-m LOW HIGH``: the training 2D is the pinhole image (not the orthographic
     one) of the same camera-frame 3D, recorded in the dictionary; ``--noise-std`` adds noise;
-    both refused with dataset cameras."""
+    ``--mirror`` mirrors about half the views; all refused with dataset cameras."""
     calls = recorded_fit
     out = tmp_path / "ft.npz"
     args = _short_args(tiny_cmu, tiny_dictionary, out)
@@ -150,8 +150,15 @@ def test_perspective_cameras_and_noise_reach_the_training_loop(tiny_cmu, tiny_di
     noise = calls[1][0] - calls[1][1][:, :2]
     assert 4.5 < noise.std() < 5.5
     assert Dictionary.load(out).metadata["fine_tuned"]["virtual_cameras"]["noise_std_mm"] == 5
+    assert not Dictionary.load(out).metadata["fine_tuned"]["mirror"]
+    assert main(args + ["--mirror"]) == 0
+    ft = Dictionary.load(out).metadata["fine_tuned"]
+    assert ft["mirror"] is True and ft["virtual_cameras"]["mirror"] is True
+    # about half the views mirrored: the same poses' 3D as a plain run's in half the frames
+    same = np.isclose(calls[2][1], calls[0][1], atol=1e-3).all(axis=(1, 2))
+    assert 0.2 < same.mean() < 0.8
     capsys.readouterr()
-    for flag in (["--distance-m", "3", "5"], ["--noise-std", "2"]):
+    for flag in (["--distance-m", "3", "5"], ["--noise-std", "2"], ["--mirror"]):
         assert main(args + ["--cameras", "dataset"] + flag) == 2
         assert f"{flag[0]} needs --cameras virtual" in capsys.readouterr().err
     assert main(args + ["--distance-m", "0", "5"]) == 2
