@@ -44,6 +44,7 @@ def test_learn_start_writes_the_network(with_start):
     assert d.camera_start is not None and d.camera_start[0].shape == (45, 128)
     info = d.metadata["camera_start"]
     assert info["views"] == 2 * 48 and info["subjects"] == ["train"]
+    assert info["mirror"] is False                          # the cmu recipe's
     assert info["fit"]["steps"] == 50 and info["training_camera_error_deg"] == \
         pytest.approx(learned, abs=0.05)
     shipped = Dictionary.default("sdm")
@@ -79,16 +80,18 @@ def test_lift_depth_order_on_and_off(sdm, with_start, tmp_path, example):
 
 
 def test_learn_start_without_the_depth_order_network(sdm, tiny_cmu, tmp_path):
-    """``--no-depth-order`` trains the start network only, and says so."""
+    """``--no-depth-order`` trains the start network only, and says so; ``--mirror`` is
+    recorded."""
     src = Dictionary.default("sdm").with_camera_start(None).save(tmp_path / "shipped.npz")
     out = tmp_path / "start_only.npz"
     proc = sdm("learn-start", "--protocol", "cmu", "--data", tiny_cmu, "--dictionary", src,
                "--out", out, "--steps", 5, "--batch-size", 64, "--views", 1, "--no-depth-order",
-               "--quiet")
+               "--mirror", "--quiet")
     assert "depth-order network" not in proc.stdout and "with a start camera network;" in proc.stdout
     d = Dictionary.load(out)
     assert d.camera_start is not None and d.depth_order is None
     assert "depth_order" not in d.metadata and d.metadata["camera_start"]["fit"]["steps"] == 5
+    assert d.metadata["camera_start"]["mirror"] is True     # --mirror reached the views
 
 
 # slow: three more lifts of the example (the default-suite lifts cover --init auto's wiring)
