@@ -694,7 +694,7 @@ def lift(x2d, dictionary: Dictionary, *, alpha: float | None = None, beta: float
               "bone_groups": bone_groups}
         sk = get_skeleton(dictionary.skeleton)
         res = lift(X, dictionary, weights=w, **kw)
-        if isinstance(init, np.ndarray):    # a camera seen in the mirror: u row's columns too
+        if isinstance(init, np.ndarray):    # the mirror negates u and the body's x axis
             kw["init"] = init * np.array([[-1.0], [1.0]]) * np.array([-1.0, 1.0, 1.0])
         twin = lift(mirror(X, sk), dictionary, weights=w[:, sk.mirror_permutation()], **kw)
         return _with_flip_average(res, twin, sk)
@@ -839,11 +839,16 @@ def _with_flip_average(res: LiftResult, twin: LiftResult, sk) -> LiftResult:
     mirrored back. Both are centred in the input's units, so they average as they are."""
     Z = 0.5 * (np.asarray(res.pose3d_camera, np.float64)
                + mirror(np.asarray(twin.pose3d_camera, np.float64), sk))
+    return _with_camera_pose(res, Z)
+
+
+def _with_camera_pose(res: LiftResult, Z) -> LiftResult:
+    """``res`` with the camera-frame pose ``Z`` ``(F, 3, P)`` and its body-frame twin."""
     R = np.asarray(res.rotation, np.float64)
     Q = np.concatenate([R, np.cross(R[:, 0], R[:, 1])[:, None]], axis=1)   # complete_rotation
     Y = np.einsum("fji,fjp->fip", Q, Z)          # back to the body frame: Q^T Z
     dt = res.pose3d.dtype
-    return res._replace(pose3d=Y.astype(dt), pose3d_camera=Z.astype(dt))
+    return res._replace(pose3d=Y.astype(dt), pose3d_camera=np.asarray(Z).astype(dt))
 
 
 @persistent
@@ -866,11 +871,7 @@ def _with_depth_order(res: LiftResult, X, w, dictionary, opts: LiftOptions) -> L
     lg = depth_logits(X, w, dictionary.depth_order, opts.dtype)
     Z, _ = depth.correct(res.pose3d_camera, lg, dictionary.skeleton, weights=w,
                          threshold=opts.depth_threshold)
-    R = np.asarray(res.rotation, np.float64)
-    Q = np.concatenate([R, np.cross(R[:, 0], R[:, 1])[:, None]], axis=1)   # complete_rotation
-    Y = np.einsum("fji,fjp->fip", Q, Z)          # back to the body frame: Q^T Z
-    dt = res.pose3d.dtype
-    return res._replace(pose3d=Y.astype(dt), pose3d_camera=Z.astype(dt))
+    return _with_camera_pose(res, Z)
 
 
 @jit(static_argnames=("unit",))

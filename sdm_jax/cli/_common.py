@@ -103,9 +103,17 @@ def applied_bone_prior(args, dictionary, method) -> str | None:
     return resolved_bone_prior(_bone_prior(args), dictionary, method)
 
 
+SWITCH = ("auto", "on", "off")
+
+
+def _switch(value: str, option: str) -> dict:
+    """A three-way flag's ``lift`` option: none for ``auto`` (lift's default), else on / off."""
+    return {} if value == "auto" else {option: value == "on"}
+
+
 def add_depth_order(p) -> None:
     """``--depth-order`` (sdm_jax.LiftOptions.depth_order)."""
-    p.add_argument("--depth-order", choices=("auto", "on", "off"), default="auto",
+    p.add_argument("--depth-order", choices=SWITCH, default="auto",
                    help="flip the bones whose depth sign the dictionary's depth-order network "
                         "contradicts (sdm_jax.depth; trained by sdm learn-start): auto (the "
                         "default) when the dictionary holds one and the method is sdm, on "
@@ -113,22 +121,22 @@ def add_depth_order(p) -> None:
 
 
 def depth_options(args) -> dict:
-    """The ``lift`` option of ``--depth-order`` (none for ``auto``, lift's default)."""
-    return {} if args.depth_order == "auto" else {"depth_order": args.depth_order == "on"}
+    """The ``lift`` option of ``--depth-order``."""
+    return _switch(args.depth_order, "depth_order")
 
 
 def add_flip_average(p) -> None:
     """``--flip-average`` (sdm_jax.LiftOptions.flip_average)."""
-    p.add_argument("--flip-average", choices=("auto", "on", "off"), default="auto",
+    p.add_argument("--flip-average", choices=SWITCH, default="auto",
                    help="also lift each frame's mirror image (left and right swapped) and "
-                        "average the two 3D poses: auto (the default) when the dictionary was "
-                        "learned with mirror images (sdm learn --mirror) and the method is sdm, "
-                        "on (required), off; twice the work")
+                        "average the two 3D poses, at twice the cost: auto (the default) where "
+                        "the dictionary's learning recipe asks for it (sdm learn: h36m and "
+                        "humaneva) and the method is sdm, on (required), off")
 
 
 def flip_options(args) -> dict:
-    """The ``lift`` option of ``--flip-average`` (none for ``auto``, lift's default)."""
-    return {} if args.flip_average == "auto" else {"flip_average": args.flip_average == "on"}
+    """The ``lift`` option of ``--flip-average``."""
+    return _switch(args.flip_average, "flip_average")
 
 
 def hyperparameter_source(dictionary, alpha, beta) -> str:
