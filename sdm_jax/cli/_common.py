@@ -129,7 +129,7 @@ def add_flip_average(p) -> None:
     """``--flip-average`` (sdm_jax.LiftOptions.flip_average)."""
     p.add_argument("--flip-average", choices=SWITCH, default="auto",
                    help="also lift each frame's mirror image (left and right swapped) and "
-                        "average the two 3D poses, at twice the cost: auto (the default) where "
+                        "average the two 3D poses, at 2-3 times the cost: auto (the default) where "
                         "the dictionary's learning recipe asks for it (sdm learn: h36m and "
                         "humaneva) and the method is sdm, on (required), off")
 
