@@ -125,9 +125,40 @@ def markdown(doc: dict) -> str:
                          f"{b['action_average_mm']} | "
                          f"{b['action_average_mm'] - a['action_average_mm']:+.2f} | "
                          f"{a['lift_s']} / {b['lift_s']} |")
-    lines += ["", "Dictionaries: " + "; ".join(f"{k}: `{v}`" for k, v in
-                                                 doc["dictionaries"].items())]
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines + ["", dictionaries_line(doc)]) + "\n"
+
+
+def add_arguments(ap: argparse.ArgumentParser, out: str) -> None:
+    """The data, work-folder, size and output flags of the validation-set benchmarks."""
+    ap.add_argument("--data-root", type=Path, default=REPO.parent / "shared" / "data")
+    ap.add_argument("--work", type=Path,
+                    default=REPO / "benchmarks" / "cache" / "bone_prior_default")
+    ap.add_argument("--frames", type=int, default=2000)
+    ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / out)
+    ap.add_argument("--quick", action="store_true", help="small dictionaries (for the tests)")
+
+
+def refuse_if_saw_s8(path: Path, d) -> None:
+    """``SystemExit`` naming the parts of the validation dictionary ``d`` that saw S8."""
+    seen = saw_s8(d)
+    if seen:
+        raise SystemExit(f"{path}: its {', '.join(seen)} saw S8, the validation subject here; "
+                         "make it with --subjects S1 S5 S6 S7 at every step")
+
+
+def dictionaries_line(doc: dict) -> str:
+    """The results document's dictionaries, one markdown line."""
+    return "Dictionaries: " + "; ".join(f"{k}: `{v}`" for k, v in doc["dictionaries"].items())
+
+
+def builds(root: Path, made: dict, frames: int) -> dict:
+    """``{set name: (protocol, build options)}`` of the three validation sets; ``made`` is
+    :func:`dictionaries`' answer (the HumanEva-I and CMU sets' files)."""
+    return {"Human3.6M S8": ("h36m", {"data": root / "h36m" / "positions_3d_10hz.npz",
+                                      "cameras": root / "h36m" / "cameras.h5",
+                                      "subjects": ["S8"], "max_frames": frames}),
+            "HumanEva-I Train/S3": ("humaneva", {**made["humaneva"][1], "max_frames": frames}),
+            "CMU held-out train takes": ("cmu", {**made["cmu"][1], "max_frames": frames})}
 
 
 def plot(doc: dict, path: Path) -> None:
@@ -156,35 +187,21 @@ def plot(doc: dict, path: Path) -> None:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--validation-dictionary", type=Path, required=True)
-    ap.add_argument("--data-root", type=Path, default=REPO.parent / "shared" / "data")
-    ap.add_argument("--work", type=Path,
-                    default=REPO / "benchmarks" / "cache" / "bone_prior_default")
-    ap.add_argument("--frames", type=int, default=2000)
-    ap.add_argument("--out", type=Path,
-                    default=REPO / "benchmarks" / "results" / "bone_prior_default.json")
-    ap.add_argument("--quick", action="store_true", help="small dictionaries (for the tests)")
+    add_arguments(ap, "bone_prior_default.json")
     args = ap.parse_args(argv)
     from sdm_jax import Dictionary
 
     v = Dictionary.load(args.validation_dictionary)
-    seen = saw_s8(v)
-    if seen:
-        raise SystemExit(f"{args.validation_dictionary}: its {', '.join(seen)} saw S8, the "
-                         "validation subject here; make it with --subjects S1 S5 S6 S7 at every "
-                         "step")
+    refuse_if_saw_s8(args.validation_dictionary, v)
     root = args.data_root
     t0 = time.perf_counter()
     made = dictionaries(root, args.work, args.quick)
-    h36m = {"data": root / "h36m" / "positions_3d_10hz.npz",
-            "cameras": root / "h36m" / "cameras.h5", "subjects": ["S8"],
-            "max_frames": args.frames}
-    cases = {"Human3.6M S8": ("h36m", v, h36m, 2),
-             "HumanEva-I Train/S3": ("humaneva", Dictionary.load(made["humaneva"][0]),
-                                     {**made["humaneva"][1], "max_frames": args.frames}, 1),
-             "CMU held-out train takes": ("cmu", Dictionary.load(made["cmu"][0]),
-                                          {**made["cmu"][1], "max_frames": args.frames}, 1)}
-    sets = {name: [_score(p, d, init, prior, build, rep) for init in INITS for prior in PRIORS]
-            for name, (p, d, build, rep) in cases.items()}
+    dics = {"Human3.6M S8": v, "HumanEva-I Train/S3": Dictionary.load(made["humaneva"][0]),
+            "CMU held-out train takes": Dictionary.load(made["cmu"][0])}
+    # Human3.6M runs twice, the second timed (compiled)
+    sets = {name: [_score(p, dics[name], init, prior, build, 2 if p == "h36m" else 1)
+                   for init in INITS for prior in PRIORS]
+            for name, (p, build) in builds(root, made, args.frames).items()}
     doc = {"command": "python benchmarks/bone_prior_default.py --validation-dictionary V.npz"
                       + ("" if args.frames == 2000 else f" --frames {args.frames}")
                       + (" --quick" if args.quick else ""),

@@ -43,8 +43,13 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from benchmarks import _report
-from benchmarks.bone_prior_default import dictionaries
-from benchmarks.depth_order import saw_s8
+from benchmarks.bone_prior_default import (
+    add_arguments,
+    builds,
+    dictionaries,
+    dictionaries_line,
+    refuse_if_saw_s8,
+)
 
 TRAINING = ("plain", "mirrored")
 FLIPS = (False, True)
@@ -79,9 +84,7 @@ def markdown(doc: dict) -> str:
             lines.append(f"| {name} | {by[('plain', init, False)]['frames']} | {names[init]} | "
                          + " | ".join(f"**{c}**" if c == best else str(c) for c in cells)
                          + " |")
-    lines += ["", "Dictionaries: " + "; ".join(f"{k}: `{v}`" for k, v in
-                                                 doc["dictionaries"].items())]
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines + ["", dictionaries_line(doc)]) + "\n"
 
 
 def plot(doc: dict, path: Path) -> None:
@@ -112,50 +115,30 @@ def plot(doc: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def _refuse_if_saw_s8(path: Path, d) -> None:
-    seen = saw_s8(d)
-    if seen:
-        raise SystemExit(f"{path}: its {', '.join(seen)} saw S8, the validation subject here; "
-                         "make it with --subjects S1 S5 S6 S7 at every step")
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--validation-dictionary", type=Path, required=True)
     ap.add_argument("--mirrored-validation-dictionary", type=Path, required=True)
-    ap.add_argument("--data-root", type=Path, default=REPO.parent / "shared" / "data")
-    ap.add_argument("--work", type=Path,
-                    default=REPO / "benchmarks" / "cache" / "bone_prior_default")
-    ap.add_argument("--frames", type=int, default=2000)
-    ap.add_argument("--out", type=Path,
-                    default=REPO / "benchmarks" / "results" / "mirror_default.json")
-    ap.add_argument("--quick", action="store_true", help="small dictionaries (for the tests)")
+    add_arguments(ap, "mirror_default.json")
     args = ap.parse_args(argv)
     from sdm_jax import Dictionary
 
     v = {t: Dictionary.load(p) for t, p in (("plain", args.validation_dictionary),
                                             ("mirrored", args.mirrored_validation_dictionary))}
-    _refuse_if_saw_s8(args.validation_dictionary, v["plain"])
-    _refuse_if_saw_s8(args.mirrored_validation_dictionary, v["mirrored"])
+    refuse_if_saw_s8(args.validation_dictionary, v["plain"])
+    refuse_if_saw_s8(args.mirrored_validation_dictionary, v["mirrored"])
     root = args.data_root
     t0 = time.perf_counter()
     made = {t: dictionaries(root, args.work, args.quick, mirror=t == "mirrored")
             for t in TRAINING}
-    h36m = {"data": root / "h36m" / "positions_3d_10hz.npz",
-            "cameras": root / "h36m" / "cameras.h5", "subjects": ["S8"],
-            "max_frames": args.frames}
-    cases = {"Human3.6M S8": ("h36m", {t: v[t] for t in TRAINING}, h36m, 2),
-             "HumanEva-I Train/S3": ("humaneva", {t: Dictionary.load(made[t]["humaneva"][0])
-                                                  for t in TRAINING},
-                                     {**made["plain"]["humaneva"][1], "max_frames": args.frames},
-                                     1),
-             "CMU held-out train takes": ("cmu", {t: Dictionary.load(made[t]["cmu"][0])
-                                                  for t in TRAINING},
-                                          {**made["plain"]["cmu"][1], "max_frames": args.frames},
-                                          1)}
-    sets = {name: [_score(p, ds[t], t, init, flip, build, rep)
+    dics = {t: {"Human3.6M S8": v[t],
+                "HumanEva-I Train/S3": Dictionary.load(made[t]["humaneva"][0]),
+                "CMU held-out train takes": Dictionary.load(made[t]["cmu"][0])}
+            for t in TRAINING}
+    # the validation frames are the same for both (the plain dictionaries' build options)
+    sets = {name: [_score(p, dics[t][name], t, init, flip, build, 2 if p == "h36m" else 1)
                    for t in TRAINING for init in INITS for flip in FLIPS]
-            for name, (p, ds, build, rep) in cases.items()}
+            for name, (p, build) in builds(root, made["plain"], args.frames).items()}
     paths = {"Human3.6M S8": args.validation_dictionary,
              "Human3.6M S8, mirrored": args.mirrored_validation_dictionary}
     for t in TRAINING:
