@@ -24,14 +24,15 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 def bucket(n: int, batch_size: int, smallest: int = 16) -> int:
     """The slot count for ``n`` frames: ``smallest`` times a power of 4, at most ``batch_size``;
-    1 for one frame.
+    ``n`` for one or two frames.
 
     Batch sizes come from this small set so that few programs get compiled (each new shape
     compiles a new one). One frame gets a program of its own: real-time use lifts one frame at
-    a time, and a batch of 16 slots costs 16 frames' work.
+    a time, and a batch of 16 slots costs 16 frames' work. Two frames too: with the flip
+    average (``lift``) a real-time frame is lifted together with its mirror image.
     """
-    if n == 1:
-        return 1
+    if n in (1, 2):
+        return n
     b = smallest
     while b < n and b < batch_size:
         b *= 4
@@ -82,15 +83,15 @@ def _pad_rows(a: np.ndarray, n: int) -> np.ndarray:
 
 
 def map_chunks(fn: Callable, arrays, chunk: int, mesh: Mesh | None = None,
-               progress: str | None = None):
+               progress: str | None = None, smallest: int = 64):
     """``fn`` (a jitted batched function) over ``arrays`` (tuple of ``(F, ...)`` NumPy arrays) in
-    chunks of a fixed size ``bucket(F, chunk, 64)`` (the last padded), so repeated calls reuse
-    one compiled program; with a ``mesh`` each chunk is split over its devices; ``progress``: a
-    tqdm bar with that description. Returns ``fn``'s output pytree as NumPy arrays with leading
-    axis F."""
+    chunks of a fixed size ``bucket(F, chunk, smallest)`` (the last padded), so repeated calls
+    reuse one compiled program; with a ``mesh`` each chunk is split over its devices;
+    ``progress``: a tqdm bar with that description. Returns ``fn``'s output pytree as NumPy
+    arrays with leading axis F."""
     F = arrays[0].shape[0]
     put = placer(mesh)
-    B = multiple(bucket(F, chunk, smallest=64), 1 if mesh is None else mesh.devices.size)
+    B = multiple(bucket(F, chunk, smallest=smallest), 1 if mesh is None else mesh.devices.size)
     outs = []
     bar = None
     if progress is not None:

@@ -688,17 +688,30 @@ def lift(x2d, dictionary: Dictionary, *, alpha: float | None = None, beta: float
                          "an SR dictionary (use method='sr')")
     init, Ybar = _plan_init(init, method, dictionary, X.shape[0])
     prior = _plan_bone_prior(opts, method, dictionary, bone_groups, X.shape[0])
-    if uses_flip_average(dictionary, method, opts.flip_average):
-        kw = {"alpha": alpha, "beta": beta, "method": method, "init": init,
-              "options": dataclasses.replace(opts, flip_average=False), "progress": progress,
-              "bone_groups": bone_groups}
-        sk = get_skeleton(dictionary.skeleton)
-        res = lift(X, dictionary, weights=w, **kw)
-        if isinstance(init, np.ndarray):    # the mirror negates u and the body's x axis
-            kw["init"] = init * np.array([[-1.0], [1.0]]) * np.array([-1.0, 1.0, 1.0])
-        twin = lift(mirror(X, sk), dictionary, weights=w[:, sk.mirror_permutation()], **kw)
-        return _with_flip_average(res, twin, sk)
     across = opts.mesh is not None and _mesh_processes(opts.mesh) != [jax.process_index()]
+    if uses_flip_average(dictionary, method, opts.flip_average):
+        kw = {"alpha": alpha, "beta": beta, "method": method,
+              "options": dataclasses.replace(opts, flip_average=False), "progress": progress}
+        sk = get_skeleton(dictionary.skeleton)
+        Xm, wm, init_m = mirror(X, sk), w[:, sk.mirror_permutation()], init
+        if isinstance(init, np.ndarray):    # the mirror negates u and the body's x axis
+            init_m = init * np.array([[-1.0], [1.0]]) * np.array([-1.0, 1.0, 1.0])
+        if across:
+            # each process lifts its own share of the frames, and its share of the mirror
+            # images must be the mirrors of that share: two lifts
+            res = lift(X, dictionary, weights=w, init=init, bone_groups=bone_groups, **kw)
+            twin = lift(Xm, dictionary, weights=wm, init=init_m, bone_groups=bone_groups, **kw)
+            return _with_flip_average(res, twin, sk)
+        # one lift of 2F frames: a frame and its mirror image cost about one lift's overhead
+        # (docs/performance.md); for the sequence prior the mirror images are other people
+        F = X.shape[0]
+        if prior is not None and isinstance(prior[1], str):
+            kw["bone_groups"] = np.concatenate([prior[2], prior[2] + prior[2].max() + 1])
+        both = lift(np.concatenate([X, Xm]), dictionary, weights=np.concatenate([w, wm]),
+                    init=np.concatenate([init, init_m]) if isinstance(init, np.ndarray) else init,
+                    **kw)
+        return _with_flip_average(LiftResult(*[a[:F] for a in both]),
+                                  LiftResult(*[a[F:] for a in both]), sk)
     # the per-frame steps after the solve run on each process's own share of the frames (in
     # _lift_across_processes); the sequence prior needs every frame of a person, so it runs
     # after the gather
@@ -906,9 +919,12 @@ def _with_bone_prior(res: LiftResult, X, w, dictionary, alpha, beta, method, opt
     scalars = [jnp.asarray(v, dtype) for v in (alpha, beta, opts.bone_weight, step)]
     fn = lambda *a: _bone_frames(*a, atoms, scalars[0], scalars[1], D.astype(dtype), scalars[2],
                                  scalars[3], unit)
+    # the solver's bucket sizes: each slot runs the whole refinement, so a few frames should
+    # not fill the 64 slots of map_chunks' smallest bucket
     R, cu, cv, obj = engine.map_chunks(
         fn, (Xn, w.astype(dtype), res.rotation, res.coef_sparse, res.coef_dense,
-             per.astype(dtype)), opts.batch_size, progress="bone prior" if progress else None)
+             per.astype(dtype)), opts.batch_size, progress="bone prior" if progress else None,
+        smallest=16)
     Y = jax.vmap(alt.shape, in_axes=(None, 0, 0))(atoms, cu, cv)
     Q = jax.vmap(complete_rotation)(R)
     return _result(np.asarray(Y), np.asarray(Q), R, cu, cv, obj, res.iterations, res.converged,

@@ -357,9 +357,11 @@ def test_threads_must_be_a_positive_integer():
 
 
 def test_bucket_sizes_come_from_a_small_set():
-    # one frame (real-time use) gets a program of its own; two frames share the 16-slot one
-    assert [engine.bucket(n, 256) for n in (1, 2, 16, 17, 64, 65, 300)] == [
-        1, 16, 16, 64, 64, 256, 256]
+    # one frame (real-time use) and two (a frame and its mirror image) get programs of their
+    # own; three share the 16-slot one
+    assert [engine.bucket(n, 256) for n in (1, 2, 3, 16, 17, 64, 65, 300)] == [
+        1, 2, 16, 16, 64, 64, 256, 256]
+    assert engine.bucket(2, 1024, smallest=64) == 2
     assert engine.bucket(5000, 4096) == 4096
     assert engine.bucket(10, 1024, smallest=64) == 64
     assert engine.multiple(16, 3) == 18 and engine.multiple(16, 2) == 16
@@ -376,6 +378,10 @@ def test_map_chunks_pads_and_trims():
     out = engine.map_chunks(fn, (a, b), 64)
     np.testing.assert_array_equal(out["s"], a + 1)
     assert calls == [64, 64, 64]  # one program size for every chunk, the last padded
+    calls.clear()
+    out = engine.map_chunks(fn, (a[:3], b[:3]), 64, smallest=16)
+    np.testing.assert_array_equal(out["s"], a[:3] + 1)
+    assert calls == [16]
 
 
 def test_a_frame_with_a_nonfinite_objective_stops_with_its_code():

@@ -1,0 +1,47 @@
+"""benchmarks/mixture.py: k-means on known clusters, and a quick run on the real Human3.6M
+files (skip without ../shared; slow: it learns and fine-tunes K = 16 dictionaries)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from benchmarks import mixture
+
+
+def test_kmeans_finds_separated_clusters():
+    rng = np.random.default_rng(1)
+    centres = np.array([[0.0, 0.0], [10.0, 0.0], [0.0, 10.0]])
+    X = np.concatenate([c + rng.normal(size=(50, 2)) for c in centres])
+    labels, found = mixture.kmeans(X, 3)
+    truth = np.repeat(np.arange(3), 50)
+    # each true cluster is one found cluster, whatever its number
+    assert all(len(set(labels[truth == k])) == 1 for k in range(3))
+    assert len(set(labels)) == 3
+    assert np.abs(np.sort(found, axis=0) - np.sort(centres, axis=0)).max() < 1.0
+    np.testing.assert_array_equal(mixture.nearest(X, found, chunk=7), labels)
+
+
+@pytest.mark.slow
+def test_mixture_quick_run(shared_dir, tmp_path):
+    root = shared_dir / "data"
+    if not (root / "h36m" / "positions_3d_10hz.npz").is_file():
+        pytest.skip("h36m/positions_3d_10hz.npz missing in the shared folder")
+    out = tmp_path / "mixture.json"
+    assert mixture.main(["--data-root", str(root), "--clusters", "2", "--val-frames", "16",
+                         "--K", "16", "--learn-steps", "5", "--finetune", "--finetune-steps",
+                         "2", "--work", str(tmp_path / "work"), "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    rows = {(r["dictionaries"], r["pipeline"]): r for r in doc["rows"]}
+    assert set(rows) == {(d, p) for d in ("one (3D-learned)", "2 clusters (3D-learned)",
+                                          "one (fine-tuned)", "2 clusters (fine-tuned)")
+                         for p in mixture.PIPELINES}
+    for (d, _), r in rows.items():
+        assert np.isfinite(r["chosen"]["action_average"])
+        if "clusters" in d:
+            assert r["oracle"]["frame_mean"] <= r["chosen"]["frame_mean"] + 1e-9
+            assert sum(r["picked"]) == 16
+    assert sum(doc["cluster_sizes"]["2"]) > 1000
+    assert "| 2 clusters (fine-tuned) |" in out.with_suffix(".md").read_text()
