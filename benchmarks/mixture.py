@@ -1,7 +1,7 @@
 """A mixture of SDM dictionaries, one per pose cluster, on the Human3.6M validation subject.
 
-    python benchmarks/mixture.py --data-root ../shared/data [--clusters 2 4 8] [--finetune]
-        [--val-frames 2000] [--work DIR]
+    python benchmarks/mixture.py --data-root ../shared/data [--clusters 4 2 8] [--finetune
+        [--finetuned-single FILE]] [--val-frames 2000] [--work DIR]
 
 The training poses (S1 S5 S6 S7, every frame) are normalised as ``sdm learn`` does and split
 into ``C`` clusters by k-means (k-means++ start, seed 0, 30 Lloyd iterations, on the
@@ -14,9 +14,9 @@ the solver alone (``bone_prior=None, flip_average=False``) and the test-time ste
 recipe (``bone_prior="auto", flip_average=True``). With ``--finetune`` the control and the
 ``C = --clusters[0]`` dictionaries are also fine-tuned (``sdm finetune``'s Human3.6M recipe,
 virtual cameras; each cluster's on the views of its own poses, a view going to the cluster
-nearest its pose in the canonical frame) and compared the same way: about 8 minutes of
-fine-tuning per dictionary on 2 cores. S9 is never read. Results:
-``benchmarks/results/mixture.{json,md}``.
+nearest its pose in the canonical frame) and compared the same way: 10-16 minutes of
+fine-tuning per dictionary on 2 cores (``--finetuned-single`` gives the control's). S9 is never
+read. Results: ``benchmarks/results/mixture.{json,md}``.
 """
 
 from __future__ import annotations
@@ -137,7 +137,11 @@ def main(argv=None) -> int:
     ap.add_argument("--K", type=int, default=None, help="atoms per part (default: the recipe's)")
     ap.add_argument("--finetune-steps", type=int, default=None,
                     help="fine-tuning steps (default: the recipe's)")
-    ap.add_argument("--work", type=Path, default=Path("/tmp/sdm_mixture"))
+    ap.add_argument("--finetuned-single", type=Path, default=None,
+                    help="the control fine-tuned already (`sdm finetune --subjects S1 S5 S6 S7` "
+                         "from `sdm learn --subjects S1 S5 S6 S7`), instead of fine-tuning it")
+    ap.add_argument("--work", type=Path, default=Path("/tmp/sdm_mixture"),
+                    help="fine-tuned dictionaries are kept here and reused")
     ap.add_argument("--out", type=Path, default=RESULTS / "mixture.json")
     args = ap.parse_args(argv)
 
@@ -178,7 +182,9 @@ def main(argv=None) -> int:
         for name, d, sel in [("single", single, np.arange(views.num_frames))] + [
                 (f"c{C}_{c}", mixtures[C][c], np.flatnonzero(vlab == c)) for c in range(C)]:
             path = args.work / f"{name}_ft.npz"
-            if not path.exists():
+            if name == "single" and args.finetuned_single is not None:
+                path = args.finetuned_single
+            elif not path.exists():
                 ft, _ = finetune(d, views.take(sel), validation=0.1, steps=args.finetune_steps,
                                  progress=False)
                 ft.save(path)

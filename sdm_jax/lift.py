@@ -443,7 +443,7 @@ def _finish(state, atoms, config):
     return sol.Y, sol.result, jax.vmap(complete_rotation)(sol.R)
 
 
-_ONE_FRAME_STEPS = LiftOptions.max_iter   # a block's steps when one frame is lifted
+_ONE_FRAME_STEPS = LiftOptions.max_iter   # a block's steps when one or two frames are lifted
 
 
 def needs_lapack(atoms: alt.Atoms, beta, config: alt.Config) -> bool:
@@ -508,9 +508,10 @@ def solve_frames(Xn, w, atoms: alt.Atoms, alpha, beta, config: alt.Config, *, dt
                              cv=start[2][idx].astype(dtype))
         return st
 
-    # one frame: one program call to the end (the block stops when the frame does), not a
-    # host round trip every `block` steps
-    n_steps = _ONE_FRAME_STEPS if Xn.shape[0] == 1 else block
+    # one frame (or a frame and its mirror image): one program call to the end (the block
+    # stops when its frames do), not a host round trip every `block` steps; with nothing
+    # waiting to fill a slot, stopping early would save nothing
+    n_steps = _ONE_FRAME_STEPS if Xn.shape[0] <= 2 else block
 
     def run(state, X, w):
         return _sdm_block(state, X, w, atoms, alpha, beta, config, n_steps, unit)
