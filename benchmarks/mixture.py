@@ -32,6 +32,8 @@ from pathlib import Path
 import numpy as np
 
 RESULTS = Path(__file__).resolve().parent / "results"
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))   # `python benchmarks/mixture.py` from a checkout
 TRAIN = ("S1", "S5", "S6", "S7")
 PIPELINES = {"solver alone": {"bone_prior": None, "flip_average": False},
              "bone prior + flip average": {"bone_prior": "auto", "flip_average": True}}

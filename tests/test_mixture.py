@@ -4,11 +4,16 @@ files (skip without ../shared; slow: it learns and fine-tunes K = 16 dictionarie
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from benchmarks import mixture
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 def test_kmeans_finds_separated_clusters():
@@ -30,9 +35,11 @@ def test_mixture_quick_run(shared_dir, tmp_path):
     if not (root / "h36m" / "positions_3d_10hz.npz").is_file():
         pytest.skip("h36m/positions_3d_10hz.npz missing in the shared folder")
     out = tmp_path / "mixture.json"
-    assert mixture.main(["--data-root", str(root), "--clusters", "2", "--val-frames", "16",
-                         "--K", "16", "--learn-steps", "5", "--finetune", "--finetune-steps",
-                         "2", "--work", str(tmp_path / "work"), "--out", str(out)]) == 0
+    # as its docstring says to run it: a file, not a module
+    subprocess.run([sys.executable, "benchmarks/mixture.py", "--data-root", str(root),
+                    "--clusters", "2", "--val-frames", "16", "--K", "16", "--learn-steps", "5",
+                    "--finetune", "--finetune-steps", "2", "--work", str(tmp_path / "work"),
+                    "--out", str(out)], cwd=REPO, check=True, timeout=1200)
     doc = json.loads(out.read_text())
     rows = {(r["dictionaries"], r["pipeline"]): r for r in doc["rows"]}
     assert set(rows) == {(d, p) for d in ("one (3D-learned)", "2 clusters (3D-learned)",
