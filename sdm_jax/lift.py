@@ -132,7 +132,8 @@ class LiftOptions:
       ``True`` (``"sdm"`` or ``"sr"``, a known skeleton) or ``False``: also lift every frame's
       mirror image (u negated, left and right joints swapped; the whole pipeline, bone prior and
       depth judge included), mirror that 3D back and average it with the frame's own
-      (:func:`uses_flip_average`). Two lifts per frame; ``pose3d`` is then the mean of the two
+      (:func:`uses_flip_average`). The frames and their mirror images are lifted as one batch
+      (``2F`` frames; across processes, two lifts); ``pose3d`` is then the mean of the two
       poses, not exactly ``B c`` (the other fields stay the frame's own solve's).
     """
 
