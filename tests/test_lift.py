@@ -337,10 +337,14 @@ def test_given_proportions_and_groups(walking):
     # given proportions equal to the sequence's estimate, at its weight: the same refinement
     np.testing.assert_allclose(lift(x, d, bone_prior=props, bone_weight=10.0).pose3d,
                                lift(x, d, bone_prior="sequence").pose3d, rtol=1e-5, atol=1e-3)
-    # two people, each its own estimate: the same as lifting each alone
+    # two people, each its own estimate: the same as lifting each alone. In float64: 16 and 32
+    # frames run the refinement in programs of 16 and 64 slots, and its 800 step-size tests
+    # can turn float32 rounding into a millimetre
     two = np.concatenate([x[:16], x[16:]])
-    both = lift(two, d, bone_prior="sequence", bone_groups=np.repeat(["a", "b"], 16))
-    alone = lift(x[16:], d, bone_prior="sequence")
+    with jax.enable_x64(True):
+        both = lift(two, d, bone_prior="sequence", bone_groups=np.repeat(["a", "b"], 16),
+                    dtype=jnp.float64)
+        alone = lift(x[16:], d, bone_prior="sequence", dtype=jnp.float64)
     np.testing.assert_allclose(both.pose3d[16:], alone.pose3d, rtol=1e-5, atol=1e-3)
 
 
