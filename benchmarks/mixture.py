@@ -1,7 +1,7 @@
 """A mixture of SDM dictionaries, one per pose cluster, on the Human3.6M validation subject.
 
     python benchmarks/mixture.py --data-root ../shared/data [--clusters 4 2 8] [--finetune
-        [--finetuned-single FILE]] [--val-frames 2000] [--work DIR]
+        [--finetuned-single FILE] [--start]] [--val-frames 2000] [--work DIR]
 
 The training poses (S1 S5 S6 S7, every frame) are normalised as ``sdm learn`` does and split
 into ``C`` clusters by k-means (k-means++ start, seed 0, 30 Lloyd iterations, on the
@@ -15,8 +15,12 @@ recipe (``bone_prior="auto", flip_average=True``). With ``--finetune`` the contr
 ``C = --clusters[0]`` dictionaries are also fine-tuned (``sdm finetune``'s Human3.6M recipe,
 virtual cameras; each cluster's on the views of its own poses, a view going to the cluster
 nearest its pose in the canonical frame) and compared the same way: 10-16 minutes of
-fine-tuning per dictionary on 2 cores (``--finetuned-single`` gives the control's). S9 is never
-read. Results: ``benchmarks/results/mixture.{json,md}``.
+fine-tuning per dictionary on 2 cores (``--finetuned-single`` gives the control's). With
+``--start`` those fine-tuned dictionaries also get a start network and a depth judge
+(:func:`sdm_jax.finetune.fit_start`, as ``sdm learn-start``; about 30 s each) and are compared
+with ``sdm eval``'s test-time steps, from the learned and from the mean-shape start. Every row
+also reports the dictionary of the cluster nearest each frame's true pose (what a perfect
+2D classifier of clusters would choose). S9 is never read. Results: ``benchmarks/results/mixture.{json,md}``.
 """
 
 from __future__ import annotations
@@ -37,6 +41,12 @@ sys.path.insert(0, str(REPO))   # `python benchmarks/mixture.py` from a checkout
 TRAIN = ("S1", "S5", "S6", "S7")
 PIPELINES = {"solver alone": {"bone_prior": None, "flip_average": False},
              "bone prior + flip average": {"bone_prior": "auto", "flip_average": True}}
+#: with --start: every dictionary has its start network and depth judge (``fit_start``), and
+#: the lift runs with the recipe's test-time steps, as ``sdm eval`` does
+START_PIPELINES = {"learned start, judge, bone prior, flip average": {"init": "auto",
+                                                                      "flip_average": True},
+                   "mean-shape start, judge, bone prior, flip average": {"init": "mean",
+                                                                         "flip_average": True}}
 
 
 def kmeans(X, C: int, seed: int = 0, iters: int = 30):
@@ -80,7 +90,7 @@ def lift_all(ps, dictionaries, pipeline):
 
     objs, errs = [], []
     for d in dictionaries:
-        res = lift(ps.x2d, d, init="mean", **pipeline)
+        res = lift(ps.x2d, d, **{"init": "mean", **pipeline})
         objs.append(res.objective)
         errs.append(np.asarray(pa_mpjpe(res.pose3d_camera, ps.gt3d)))
     return np.array(objs), np.array(errs)
@@ -94,18 +104,23 @@ def summary(err, actions) -> dict:
             "frame_mean": float(np.mean(err))}
 
 
-def compare(ps, single, mixtures: dict, label: str) -> list[dict]:
+def compare(ps, single, mixtures: dict, label: str, truth: dict,
+            pipelines: dict = PIPELINES) -> list[dict]:
+    """Rows of the table; ``truth[C]`` ``(F,)``: the cluster nearest each validation frame's
+    true pose (the choice a perfect 2D classifier of clusters would make)."""
     rows = []
-    for name, pipeline in PIPELINES.items():
+    for name, pipeline in pipelines.items():
         _, e0 = lift_all(ps, [single], pipeline)
         rows.append({"dictionaries": f"one ({label})", "pipeline": name,
                      "chosen": summary(e0[0], ps.actions)})
         for C, ds in mixtures.items():
             obj, err = lift_all(ps, ds, pipeline)
-            pick = obj.argmin(0)
+            pick, n = obj.argmin(0), np.arange(err.shape[1])
             rows.append({"dictionaries": f"{C} clusters ({label})", "pipeline": name,
-                         "chosen": summary(err[pick, np.arange(err.shape[1])], ps.actions),
+                         "chosen": summary(err[pick, n], ps.actions),
+                         "true_cluster": summary(err[truth[C], n], ps.actions),
                          "oracle": summary(err.min(0), ps.actions),
+                         "picks_true_cluster": float(np.mean(pick == truth[C])),
                          "picked": np.bincount(pick, minlength=C).tolist()})
             print(rows[-1], flush=True)
     return rows
@@ -115,16 +130,21 @@ def markdown(res: dict) -> str:
     lines = ["# A mixture of dictionaries per pose cluster (Human3.6M validation)", "",
              f"Command: `{res['command']}`; {res['hardware']}; {res['date']}.", "",
              res["setting"], "",
-             "| dictionaries | pipeline | lowest objective kept | oracle | frames per cluster |",
-             "|---|---|---|---|---|"]
+             ("| dictionaries | pipeline | lowest objective kept | true pose's cluster | oracle "
+              "| frames per cluster (kept lift) | kept from the true cluster |"),
+             "|---|---|---|---|---|---|---|"]
     for r in res["rows"]:
         f = lambda s: f"{s['action_average']:.2f} ({s['frame_mean']:.2f})"
-        oracle = f(r["oracle"]) if "oracle" in r else "-"
+        cells = [f(r[k]) if k in r else "-" for k in ("chosen", "true_cluster", "oracle")]
         picked = " / ".join(map(str, r["picked"])) if "picked" in r else "-"
-        lines.append(f"| {r['dictionaries']} | {r['pipeline']} | {f(r['chosen'])} | {oracle} | "
-                     f"{picked} |")
-    lines += ["", ("PA-MPJPE action average, frame mean in brackets, mm. Cluster sizes "
-                   f"(training poses): {res['cluster_sizes']}."), ""]
+        share = f"{100 * r['picks_true_cluster']:.1f} %" if "picks_true_cluster" in r else "-"
+        lines.append(f"| {r['dictionaries']} | {r['pipeline']} | {' | '.join(cells)} | "
+                     f"{picked} | {share} |")
+    lines += ["", ("PA-MPJPE action average, frame mean in brackets, mm. \"True pose's "
+                   "cluster\": each frame lifted by the dictionary of the cluster nearest its "
+                   "ground-truth pose, what a perfect 2D classifier of clusters would choose; "
+                   "\"oracle\": the lowest error of the lifts. Cluster sizes (training poses): "
+                   f"{res['cluster_sizes']}."), ""]
     return "\n".join(lines)
 
 
@@ -142,14 +162,24 @@ def main(argv=None) -> int:
     ap.add_argument("--finetuned-single", type=Path, default=None,
                     help="the control fine-tuned already (`sdm finetune --subjects S1 S5 S6 S7` "
                          "from `sdm learn --subjects S1 S5 S6 S7`), instead of fine-tuning it")
+    ap.add_argument("--start", action="store_true",
+                    help="with --finetune: give the fine-tuned control and the clusters' "
+                         "dictionaries a start network and a depth judge (sdm learn-start's "
+                         "fit_start) and compare them with the test-time steps of sdm eval")
+    ap.add_argument("--start-steps", type=int, default=None,
+                    help="Adam steps of those networks (default: fit_start's)")
+    ap.add_argument("--start-views", type=int, default=None,
+                    help="at most this many training views for them (default: all)")
     ap.add_argument("--work", type=Path, default=Path("/tmp/sdm_mixture"),
                     help="fine-tuned dictionaries are kept here and reused")
     ap.add_argument("--out", type=Path, default=RESULTS / "mixture.json")
     args = ap.parse_args(argv)
+    if args.start and not args.finetune:
+        ap.error("--start needs --finetune")
 
     from benchmarks import _report
     from sdm_jax import Dictionary, protocols
-    from sdm_jax.finetune import finetune
+    from sdm_jax.finetune import finetune, fit_start
     from sdm_jax.learn import prepare_training_poses
     from sdm_jax.recipes import FINETUNE_RECIPES, load_training_poses, recipe, tuned_hyperparameters
 
@@ -165,13 +195,18 @@ def main(argv=None) -> int:
                                   subjects=["S8"], max_frames=args.val_frames)
     t0 = time.time()
     single = learn(poses, skeleton, r, alpha, beta, args.learn_steps, args.K)
-    clusters, mixtures = {}, {}
+    # the validation frames' true poses in the training poses' frame, for the true-cluster row
+    Dval, _ = prepare_training_poses(ps.gt3d, reference=np.asarray(info_all["mean_shape"]),
+                                     skeleton=skeleton)
+    Xval = np.asarray(Dval, np.float64).reshape(len(Dval), -1)
+    clusters, mixtures, truth = {}, {}, {}
     for C in args.clusters:
         labels, centres = kmeans(X, C)
         clusters[C] = (labels, centres)
+        truth[C] = nearest(Xval, centres)
         mixtures[C] = [learn(poses[labels == c], skeleton, r, alpha, beta, args.learn_steps,
                              args.K) for c in range(C)]
-    rows = compare(ps, single, mixtures, "3D-learned")
+    rows = compare(ps, single, mixtures, "3D-learned", truth)
     if args.finetune:
         C = args.clusters[0]
         args.work.mkdir(parents=True, exist_ok=True)
@@ -191,7 +226,21 @@ def main(argv=None) -> int:
                                  progress=False)
                 ft.save(path)
             tuned.append(Dictionary.load(path))
-        rows += compare(ps, tuned[0], {C: tuned[1:]}, "fine-tuned")
+        rows += compare(ps, tuned[0], {C: tuned[1:]}, "fine-tuned", truth)
+        if args.start:
+            fit = {k: v for k, v in (("steps", args.start_steps),
+                                     ("max_frames", args.start_views)) if v is not None}
+            started = []
+            for path in [args.finetuned_single or args.work / "single_ft.npz"] + [
+                    args.work / f"c{C}_{c}_ft.npz" for c in range(C)]:
+                out = args.work / f"{Path(path).stem}_start.npz"
+                if not out.exists():
+                    d, _ = fit_start(Dictionary.load(path), str(data), protocol="h36m",
+                                     subjects=list(TRAIN), **fit)
+                    d.save(out)
+                started.append(Dictionary.load(out))
+            rows += compare(ps, started[0], {C: started[1:]}, "fine-tuned, start and judge",
+                            truth, START_PIPELINES)
     doc = {"command": " ".join(["python benchmarks/mixture.py", *(argv or sys.argv[1:])]),
            "hardware": f"{os.cpu_count()}-core {platform.machine()} CPU",
            "date": datetime.date.today().isoformat(),

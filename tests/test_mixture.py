@@ -38,17 +38,28 @@ def test_mixture_quick_run(shared_dir, tmp_path):
     # as its docstring says to run it: a file, not a module
     subprocess.run([sys.executable, "benchmarks/mixture.py", "--data-root", str(root),
                     "--clusters", "2", "--val-frames", "16", "--K", "16", "--learn-steps", "5",
-                    "--finetune", "--finetune-steps", "2", "--work", str(tmp_path / "work"),
+                    "--finetune", "--finetune-steps", "2", "--start", "--start-steps", "2",
+                    "--start-views", "200", "--work", str(tmp_path / "work"),
                     "--out", str(out)], cwd=REPO, check=True, timeout=1200)
     doc = json.loads(out.read_text())
     rows = {(r["dictionaries"], r["pipeline"]): r for r in doc["rows"]}
+    started = ("one (fine-tuned, start and judge)", "2 clusters (fine-tuned, start and judge)")
     assert set(rows) == {(d, p) for d in ("one (3D-learned)", "2 clusters (3D-learned)",
                                           "one (fine-tuned)", "2 clusters (fine-tuned)")
-                         for p in mixture.PIPELINES}
+                         for p in mixture.PIPELINES} | {
+        (d, p) for d in started for p in mixture.START_PIPELINES}
     for (d, _), r in rows.items():
         assert np.isfinite(r["chosen"]["action_average"])
         if "clusters" in d:
-            assert r["oracle"]["frame_mean"] <= r["chosen"]["frame_mean"] + 1e-9
+            for kept in ("chosen", "true_cluster"):
+                assert r["oracle"]["frame_mean"] <= r[kept]["frame_mean"] + 1e-9
             assert sum(r["picked"]) == 16
+            assert 0.0 <= r["picks_true_cluster"] <= 1.0
+    # the started dictionaries were written with their networks, the others not
+    work = tmp_path / "work"
+    assert {p.name for p in work.glob("*_start.npz")} == {
+        "single_ft_start.npz", "c2_0_ft_start.npz", "c2_1_ft_start.npz"}
+    from sdm_jax import Dictionary
+    assert Dictionary.load(work / "c2_1_ft_start.npz").camera_start is not None
     assert sum(doc["cluster_sizes"]["2"]) > 1000
     assert "| 2 clusters (fine-tuned) |" in out.with_suffix(".md").read_text()
