@@ -245,7 +245,8 @@ def main(argv=None) -> int:
            "hardware": f"{os.cpu_count()}-core {platform.machine()} CPU",
            "date": datetime.date.today().isoformat(),
            "setting": (f"Training: {desc}. Validation: {ps.num_frames} S8 frames, studio "
-                       "cameras, ground-truth 2D, mean-shape start of each dictionary, alpha "
+                       "cameras, ground-truth 2D, mean-shape start of each dictionary unless "
+                       "the pipeline says otherwise, alpha "
                        f"{alpha:g}, beta {beta:g}. {time.time() - t0:.0f} s."),
            "cluster_sizes": {C: np.bincount(lab, minlength=C).tolist()
                              for C, (lab, _) in clusters.items()},

@@ -119,7 +119,9 @@ class LiftOptions:
       recorded by :func:`~sdm_jax.learn.prepare_training_poses`): a population prior for
       single images. Needs the dictionary's skeleton and ``method`` ``"sdm"`` or ``"sr"``.
     bone_weight: the prior's weight (normalised units); ``None``: :data:`BONE_WEIGHTS`, by the
-      kind of prior.
+      kind of prior. bone_iterations: MFISTA iterations of each of the refinement's code
+      updates (:data:`sdm_jax.solvers.bones.ITERATIONS`; fewer trade accuracy for time,
+      docs/performance.md).
     depth_order: ``"auto"`` (the default: with ``method="sdm"``, when the dictionary holds a
       depth-order network, :mod:`sdm_jax.depth`), ``True`` (required; ``"sdm"`` or ``"sr"``) or
       ``False``: after the solve (and the bone prior), flip the bones whose depth sign the
@@ -155,6 +157,7 @@ class LiftOptions:
     gather: bool = True
     bone_prior: object = "auto"
     bone_weight: float | None = None
+    bone_iterations: int = bones.ITERATIONS
     depth_order: object = "auto"
     depth_threshold: float | None = None
     flip_average: object = "auto"
@@ -204,6 +207,7 @@ class LiftOptions:
             block=positive_int(block, "block"),
             n_starts=positive_int(self.n_starts, "n_starts"),
             n_bases=positive_int(self.n_bases, "n_bases"),
+            bone_iterations=positive_int(self.bone_iterations, "bone_iterations"),
             threads=(engine.default_threads() if self.threads is None
                      else positive_int(self.threads, "threads")),
             working_set=(None if self.working_set is None
@@ -889,11 +893,12 @@ def _with_depth_order(res: LiftResult, X, w, dictionary, opts: LiftOptions) -> L
     return _with_camera_pose(res, Z)
 
 
-@jit(static_argnames=("unit",))
-def _bone_frames(X, w, R, cu, cv, props, atoms, alpha, beta, D, weight, step, unit):
+@jit(static_argnames=("unit", "iterations"))
+def _bone_frames(X, w, R, cu, cv, props, atoms, alpha, beta, D, weight, step, unit, iterations):
     def one(x, wi, r, u, v, p):
         S = None if unit else residual_operator(wi)
-        return bones.refine(x, S, r, u, v, atoms, alpha, beta, D, p, weight, step)
+        return bones.refine(x, S, r, u, v, atoms, alpha, beta, D, p, weight, step,
+                            iterations=iterations)
     return jax.vmap(one)(X, w, R, cu, cv, props)
 
 
@@ -920,7 +925,7 @@ def _with_bone_prior(res: LiftResult, X, w, dictionary, alpha, beta, method, opt
     unit = bool(np.all(w == 1))
     scalars = [jnp.asarray(v, dtype) for v in (alpha, beta, opts.bone_weight, step)]
     fn = lambda *a: _bone_frames(*a, atoms, scalars[0], scalars[1], D.astype(dtype), scalars[2],
-                                 scalars[3], unit)
+                                 scalars[3], unit, opts.bone_iterations)
     # the solver's bucket sizes: each slot runs the whole refinement, so a few frames should
     # not fill the 64 slots of map_chunks' smallest bucket
     R, cu, cv, obj = engine.map_chunks(

@@ -1,0 +1,127 @@
+"""What the bone prior's refinement costs and what fewer of its iterations lose.
+
+    python -m benchmarks.bone_budget --dictionary D.npz --data positions_3d_10hz.npz
+        --cameras cameras.h5 [--subjects S8] [--frames 2000] [--iterations 25 50 100 200]
+        [--flip-average auto|on|off] [--repeats 30]
+
+For each ``bone_iterations`` (MFISTA iterations of each of the refinement's four code updates,
+``LiftOptions.bone_iterations``; the default is :data:`sdm_jax.solvers.bones.ITERATIONS`) the
+validation frames are scored with the dictionary's defaults otherwise (``protocols.evaluate``:
+learned start, depth judge, flip average as the dictionary records them) and timed once
+compiled; one frame is timed too (median of ``--repeats`` calls). A row without the prior
+(``bone_prior=None``) gives what the refinement costs. ``--bone-prior`` chooses the prior
+(default the dictionary's, ``auto``), ``--flip-average`` the flip average. Results:
+``benchmarks/results/bone_budget.{json,md}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks import _report
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def one_frame_ms(x, d, repeats: int, **options) -> float:
+    """Median milliseconds of ``lift`` on one frame of ``x`` ``(F, 2, P)`` once compiled (the
+    frames taken in turn)."""
+    from sdm_jax import lift
+
+    lift(x[:1], d, **options)
+    ms = []
+    for i in range(repeats):
+        t = time.perf_counter()
+        lift(x[i % len(x)][None], d, **options)
+        ms.append(1e3 * (time.perf_counter() - t))
+    return float(np.median(ms))
+
+
+def measure(ps, d, options: dict, repeats: int) -> dict:
+    from sdm_jax import protocols
+
+    protocols.evaluate(ps, d, lift_options=options)         # compiles this setting's programs
+    r = protocols.evaluate(ps, d, lift_options=options)
+    return {"options": dict(options),
+            "action_average_mm": r["action_average"]["pa_mpjpe_mm"],
+            "frame_mean_mm": r["pa_mpjpe_mm"], "lift_s": r["lift_time_s"],
+            "one_frame_ms": one_frame_ms(ps.x2d, d, repeats, **options)}
+
+
+def markdown(res: dict) -> str:
+    lines = ["# The bone prior's refinement: iterations against accuracy and time", "",
+             f"Command: `{res['command']}`; {res['hardware']}; {res['date']}.", "",
+             res["setting"], "",
+             ("| bone prior | iterations per code update | PA-MPJPE action average (frame "
+              f"mean) | {res['frames']} frames, s | one frame, ms |"), "|---|---|---|---|---|"]
+    for r in res["rows"]:
+        o = r["options"]
+        its = o.get("bone_iterations", "-") if o.get("bone_prior", "") is not None else "-"
+        lines.append(f"| {o.get('bone_prior', 'auto')} | {its} | {r['action_average_mm']:.2f} "
+                     f"({r['frame_mean_mm']:.2f}) | {r['lift_s']:.1f} | "
+                     f"{r['one_frame_ms']:.1f} |")
+    return "\n".join(lines + [""])
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--dictionary", type=Path, required=True)
+    ap.add_argument("--protocol", default="h36m")
+    ap.add_argument("--data", type=Path, required=True)
+    ap.add_argument("--cameras", type=Path, default=None)
+    ap.add_argument("--subjects", nargs="+", default=None,
+                    help="validation subjects (default S8), cmu: one split (default train)")
+    ap.add_argument("--frames", type=int, default=2000)
+    ap.add_argument("--iterations", type=int, nargs="+", default=[25, 50, 100, 200])
+    ap.add_argument("--bone-prior", default="auto")
+    ap.add_argument("--flip-average", choices=("auto", "on", "off"), default="auto",
+                    help="the flip average (default: as the dictionary records)")
+    ap.add_argument("--repeats", type=int, default=30)
+    ap.add_argument("--out", type=Path, default=RESULTS / "bone_budget.json")
+    args = ap.parse_args(argv)
+    if min(args.iterations) < 1 or args.frames < 1 or args.repeats < 1:
+        ap.error("--iterations, --frames and --repeats must be positive")
+
+    from sdm_jax import Dictionary, protocols
+
+    d = Dictionary.load(args.dictionary)
+    kw = {"cameras": str(args.cameras)} if args.cameras is not None else {}
+    if args.protocol == "cmu":
+        args.subjects = args.subjects or ["train"]
+        kw["split"] = args.subjects[0]
+    else:
+        args.subjects = kw["subjects"] = args.subjects or ["S8"]
+    ps = protocols.build_protocol(args.protocol, data=str(args.data), max_frames=args.frames,
+                                  **kw)
+    flip = {"auto": {}, "on": {"flip_average": True}, "off": {"flip_average": False}}[
+        args.flip_average]
+    rows = [measure(ps, d, {"bone_prior": None, **flip}, args.repeats)]
+    for n in args.iterations:
+        rows.append(measure(ps, d, {"bone_prior": args.bone_prior, "bone_iterations": n,
+                                    **flip}, args.repeats))
+        print(rows[-1], flush=True)
+    doc = {"command": " ".join(["python -m benchmarks.bone_budget",
+                                *(sys.argv[1:] if argv is None else argv)]),
+           "hardware": f"{os.cpu_count()}-core {platform.machine()} CPU",
+           "date": datetime.date.today().isoformat(), "frames": ps.num_frames,
+           "setting": (f"{ps.num_frames} {args.protocol} frames of {', '.join(args.subjects)}, "
+                       f"ground-truth 2D; dictionary `{args.dictionary.name}`, flip average "
+                       f"{args.flip_average}, its defaults otherwise (start, depth judge). Times "
+                       "once compiled: the "
+                       "lift of every frame, and one frame (median of "
+                       f"{args.repeats} calls)."),
+           "rows": rows}
+    _report.write(doc, args.out, markdown)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
