@@ -897,8 +897,11 @@ def _with_depth_order(res: LiftResult, X, w, dictionary, opts: LiftOptions) -> L
 def _bone_frames(X, w, R, cu, cv, props, atoms, alpha, beta, D, weight, step, unit, iterations):
     def one(x, wi, r, u, v, p):
         S = None if unit else residual_operator(wi)
-        return bones.refine(x, S, r, u, v, atoms, alpha, beta, D, p, weight, step,
-                            iterations=iterations)
+        R1, cu1, cv1, F = bones.refine(x, S, r, u, v, atoms, alpha, beta, D, p, weight, step,
+                                       iterations=iterations)
+        # the pose and full rotation in the same program: as eager vmaps after it, they cost
+        # more than a frame's refinement (docs/performance.md)
+        return R1, cu1, cv1, F, alt.shape(atoms, cu1, cv1), complete_rotation(R1)
     return jax.vmap(one)(X, w, R, cu, cv, props)
 
 
@@ -923,17 +926,15 @@ def _with_bone_prior(res: LiftResult, X, w, dictionary, alpha, beta, method, opt
     Xn = ((X - res.centre[:, :, None]) / res.scale[:, None, None]).astype(dtype)
     step = bones.initial_step(atoms, D, beta, opts.bone_weight)
     unit = bool(np.all(w == 1))
-    scalars = [jnp.asarray(v, dtype) for v in (alpha, beta, opts.bone_weight, step)]
+    scalars = [np.asarray(v, dtype) for v in (alpha, beta, opts.bone_weight, step)]
     fn = lambda *a: _bone_frames(*a, atoms, scalars[0], scalars[1], D.astype(dtype), scalars[2],
                                  scalars[3], unit, opts.bone_iterations)
     # the solver's bucket sizes: each slot runs the whole refinement, so a few frames should
     # not fill the 64 slots of map_chunks' smallest bucket
-    R, cu, cv, obj = engine.map_chunks(
+    R, cu, cv, obj, Y, Q = engine.map_chunks(
         fn, (Xn, w.astype(dtype), res.rotation, res.coef_sparse, res.coef_dense,
              per.astype(dtype)), opts.batch_size, progress="bone prior" if progress else None,
         smallest=16)
-    Y = jax.vmap(alt.shape, in_axes=(None, 0, 0))(atoms, cu, cv)
-    Q = jax.vmap(complete_rotation)(R)
     return _result(np.asarray(Y), np.asarray(Q), R, cu, cv, obj, res.iterations, res.converged,
                    res.result, res.scale, res.centre, dtype)
 
