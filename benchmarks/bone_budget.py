@@ -2,7 +2,7 @@
 
     python -m benchmarks.bone_budget --dictionary D.npz --data positions_3d_10hz.npz
         --cameras cameras.h5 [--subjects S8] [--frames 2000] [--iterations 25 50 100 200]
-        [--flip-average auto|on|off] [--repeats 30]
+        [--flip-average auto|on|off] [--repeats 30] [--rounds 2]
 
 For each ``bone_iterations`` (MFISTA iterations of each of the refinement's four code updates,
 ``LiftOptions.bone_iterations``; the default is :data:`sdm_jax.solvers.bones.ITERATIONS`) the
@@ -56,6 +56,18 @@ def measure(ps, d, options: dict, repeats: int) -> dict:
             "one_frame_ms": one_frame_ms(ps.x2d, d, repeats, **options)}
 
 
+def best_of(rounds: list[list[dict]]) -> list[dict]:
+    """Each setting's row with the lowest of its times over the rounds (the machine's speed
+    drifts between minutes; the errors are the same in every round)."""
+    rows = []
+    for same in zip(*rounds, strict=True):
+        row = dict(same[0])
+        for k in ("lift_s", "one_frame_ms"):
+            row[k] = min(r[k] for r in same)
+        rows.append(row)
+    return rows
+
+
 def markdown(res: dict) -> str:
     lines = ["# The bone prior's refinement: iterations against accuracy and time", "",
              f"Command: `{res['command']}`; {res['hardware']}; {res['date']}.", "",
@@ -85,10 +97,12 @@ def main(argv=None) -> int:
     ap.add_argument("--flip-average", choices=("auto", "on", "off"), default="auto",
                     help="the flip average (default: as the dictionary records)")
     ap.add_argument("--repeats", type=int, default=30)
+    ap.add_argument("--rounds", type=int, default=2,
+                    help="every setting is measured once per round; each time is the lowest")
     ap.add_argument("--out", type=Path, default=RESULTS / "bone_budget.json")
     args = ap.parse_args(argv)
-    if min(args.iterations) < 1 or args.frames < 1 or args.repeats < 1:
-        ap.error("--iterations, --frames and --repeats must be positive")
+    if min(args.iterations) < 1 or min(args.frames, args.repeats, args.rounds) < 1:
+        ap.error("--iterations, --frames, --repeats and --rounds must be positive")
 
     from sdm_jax import Dictionary, protocols
 
@@ -103,11 +117,13 @@ def main(argv=None) -> int:
                                   **kw)
     flip = {"auto": {}, "on": {"flip_average": True}, "off": {"flip_average": False}}[
         args.flip_average]
-    rows = [measure(ps, d, {"bone_prior": None, **flip}, args.repeats)]
-    for n in args.iterations:
-        rows.append(measure(ps, d, {"bone_prior": args.bone_prior, "bone_iterations": n,
-                                    **flip}, args.repeats))
-        print(rows[-1], flush=True)
+    settings = [{"bone_prior": None, **flip}] + [
+        {"bone_prior": args.bone_prior, "bone_iterations": n, **flip} for n in args.iterations]
+    rounds = []
+    for _ in range(args.rounds):
+        rounds.append([measure(ps, d, o, args.repeats) for o in settings])
+        print(rounds[-1], flush=True)
+    rows = best_of(rounds)
     doc = {"command": " ".join(["python -m benchmarks.bone_budget",
                                 *(sys.argv[1:] if argv is None else argv)]),
            "hardware": f"{os.cpu_count()}-core {platform.machine()} CPU",
@@ -115,9 +131,8 @@ def main(argv=None) -> int:
            "setting": (f"{ps.num_frames} {args.protocol} frames of {', '.join(args.subjects)}, "
                        f"ground-truth 2D; dictionary `{args.dictionary.name}`, flip average "
                        f"{args.flip_average}, its defaults otherwise (start, depth judge). Times "
-                       "once compiled: the "
-                       "lift of every frame, and one frame (median of "
-                       f"{args.repeats} calls)."),
+                       "once compiled: the lift of every frame, and one frame (median of "
+                       f"{args.repeats} calls), the lower of {args.rounds} rounds."),
            "rows": rows}
     _report.write(doc, args.out, markdown)
     return 0

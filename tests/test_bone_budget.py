@@ -50,6 +50,15 @@ def test_markdown_reads_the_rows():
     assert "| auto | 50 | 42.10 (41.50) | 2.0 | 12.5 |" in md
 
 
+def test_best_of_keeps_each_settings_lowest_times():
+    a = [{"options": {"k": 1}, "action_average_mm": 40.0, "lift_s": 3.0, "one_frame_ms": 9.0},
+         {"options": {"k": 2}, "action_average_mm": 41.0, "lift_s": 1.0, "one_frame_ms": 5.0}]
+    b = [dict(a[0], lift_s=2.0, one_frame_ms=11.0), dict(a[1], lift_s=4.0, one_frame_ms=4.0)]
+    rows = bone_budget.best_of([a, b])
+    assert [(r["lift_s"], r["one_frame_ms"]) for r in rows] == [(2.0, 9.0), (1.0, 4.0)]
+    assert rows[0]["action_average_mm"] == 40.0 and a[0]["lift_s"] == 3.0
+
+
 def test_refuses_a_zero_budget(tmp_path):
     with pytest.raises(SystemExit):
         bone_budget.main(["--dictionary", "x.npz", "--data", "y.npz", "--iterations", "0"])
@@ -65,7 +74,7 @@ def test_quick_run_on_cmu(shared_dir, tmp_path):
     assert bone_budget.main(["--dictionary", str(path), "--protocol", "cmu", "--data",
                              str(data), "--subjects", "train", "--frames", "12",
                              "--iterations", "2", "50", "--bone-prior", "sequence",
-                             "--repeats", "2", "--out", str(out)]) == 0
+                             "--repeats", "2", "--rounds", "1", "--out", str(out)]) == 0
     doc = json.loads(out.read_text())
     assert [r["options"].get("bone_iterations") for r in doc["rows"]] == [None, 2, 50]
     for r in doc["rows"]:
