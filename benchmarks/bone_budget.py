@@ -8,10 +8,10 @@ For each ``bone_iterations`` (MFISTA iterations of each of the refinement's four
 ``LiftOptions.bone_iterations``; the default is :data:`sdm_jax.solvers.bones.ITERATIONS`) the
 validation frames are scored with the dictionary's defaults otherwise (``protocols.evaluate``:
 learned start, depth judge, flip average as the dictionary records them) and timed once
-compiled; one frame is timed too (median of ``--repeats`` calls). A row without the prior
-(``bone_prior=None``) gives what the refinement costs. ``--bone-prior`` chooses the prior
-(default the dictionary's, ``auto``), ``--flip-average`` the flip average. Results:
-``benchmarks/results/bone_budget.{json,md}``.
+compiled; one frame is timed too (median of ``--repeats`` calls, the settings alternating
+call by call). A row without the prior (``bone_prior=None``) gives what the refinement costs.
+``--bone-prior`` chooses the prior (default the dictionary's, ``auto``), ``--flip-average`` the
+flip average. Results: ``benchmarks/results/bone_budget.{json,md}``.
 """
 
 from __future__ import annotations
@@ -31,29 +31,31 @@ from benchmarks import _report
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
-def one_frame_ms(x, d, repeats: int, **options) -> float:
-    """Median milliseconds of ``lift`` on one frame of ``x`` ``(F, 2, P)`` once compiled (the
-    frames taken in turn)."""
+def one_frame_ms(x, d, settings: list[dict], repeats: int) -> list[float]:
+    """Median milliseconds of ``lift`` on one frame of ``x`` ``(F, 2, P)`` once compiled, per
+    setting: the frames are taken in turn and the settings alternate call by call, so a drift
+    of the machine's speed reaches every setting alike."""
     from sdm_jax import lift
 
-    lift(x[:1], d, **options)
-    ms = []
+    for options in settings:
+        lift(x[:1], d, **options)
+    ms = [[] for _ in settings]
     for i in range(repeats):
-        t = time.perf_counter()
-        lift(x[i % len(x)][None], d, **options)
-        ms.append(1e3 * (time.perf_counter() - t))
-    return float(np.median(ms))
+        for options, out in zip(settings, ms, strict=True):
+            t = time.perf_counter()
+            lift(x[i % len(x)][None], d, **options)
+            out.append(1e3 * (time.perf_counter() - t))
+    return [float(np.median(m)) for m in ms]
 
 
-def measure(ps, d, options: dict, repeats: int) -> dict:
+def measure(ps, d, options: dict) -> dict:
     from sdm_jax import protocols
 
     protocols.evaluate(ps, d, lift_options=options)         # compiles this setting's programs
     r = protocols.evaluate(ps, d, lift_options=options)
     return {"options": dict(options),
             "action_average_mm": r["action_average"]["pa_mpjpe_mm"],
-            "frame_mean_mm": r["pa_mpjpe_mm"], "lift_s": r["lift_time_s"],
-            "one_frame_ms": one_frame_ms(ps.x2d, d, repeats, **options)}
+            "frame_mean_mm": r["pa_mpjpe_mm"], "lift_s": r["lift_time_s"]}
 
 
 def best_of(rounds: list[list[dict]]) -> list[dict]:
@@ -121,8 +123,11 @@ def main(argv=None) -> int:
         {"bone_prior": args.bone_prior, "bone_iterations": n, **flip} for n in args.iterations]
     rounds = []
     for _ in range(args.rounds):
-        rounds.append([measure(ps, d, o, args.repeats) for o in settings])
-        print(rounds[-1], flush=True)
+        rows = [measure(ps, d, o) for o in settings]
+        for r, ms in zip(rows, one_frame_ms(ps.x2d, d, settings, args.repeats), strict=True):
+            r["one_frame_ms"] = ms
+        rounds.append(rows)
+        print(rows, flush=True)
     rows = best_of(rounds)
     doc = {"command": " ".join(["python -m benchmarks.bone_budget",
                                 *(sys.argv[1:] if argv is None else argv)]),
