@@ -18,6 +18,13 @@ def write(doc: dict, out: Path, markdown: Callable[[dict], str]) -> None:
     print(text)
 
 
+def heading(title: str, res: dict) -> list[str]:
+    """A results document's first lines: the title, then the command, hardware and date of
+    ``res`` (its ``command``, ``hardware`` and ``date``), each followed by a blank line."""
+    return [f"# {title}", "", f"Command: `{res['command']}`; {res['hardware']}; {res['date']}.",
+            ""]
+
+
 def short_rev(path: Path) -> str:
     """The short commit hash of the checkout at ``path`` (``"?"`` outside git)."""
     return subprocess.run(["git", "-C", str(path), "rev-parse", "--short", "HEAD"],

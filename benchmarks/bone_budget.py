@@ -71,8 +71,8 @@ def best_of(rounds: list[list[dict]]) -> list[dict]:
 
 
 def markdown(res: dict) -> str:
-    lines = ["# The bone prior's refinement: iterations against accuracy and time", "",
-             f"Command: `{res['command']}`; {res['hardware']}; {res['date']}.", "",
+    lines = [*_report.heading("The bone prior's refinement: iterations against accuracy and "
+                              "time", res),
              res["setting"], "",
              ("| bone prior | iterations per code update | PA-MPJPE action average (frame "
               f"mean) | {res['frames']} frames, s | one frame, ms |"), "|---|---|---|---|---|"]

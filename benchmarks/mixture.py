@@ -38,6 +38,9 @@ import numpy as np
 RESULTS = Path(__file__).resolve().parent / "results"
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))   # `python benchmarks/mixture.py` from a checkout
+# found through the line above when run as a file
+from benchmarks import _report
+
 TRAIN = ("S1", "S5", "S6", "S7")
 PIPELINES = {"solver alone": {"bone_prior": None, "flip_average": False},
              "bone prior + flip average": {"bone_prior": "auto", "flip_average": True}}
@@ -127,8 +130,8 @@ def compare(ps, single, mixtures: dict, label: str, truth: dict,
 
 
 def markdown(res: dict) -> str:
-    lines = ["# A mixture of dictionaries per pose cluster (Human3.6M validation)", "",
-             f"Command: `{res['command']}`; {res['hardware']}; {res['date']}.", "",
+    lines = [*_report.heading("A mixture of dictionaries per pose cluster (Human3.6M "
+                              "validation)", res),
              res["setting"], "",
              ("| dictionaries | pipeline | lowest objective kept | true pose's cluster | oracle "
               "| frames per cluster (kept lift) | kept from the true cluster |"),
@@ -177,7 +180,6 @@ def main(argv=None) -> int:
     if args.start and not args.finetune:
         ap.error("--start needs --finetune")
 
-    from benchmarks import _report
     from sdm_jax import Dictionary, protocols
     from sdm_jax.finetune import finetune, fit_start
     from sdm_jax.learn import prepare_training_poses
