@@ -8,13 +8,12 @@ import numpy as np
 import pytest
 
 from benchmarks import bone_budget
+from benchmarks.cold_start import EXAMPLE
 from sdm_jax import Dictionary, lift
 from sdm_jax.solvers import bones
 
 
 def _frames():
-    from benchmarks.cold_start import EXAMPLE
-
     with np.load(EXAMPLE) as f:
         return f["x2d"][:6].astype(np.float32)
 
@@ -59,7 +58,7 @@ def test_best_of_keeps_each_settings_lowest_times():
     assert rows[0]["action_average_mm"] == 40.0 and a[0]["lift_s"] == 3.0
 
 
-def test_refuses_a_zero_budget(tmp_path):
+def test_refuses_a_zero_budget():
     with pytest.raises(SystemExit):
         bone_budget.main(["--dictionary", "x.npz", "--data", "y.npz", "--iterations", "0"])
 

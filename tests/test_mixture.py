@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from benchmarks import mixture
+from sdm_jax import Dictionary
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -59,7 +60,7 @@ def test_mixture_quick_run(shared_dir, tmp_path):
     work = tmp_path / "work"
     assert {p.name for p in work.glob("*_start.npz")} == {
         "single_ft_start.npz", "c2_0_ft_start.npz", "c2_1_ft_start.npz"}
-    from sdm_jax import Dictionary
     assert Dictionary.load(work / "c2_1_ft_start.npz").camera_start is not None
+    assert Dictionary.load(work / "c2_1_ft.npz").camera_start is None
     assert sum(doc["cluster_sizes"]["2"]) > 1000
     assert "| 2 clusters (fine-tuned) |" in out.with_suffix(".md").read_text()
