@@ -78,8 +78,7 @@ def markdown(res: dict) -> str:
               f"mean) | {res['frames']} frames, s | one frame, ms |"), "|---|---|---|---|---|"]
     for r in res["rows"]:
         o = r["options"]
-        its = o.get("bone_iterations", "-") if o.get("bone_prior", "") is not None else "-"
-        lines.append(f"| {o.get('bone_prior', 'auto')} | {its} | {r['action_average_mm']:.2f} "
+        lines.append(f"| {o['bone_prior']} | {o.get('bone_iterations', '-')} | {r['action_average_mm']:.2f} "
                      f"({r['frame_mean_mm']:.2f}) | {r['lift_s']:.1f} | "
                      f"{r['one_frame_ms']:.1f} |")
     return "\n".join(lines + [""])

@@ -20,7 +20,8 @@ fine-tuning per dictionary on 2 cores (``--finetuned-single`` gives the control'
 (:func:`sdm_jax.finetune.fit_start`, as ``sdm learn-start``; about 30 s each) and are compared
 with ``sdm eval``'s test-time steps, from the learned and from the mean-shape start. Every row
 also reports the dictionary of the cluster nearest each frame's true pose (what a perfect
-2D classifier of clusters would choose). S9 is never read. Results: ``benchmarks/results/mixture.{json,md}``.
+2D classifier of clusters would choose). S9 is never read. Results:
+``benchmarks/results/mixture.{json,md}``.
 """
 
 from __future__ import annotations
@@ -174,7 +175,8 @@ def main(argv=None) -> int:
     ap.add_argument("--start-views", type=int, default=None,
                     help="at most this many training views for them (default: all)")
     ap.add_argument("--work", type=Path, default=Path("/tmp/sdm_mixture"),
-                    help="fine-tuned dictionaries are kept here and reused")
+                    help="fine-tuned dictionaries and their start networks are kept here and "
+                         "reused (delete them after changing --finetune-steps or --start-*)")
     ap.add_argument("--out", type=Path, default=RESULTS / "mixture.json")
     args = ap.parse_args(argv)
     if args.start and not args.finetune:
